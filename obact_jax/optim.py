@@ -35,15 +35,20 @@ class GradientTransformation(NamedTuple):
 
 
 # --------------------------------------------------------------------------- schedules
+def _float(x):
+    # the default float dtype (float64 under x64), so schedules do not round learning rates
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
 def constant_schedule(value: float) -> Schedule:
-    return lambda step: jnp.asarray(value, jnp.float32)
+    return lambda step: _float(value)
 
 
 def linear_warmup(peak: float, warmup_steps: int, init: float = 0.0) -> Schedule:
     """Linear from ``init`` to ``peak`` over ``warmup_steps``, then constant."""
 
     def sched(step):
-        frac = jnp.clip(jnp.asarray(step, jnp.float32) / max(warmup_steps, 1), 0.0, 1.0)
+        frac = jnp.clip(_float(step) / max(warmup_steps, 1), 0.0, 1.0)
         return init + (peak - init) * frac
 
     return sched
@@ -53,7 +58,7 @@ def cosine_decay(peak: float, decay_steps: int, final: float = 0.0, warmup_steps
     """Optional linear warm-up to ``peak``, then half-cosine to ``final`` at ``decay_steps``."""
 
     def sched(step):
-        step = jnp.asarray(step, jnp.float32)
+        step = _float(step)
         warm = peak * jnp.clip(step / max(warmup_steps, 1), 0.0, 1.0)
         t = jnp.clip((step - warmup_steps) / max(decay_steps - warmup_steps, 1), 0.0, 1.0)
         cos = final + 0.5 * (peak - final) * (1.0 + jnp.cos(jnp.pi * t))
@@ -150,8 +155,8 @@ def scale_by_adam(b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8) -> Grad
         mu = jax.tree_util.tree_map(lambda m, g: b1 * m + (1 - b1) * g, state.mu, updates)
         nu = jax.tree_util.tree_map(lambda v, g: b2 * v + (1 - b2) * jnp.square(g), state.nu, updates)
         count = state.count + 1
-        c1 = 1 - b1 ** count.astype(jnp.float32)
-        c2 = 1 - b2 ** count.astype(jnp.float32)
+        c1 = 1 - b1 ** _float(count)
+        c2 = 1 - b2 ** _float(count)
         out = jax.tree_util.tree_map(
             lambda m, v: ((m / c1) / (jnp.sqrt(v / c2) + eps)).astype(m.dtype), mu, nu
         )

@@ -61,7 +61,8 @@ class Camera:
 
     @staticmethod
     def d405(width: int = 320, height: int = 240) -> "Camera":
-        """RealSense D405-like colour intrinsics (about 87 x 58 deg at 1280x720), scaled to width x height.
+        """RealSense D405-like intrinsics: 87 deg horizontal field of view (datasheet: about 87 x 58 deg;
+        square pixels at 16:9 give 56.2 deg vertically), scaled to width x height.
 
         The aspect ratio of the requested size may differ from 16:9; the horizontal field
         of view is kept and the vertical one follows from square pixels.

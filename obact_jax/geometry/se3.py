@@ -19,6 +19,8 @@ from typing import Union
 import jax
 import jax.numpy as jnp
 
+from obact_jax._validate import check_finite, check_shape, check_unit_quaternion
+
 Array = jax.Array
 
 # Below this squared angle the Taylor branches are used.  1e-6 rad^2 keeps the
@@ -90,6 +92,18 @@ def _matrix_to_quat(m: Array) -> Array:
     return q * jnp.where(q[..., :1] < 0, -1.0, 1.0)
 
 
+def _polar_orthonormalize(m: Array, iterations: int = 8) -> Array:
+    """Orthogonal polar factor of m (..., 3, 3) by Newton's iteration X <- (X + X^-T) / 2.
+
+    Quadratic convergence: from a matrix within 1e-3 of a rotation two steps reach float64
+    precision; 8 steps cover matrices far from orthonormal. Exact rotations are fixed points.
+    """
+    x = m
+    for _ in range(iterations):
+        x = 0.5 * (x + jnp.swapaxes(jnp.linalg.inv(x), -1, -2))
+    return x
+
+
 def project_to_rotation(m: Array) -> Array:
     """Nearest rotation matrix (Frobenius) to m: (..., 3, 3), via SVD with det fix."""
     u, _, vt = jnp.linalg.svd(m)
@@ -112,19 +126,28 @@ class SO3:
         return SO3(q)
 
     @staticmethod
-    def from_quaternion_wxyz(wxyz: Array) -> "SO3":
-        """wxyz: (..., 4); normalised here."""
-        return SO3(jnp.asarray(wxyz)).normalize()
+    def from_quaternion_wxyz(wxyz: Array, *, normalize: bool = False) -> "SO3":
+        """Validated constructor. wxyz: (..., 4), finite; must be unit-norm (within 1e-3)
+        unless ``normalize`` is True, in which case it is normalised."""
+        check_shape("wxyz", wxyz, (..., 4))
+        check_finite("wxyz", wxyz)
+        if normalize:
+            return SO3(jnp.asarray(wxyz)).normalize()
+        check_unit_quaternion("wxyz", wxyz)
+        return SO3(jnp.asarray(wxyz))
 
     @staticmethod
-    def from_quaternion_xyzw(xyzw: Array) -> "SO3":
-        xyzw = jnp.asarray(xyzw)
-        return SO3(jnp.roll(xyzw, 1, axis=-1)).normalize()
+    def from_quaternion_xyzw(xyzw: Array, *, normalize: bool = False) -> "SO3":
+        """As :meth:`from_quaternion_wxyz` for scalar-last quaternions (scipy's order)."""
+        check_shape("xyzw", xyzw, (..., 4))
+        return SO3.from_quaternion_wxyz(jnp.roll(jnp.asarray(xyzw), 1, axis=-1), normalize=normalize)
 
     @staticmethod
     def from_matrix(matrix: Array) -> "SO3":
-        """matrix: (..., 3, 3); orthonormalised (nearest rotation) before conversion."""
-        return SO3(_matrix_to_quat(project_to_rotation(jnp.asarray(matrix))))
+        """matrix: (..., 3, 3) with positive determinant; orthonormalised to the nearest
+        rotation by Newton's polar iteration (differentiable, unlike an SVD whose gradient
+        is NaN at the repeated singular values of an exact rotation)."""
+        return SO3(_matrix_to_quat(_polar_orthonormalize(jnp.asarray(matrix))))
 
     @staticmethod
     def exp(omega: Array) -> "SO3":
@@ -451,6 +474,10 @@ def look_at(eye: Array, target: Array, up: Array = (0.0, 0.0, 1.0)) -> SE3:
     When the view direction is parallel to ``up`` a fallback up vector (world y) is used,
     so the result is always a valid rotation.
     """
+    check_shape("eye", eye, (..., 3))
+    check_shape("target", target, (..., 3))
+    check_finite("eye", eye)
+    check_finite("target", target)
     eye = jnp.asarray(eye, jnp.result_type(float))
     target = jnp.asarray(target, eye.dtype)
     up = jnp.broadcast_to(jnp.asarray(up, eye.dtype), jnp.broadcast_shapes(eye.shape, target.shape))
