@@ -1,0 +1,141 @@
+"""Checkpoints: parameters as a flat ``.npz`` plus a JSON config, written atomically.
+
+Layout of ``<name>.npz``: one array per parameter leaf under its key path joined by
+``/`` (``params/encoder/0/self_attn/q/w``), optional normalisation statistics under
+``stats/<field>``, and ``__meta__``: the UTF-8 bytes of a JSON document
+``{"format": 1, "config": ACTConfig.to_dict(), "extra": {...}}``.  The same JSON is
+also written next to it as ``<name>.json`` for people; loading trusts the copy inside
+the ``.npz`` so the pair can never disagree.  Both are written to a temporary file in
+the same folder and moved into place with ``os.replace``, so an interrupted write
+leaves the previous checkpoint whole.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from typing import Callable
+
+import jax
+import numpy as np
+
+from obact_jax.imitation.act import ACTConfig, act_init
+
+FORMAT = 1
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temp file in the same folder + ``os.replace``."""
+    atomic_write(path, lambda f: f.write(data))
+
+
+def atomic_write(path: str | os.PathLike, write: Callable) -> None:
+    """Call ``write(file_object)`` on a temp file next to ``path`` then rename it into place."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=os.path.basename(path), dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def flatten_params(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
+    """Nested dict of arrays -> {'a/b/c': np.ndarray}. Keys must be strings without '/'."""
+    out = {}
+    for k, v in tree.items():
+        if not isinstance(k, str) or "/" in k:
+            raise ValueError(f"flatten_params: key {k!r} must be a string without '/'")
+        name = f"{prefix}/{k}" if prefix else k
+        if isinstance(v, dict):
+            out.update(flatten_params(v, name))
+        else:
+            out[name] = np.asarray(v)
+    return out
+
+
+def unflatten_params(flat: dict[str, np.ndarray]) -> dict:
+    out: dict = {}
+    for name, arr in flat.items():
+        node = out
+        *parents, leaf = name.split("/")
+        for k in parents:
+            node = node.setdefault(k, {})
+        node[leaf] = arr
+    return out
+
+
+def save_checkpoint(path: str | os.PathLike, params: dict, config: ACTConfig, stats=None,
+                    extra: dict | None = None) -> None:
+    """Write ``path`` (.npz) and its ``.json`` twin atomically.
+
+    params: ACT parameter tree; stats: optional NormStats; extra: JSON-serialisable
+    metadata (e.g. step, validation loss).
+    """
+    path = os.fspath(path)
+    if not path.endswith(".npz"):
+        raise ValueError(f"path must end with .npz, got {path!r}")
+    meta = {"format": FORMAT, "config": config.to_dict(), "extra": extra or {}}
+    meta_json = json.dumps(meta, indent=2, sort_keys=True)
+    arrays = {f"params/{k}": v for k, v in flatten_params(jax.device_get(params)).items()}
+    if stats is not None:
+        arrays.update({f"stats/{k}": np.asarray(v) for k, v in stats.to_dict().items()})
+    arrays["__meta__"] = np.frombuffer(meta_json.encode("utf-8"), np.uint8)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path[:-4] + ".json", meta_json.encode("utf-8"))
+
+
+def load_checkpoint(path: str | os.PathLike):
+    """Read a checkpoint -> (params, config, stats or None, extra).
+
+    Raises ValueError with the path when the file is truncated/corrupt, lacks its
+    metadata, or its parameters do not match the structure and shapes that the stored
+    config implies.
+    """
+    from obact_jax.imitation.dataset import NormStats  # local: dataset imports checkpoint's writer
+
+    path = os.fspath(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: np.asarray(z[k]) for k in z.files}
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # BadZipFile, EOFError, CRC errors: a truncated or corrupt file
+        raise ValueError(f"checkpoint {path!r} is truncated or corrupt ({type(e).__name__}: {e})") from e
+    if "__meta__" not in data:
+        raise ValueError(f"checkpoint {path!r} has no __meta__ entry (not an obact_jax ACT checkpoint)")
+    try:
+        meta = json.loads(data.pop("__meta__").tobytes().decode("utf-8"))
+        config = ACTConfig.from_dict(meta["config"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"checkpoint {path!r} has unreadable metadata: {e}") from e
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"checkpoint {path!r} has format {meta.get('format')}, expected {FORMAT}")
+    flat = {k[len("params/"):]: v for k, v in data.items() if k.startswith("params/")}
+    abstract = jax.eval_shape(lambda k: act_init(k, config), jax.random.PRNGKey(0))
+    shapes = {"/".join(p.key for p in kp): tuple(leaf.shape)
+              for kp, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]}
+    want = set(shapes)
+    missing = sorted(set(want) - set(flat))
+    unexpected = sorted(set(flat) - set(want))
+    if missing or unexpected:
+        raise ValueError(f"checkpoint {path!r} does not match its config: missing {missing[:5]}, "
+                         f"unexpected {unexpected[:5]}")
+    for k, shp in shapes.items():
+        if tuple(flat[k].shape) != shp:
+            raise ValueError(f"checkpoint {path!r}: parameter {k!r} has shape {flat[k].shape}, expected {shp}")
+    params = jax.tree_util.tree_map(jax.numpy.asarray, unflatten_params(flat))
+    stat_items = {k[len("stats/"):]: v for k, v in data.items() if k.startswith("stats/")}
+    stats = NormStats.from_dict(stat_items) if stat_items else None
+    return params, config, stats, meta.get("extra", {})

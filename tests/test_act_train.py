@@ -1,0 +1,153 @@
+"""ACT training: compile-once step, overfitting a toy task vs a shuffled-label control,
+optimiser labels, checkpoints, and the train() loop."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from obact_jax.imitation import act as A
+from obact_jax.imitation import checkpoint as C
+from obact_jax.imitation import dataset as D
+from obact_jax.imitation import train as T
+
+CFG = A.tiny_config(dec_layers=1)
+TCFG = T.TrainConfig(lr=1e-3, lr_backbone=1e-3, batch_size=16, num_steps=300, eval_every=300, seed=0)
+STEPS = 300
+THRESHOLD = 0.25  # inference-mode (z = 0) L1 in normalised units; predicting the mean gives ~0.8
+
+
+@jax.jit
+def _inference_l1_jit(params, images, proprio, actions, is_pad):
+    out = A.act_apply(params, CFG, images, proprio)  # z = 0, no dropout: what the policy does
+    return A.masked_l1(out.actions, actions, is_pad)
+
+
+def _inference_l1(params, ds):
+    b = ds.get_batch(np.arange(len(ds)))
+    return float(_inference_l1_jit(params, b["images"], b["proprio"], b["actions"], b["is_pad"]))
+
+
+def _fit(ds, steps=STEPS):
+    step = T.make_train_step(CFG, TCFG)
+    state = T.init_train_state(jax.random.PRNGKey(0), CFG, TCFG)
+    it = ds.batches(TCFG.batch_size, seed=0)
+    for _ in range(steps):
+        state, m = step(state, next(it))
+    return state, m
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return D.moving_square_episodes(8, 20, seed=0)
+
+
+@pytest.fixture(scope="module")
+def fitted(episodes):
+    ds = D.ChunkDataset(episodes, CFG.chunk_size)
+    state, m = _fit(ds)
+    return ds, state, m
+
+
+def test_tiny_act_overfits_moving_square(fitted):
+    ds, state, m = fitted
+    assert np.isfinite(float(m["loss"]))
+    assert _inference_l1(state.params, ds) < THRESHOLD
+    assert int(state.step) == STEPS
+
+
+def test_shuffled_labels_do_not_fit(episodes, fitted):
+    rng = np.random.default_rng(1)
+    all_actions = np.concatenate([e.action for e in episodes])
+    perm_actions = all_actions[rng.permutation(len(all_actions))]
+    shuffled, start = [], 0
+    for e in episodes:
+        shuffled.append(D.Episode(e.images, e.proprio, perm_actions[start:start + len(e)]))
+        start += len(e)
+    ds = D.ChunkDataset(shuffled, CFG.chunk_size)
+    state, _ = _fit(ds)
+    assert _inference_l1(state.params, ds) > 2 * THRESHOLD
+
+
+def test_train_step_compiles_once(fitted):
+    step = T.make_train_step(CFG, TCFG)
+    # Both fits above (or this one alone) ran hundreds of steps through the same function.
+    ds = fitted[0]
+    state = T.init_train_state(jax.random.PRNGKey(5), CFG, TCFG)
+    it = ds.batches(TCFG.batch_size, seed=1)
+    for _ in range(3):
+        state, _ = step(state, next(it))
+    assert step._cache_size() == 1
+    assert T.make_train_step(CFG, dataclasses.replace(TCFG, num_steps=7)) is step
+
+
+def test_optimizer_labels_backbone_lr_and_frozen_batchnorm():
+    cfg = A.tiny_config(backbone="resnet18", image_height=32, image_width=32)
+    # Labels depend on the tree structure only: a ResNet-18-shaped tree of tiny leaves.
+    params = jax.eval_shape(lambda k: A.act_init(k, cfg), jax.random.PRNGKey(0))
+    params = jax.tree_util.tree_map(lambda s: jnp.ones((2,), s.dtype), params)
+    tcfg = T.TrainConfig(lr=1e-3, lr_backbone=1e-5, weight_decay=0.0, clip_norm=1e9)
+    opt = T.make_optimizer(tcfg)
+    grads = jax.tree_util.tree_map(jnp.ones_like, params)
+    upd, _ = opt.update(grads, opt.init(params), params)
+    np.testing.assert_allclose(upd["action_head"]["w"], -1e-3, rtol=1e-4)
+    np.testing.assert_allclose(upd["backbone"]["conv1"]["weight"], -1e-5, rtol=1e-4)
+    assert float(jnp.abs(upd["backbone"]["layer1"]["0"]["bn1"]["running_var"]).max()) == 0.0
+    assert float(jnp.abs(upd["backbone"]["bn1"]["weight"]).max()) == 0.0
+    labels = A.backbone_labels(params)
+    flat = jax.tree_util.tree_leaves(labels)
+    assert set(flat) == {"head", "backbone", "frozen"}
+    assert flat.count("frozen") == 4 * 20  # 20 batch-norm layers in ResNet-18
+
+
+def test_checkpoint_round_trip_and_truncation(fitted, tmp_path):
+    ds, state, _ = fitted
+    path = tmp_path / "ckpt.npz"
+    C.save_checkpoint(path, state.params, CFG, ds.stats, {"step": 300})
+    params, cfg, stats, extra = C.load_checkpoint(path)
+    assert cfg == CFG and extra == {"step": 300}
+    b = ds.get_batch(np.arange(4))
+    raw_prop = b["proprio"] * np.asarray(ds.stats.proprio_std) + np.asarray(ds.stats.proprio_mean)
+    want = A.policy_step(state.params, CFG, ds.stats, b["images"], raw_prop)
+    got = A.policy_step(params, cfg, stats, b["images"], raw_prop)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    meta = json.loads((tmp_path / "ckpt.json").read_text())
+    assert meta["config"]["hidden_dim"] == CFG.hidden_dim
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp_")]
+    raw = path.read_bytes()
+    (tmp_path / "trunc.npz").write_bytes(raw[: len(raw) * 2 // 3])
+    with pytest.raises(ValueError, match="truncated"):
+        C.load_checkpoint(tmp_path / "trunc.npz")
+    flat = {k: np.asarray(v) for k, v in np.load(path).items()}
+    flat["params/action_head/w"] = np.zeros((3, 3), np.float32)
+    np.savez(tmp_path / "wrong.npz", **flat)
+    with pytest.raises(ValueError, match="action_head/w"):
+        C.load_checkpoint(tmp_path / "wrong.npz")
+
+
+def test_train_loop_validates_and_keeps_best(episodes, tmp_path):
+    train_eps, val_eps = D.split_episodes(episodes, 0.25, seed=0)
+    tr = D.ChunkDataset(train_eps, CFG.chunk_size)
+    va = D.ChunkDataset(val_eps, CFG.chunk_size, stats=tr.stats)
+    tcfg = dataclasses.replace(TCFG, num_steps=30, eval_every=10)
+    res = T.train_act(CFG, tcfg, tr, va, out_dir=tmp_path, progress=False)
+    assert [h["step"] for h in res.history] == [10, 20, 30]
+    assert res.best_loss == pytest.approx(min(h["val_loss"] for h in res.history))
+    best_params, _, stats, extra = C.load_checkpoint(tmp_path / "best.npz")
+    assert extra["loss"] == pytest.approx(res.best_loss)
+    np.testing.assert_array_equal(best_params["action_head"]["w"], res.best_params["action_head"]["w"])
+    np.testing.assert_allclose(stats.action_mean, tr.stats.action_mean)
+    last, _, _, extra_last = C.load_checkpoint(tmp_path / "last.npz")
+    np.testing.assert_array_equal(last["action_head"]["w"], res.params["action_head"]["w"])
+    assert len(extra_last["history"]) == 3
+    # evaluate() is exact: padded batches of 16 (40 samples) == one batch of all 40
+    ev_step = T.make_eval_step(CFG)
+    ev = T.evaluate(ev_step, res.params, CFG, va, 16)
+    assert len(va) % 16 != 0
+    one = T.evaluate(ev_step, res.params, CFG, va, len(va))
+    assert ev["l1"] == pytest.approx(one["l1"], rel=1e-5)
+    assert ev["kl"] == pytest.approx(one["kl"], rel=1e-4, abs=1e-7)
+    assert ev["loss"] == pytest.approx(res.history[-1]["val_loss"], rel=1e-5)
