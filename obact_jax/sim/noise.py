@@ -1,0 +1,118 @@
+"""Calibration noise: what the robot believes versus the simulator's truth.
+
+The simulator is the truth (its model holds the nominal hand-eye mounts and base poses).  A sampled
+``Calibration`` keeps both sides apart:
+- hand-eye: the believed T_ee_cam of each arm is the true one times exp(delta), delta ~ N(0, sigma);
+- joint encoders: a reading is the true angle plus a fixed per-joint offset (the servo holds the *reading*
+  at the commanded value, so a command q_cmd puts the joint at ``q_cmd - offset``);
+- base-to-base: the left base defines the robot's world frame (believed exactly); the believed right base
+  is off by a small rigid error, so the believed left-to-right transform is wrong.
+Everything the robot reports (camera and end-effector poses) goes through ``believed_*``; anything that
+scores the result (success checks, ground-truth geometry) uses the truth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+from obact_jax._validate import check_shape
+from obact_jax.geometry.se3 import SE3
+from obact_jax.sim import aloha
+from obact_jax.sim.kinematics import ArmParams, arm_params, fk_camera, fk_ee
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationNoiseConfig:
+    """Standard deviations (per axis) of the calibration errors.  All zero = perfect calibration."""
+
+    hand_eye_trans_std: float = 0.002  # m
+    hand_eye_rot_std_deg: float = 0.5
+    encoder_offset_std_deg: float = 0.1
+    base_trans_std: float = 0.003  # m, right base relative to the left one
+    base_rot_std_deg: float = 0.3
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"{f.name} must be finite and >= 0, got {v}")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    """true / believed: {'left': ArmParams, 'right': ArmParams}; encoder_offset: {'left': (6,), 'right': (6,)}
+    radians (reading = truth + offset)."""
+
+    true: dict
+    believed: dict
+    encoder_offset: dict
+
+
+def _perturb(key, T: SE3, trans_std: float, rot_std_deg: float) -> SE3:
+    std = jnp.asarray([trans_std] * 3 + [math.radians(rot_std_deg)] * 3, jnp.float32)
+    delta = std * jax.random.normal(key, (6,), jnp.float32)
+    return T @ SE3.exp(delta)
+
+
+def perfect_calibration() -> Calibration:
+    """Belief equals truth, zero encoder offsets."""
+    true = {a: arm_params(a) for a in aloha.ARMS}
+    return Calibration(true, dict(true), {a: jnp.zeros(6, jnp.float32) for a in aloha.ARMS})
+
+
+def sample_calibration(key: Array, config: CalibrationNoiseConfig = CalibrationNoiseConfig()) -> Calibration:
+    """A seeded calibration error.  key: PRNG key; the same key gives the same errors."""
+    true = {a: arm_params(a) for a in aloha.ARMS}
+    k_he, k_enc, k_base = jax.random.split(key, 3)
+    he_keys = jax.random.split(k_he, len(aloha.ARMS))
+    enc_keys = jax.random.split(k_enc, len(aloha.ARMS))
+    believed, offsets = {}, {}
+    for i, a in enumerate(aloha.ARMS):
+        T_ee_cam = _perturb(he_keys[i], true[a].T_ee_cam, config.hand_eye_trans_std, config.hand_eye_rot_std_deg)
+        T_world_base = true[a].T_world_base
+        if a != aloha.ARMS[0]:
+            T_world_base = _perturb(k_base, T_world_base, config.base_trans_std, config.base_rot_std_deg)
+        believed[a] = ArmParams(T_world_base, T_ee_cam)
+        offsets[a] = math.radians(config.encoder_offset_std_deg) * jax.random.normal(enc_keys[i], (6,), jnp.float32)
+    return Calibration(true, believed, offsets)
+
+
+def _check(arm, q):
+    if arm not in aloha.ARMS:
+        raise ValueError(f"arm must be one of {aloha.ARMS}, got {arm!r}")
+    check_shape("q", q, (..., 6))
+
+
+def measured_joints(calib: Calibration, arm: str, q_true: Array) -> Array:
+    """Encoder readings of the true joints. q_true: (..., 6) -> (..., 6)."""
+    _check(arm, q_true)
+    return jnp.asarray(q_true) + calib.encoder_offset[arm]
+
+
+def command_to_true(calib: Calibration, arm: str, q_command: Array) -> Array:
+    """Where the joints really go for a commanded reading. q_command: (..., 6) -> true (..., 6)."""
+    _check(arm, q_command)
+    return jnp.asarray(q_command) - calib.encoder_offset[arm]
+
+
+def believed_camera_pose(calib: Calibration, arm: str, q_true: Array) -> SE3:
+    """The wrist camera pose the robot reports (believed FK of the encoder readings). (..., 6) -> SE3 (...,)."""
+    return fk_camera(measured_joints(calib, arm, q_true), calib.believed[arm])
+
+
+def true_camera_pose(calib: Calibration, arm: str, q_true: Array) -> SE3:
+    """The wrist camera's real pose. q_true: (..., 6) -> SE3 (...,)."""
+    _check(arm, q_true)
+    return fk_camera(jnp.asarray(q_true), calib.true[arm])
+
+
+def believed_ee_pose(calib: Calibration, arm: str, q_true: Array) -> SE3:
+    """The end-effector pose the robot reports. q_true: (..., 6) -> SE3 (...,)."""
+    return fk_ee(measured_joints(calib, arm, q_true), calib.believed[arm])

@@ -1,0 +1,261 @@
+"""Headless MuJoCo rendering of the ALOHA scene: RGB, metric depth, labelled segmentation.
+
+This module is the one place where MuJoCo's OpenGL camera frame (x right, y up, looking down -z) meets
+the library's OpenCV convention (x right, y down, z forward).  Any camera, wrist or virtual, is rendered
+by writing its OpenCV pose and pinhole intrinsics straight into MuJoCo's GL camera (position, forward,
+up and the near-plane frustum), so off-centre principal points and any pose work the same way.
+
+Depth is z-depth (distance along the optical axis) in metres, float32; pixels that see nothing get 0
+(the library's "no reading").  Shadows and multisampling are off (DESIGN.md section 6).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import weakref
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from obact_jax.geometry.camera import Camera, cv_pose_to_gl, gl_pose_to_cv  # noqa: E402
+from obact_jax.geometry.se3 import SE3  # noqa: E402
+from obact_jax.sim import aloha  # noqa: E402
+from obact_jax.sim.aloha import AlohaScene  # noqa: E402
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderResult:
+    """One rendered view.
+
+    rgb: (H, W, 3) uint8.  depth: (H, W) float32 z-depth in metres, 0 = nothing seen.
+    seg: (H, W) int32 label ids into ``labels`` (0 = background).  camera: the intrinsics used.
+    T_world_cam: SE3 () OpenCV camera pose in the world.  T_base_cam: {'left': SE3, 'right': SE3}, the
+    same pose in each arm's base frame (true poses: calibration noise lives in ``sim.noise``).
+    """
+
+    rgb: np.ndarray | None
+    depth: np.ndarray | None
+    seg: np.ndarray | None
+    camera: Camera
+    T_world_cam: SE3
+    T_base_cam: dict
+    labels: tuple[str, ...]
+
+    def mask(self, label: str) -> np.ndarray:
+        """(H, W) bool: pixels of the named label."""
+        if self.seg is None:
+            raise ValueError("mask needs a render with seg=True")
+        if label not in self.labels:
+            raise ValueError(f"label must be one of {self.labels}, got {label!r}")
+        return self.seg == self.labels.index(label)
+
+
+def _se3_from_rt(R: np.ndarray, t: np.ndarray) -> SE3:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, np.float64).reshape(9))
+    return SE3(jnp.asarray(np.concatenate([q, t]), jnp.float32))
+
+
+def _pose_np(T: SE3) -> tuple[np.ndarray, np.ndarray]:
+    m = np.asarray(T.as_matrix(), np.float64)
+    return m[:3, :3], m[:3, 3]
+
+
+def _validate_size(width, height) -> None:
+    for name, v in (("width", width), ("height", height)):
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool):
+            raise ValueError(f"{name} must be an int, got {v!r}")
+        if v <= 0:
+            raise ValueError(f"{name} must be positive, got {v}")
+
+
+class SceneRenderer:
+    """Renders an ``AlohaScene`` headless.  Holds GL contexts (one per image size) and a scratch MjData;
+    not thread-safe.  Use as a context manager or call ``close()``.
+    """
+
+    def __init__(self, scene: AlohaScene):
+        self.scene = scene
+        self._data = mujoco.MjData(scene.model)
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._option = mujoco.MjvOption()
+        mujoco.mjv_defaultOption(self._option)
+        # Free the GL contexts before interpreter teardown (MuJoCo's own __del__ fails that late).
+        self._finalizer = weakref.finalize(self, SceneRenderer._close_all, self._renderers)
+
+    # -- resources ---------------------------------------------------------------------------------
+    def _renderer(self, width: int, height: int) -> mujoco.Renderer:
+        ow, oh = self.scene.config.offscreen
+        if width > ow or height > oh:
+            raise ValueError(f"width x height must be at most {ow} x {oh} (SceneConfig.offscreen), got {width} x {height}")
+        key = (int(width), int(height))
+        if key not in self._renderers:
+            r = mujoco.Renderer(self.scene.model, height=int(height), width=int(width))
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+            self._renderers[key] = r
+        return self._renderers[key]
+
+    @staticmethod
+    def _close_all(renderers: dict) -> None:
+        for r in renderers.values():
+            r.close()
+        renderers.clear()
+
+    def close(self) -> None:
+        self._close_all(self._renderers)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- state -------------------------------------------------------------------------------------
+    def _set_state(self, state) -> mujoco.MjData:
+        if isinstance(state, mujoco.MjData):
+            return state
+        qpos = np.asarray(state, np.float64)
+        if qpos.shape != (self.scene.model.nq,):
+            raise ValueError(f"qpos must have shape ({self.scene.model.nq},), got {qpos.shape}")
+        if not np.all(np.isfinite(qpos)):
+            raise ValueError("qpos has non-finite values")
+        d = self._data
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(self.scene.model, d)
+        mujoco.mj_camlight(self.scene.model, d)
+        return d
+
+    def camera_pose(self, state, camera: str) -> SE3:
+        """True OpenCV pose T_world_cam of a wrist camera ('left/wrist' or 'right/wrist') for a state
+        (qpos (nq,) or MjData after kinematics)."""
+        if camera not in self.scene.camera_id:
+            raise ValueError(f"camera must be one of {tuple(self.scene.camera_id)} or an SE3 pose, got {camera!r}")
+        d = self._set_state(state)
+        cid = self.scene.camera_id[camera]
+        T_world_gl = _se3_from_rt(d.cam_xmat[cid].reshape(3, 3), d.cam_xpos[cid])
+        return gl_pose_to_cv(T_world_gl)
+
+    # -- rendering ---------------------------------------------------------------------------------
+    def render(
+        self,
+        state,
+        camera: str | SE3,
+        *,
+        width: int = 320,
+        height: int = 240,
+        intrinsics: Camera | None = None,
+        rgb: bool = True,
+        depth: bool = True,
+        seg: bool = True,
+    ) -> RenderResult:
+        """Render one view.
+
+        state: qpos (nq,) float64 or an MjData whose kinematics are current.
+        camera: a wrist camera name ('left/wrist', 'right/wrist') or an SE3 () T_world_cam (OpenCV axes)
+        for a free virtual camera.  intrinsics: a ``Camera`` (its width/height set the image size);
+        default ``Camera.d405(width, height)``.
+        """
+        if intrinsics is None:
+            _validate_size(width, height)
+            intrinsics = Camera.d405(int(width), int(height))
+        elif not isinstance(intrinsics, Camera):
+            raise ValueError(f"intrinsics must be a Camera, got {type(intrinsics).__name__}")
+        w, h = intrinsics.width, intrinsics.height
+        _validate_size(w, h)
+        if isinstance(camera, str):
+            if camera not in self.scene.camera_id:
+                raise ValueError(f"camera must be one of {tuple(self.scene.camera_id)} or an SE3 pose, got {camera!r}")
+            d = self._set_state(state)
+            T_world_cam = self.camera_pose(d, camera)
+        elif isinstance(camera, SE3):
+            if camera.batch_shape != ():
+                raise ValueError(f"camera pose must be a single SE3, got batch shape {camera.batch_shape}")
+            if not np.all(np.isfinite(np.asarray(camera.wxyz_xyz))):
+                raise ValueError("camera pose has non-finite values")
+            d = self._set_state(state)
+            T_world_cam = SE3(jnp.asarray(camera.wxyz_xyz, jnp.float32)).normalize()
+        else:
+            raise ValueError(f"camera must be a wrist camera name or an SE3 pose, got {type(camera).__name__}")
+
+        r = self._renderer(w, h)
+        r.update_scene(d, camera=-1, scene_option=self._option)
+        self._write_gl_camera(r.scene, T_world_cam, intrinsics)
+
+        out_rgb = out_depth = out_seg = None
+        if rgb:
+            out_rgb = r.render().copy()
+        seg_raw = None
+        if seg or depth:
+            r.enable_segmentation_rendering()
+            seg_raw = r.render().copy()
+            r.disable_segmentation_rendering()
+            hit = seg_raw[..., 0] >= 0
+        if depth:
+            r.enable_depth_rendering()
+            out_depth = r.render().astype(np.float32)
+            r.disable_depth_rendering()
+            out_depth = np.where(hit, out_depth, 0.0).astype(np.float32)
+        if seg:
+            is_geom = hit & (seg_raw[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM))
+            ids = np.where(is_geom, seg_raw[..., 0], 0)
+            out_seg = np.where(is_geom, self.scene.geom_label[ids], 0).astype(np.int32)
+
+        T_base_cam = {}
+        for a in aloha.ARMS:
+            b = self.scene.base_body_id[a]
+            T_world_base = _se3_from_rt(d.xmat[b].reshape(3, 3), d.xpos[b])
+            T_base_cam[a] = T_world_base.inverse() @ T_world_cam
+        return RenderResult(out_rgb, out_depth, out_seg, intrinsics, T_world_cam, T_base_cam, self.scene.labels)
+
+    @staticmethod
+    def _write_gl_camera(mjv_scene, T_world_cam: SE3, cam: Camera) -> None:
+        """Put an OpenCV pose and pinhole intrinsics into both eyes of MuJoCo's GL camera."""
+        R, t = _pose_np(cv_pose_to_gl(T_world_cam))
+        forward, up = -R[:, 2], R[:, 1]  # GL camera looks down -z, y up
+        fx, fy, cx, cy = (float(np.asarray(v)) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
+        for i in range(2):
+            c = mjv_scene.camera[i]
+            n = c.frustum_near
+            c.pos[:] = t
+            c.forward[:] = forward
+            c.up[:] = up
+            c.orthographic = 0
+            # Image edges at the near plane: u in [0, W] maps to x in [-cx/fx, (W-cx)/fx] * n, and v in
+            # [0, H] to GL y in [cy/fy, -(H-cy)/fy] * n (GL y is up, image v is down).
+            left, right = -cx / fx * n, (cam.width - cx) / fx * n
+            c.frustum_center = 0.5 * (left + right)
+            c.frustum_width = 0.5 * (right - left)
+            c.frustum_top = cy / fy * n
+            c.frustum_bottom = -(cam.height - cy) / fy * n
+
+
+def gripper_mask(renderer: SceneRenderer, arm: str, *, width: int = 320, height: int = 240,
+                 intrinsics: Camera | None = None, supersample: int = 2) -> np.ndarray:
+    """The paper's fixed gripper mask M_grip: (H, W) float32 in [0, 1], the soft coverage of ``arm``'s own
+    gripper (palm and fingers) in its wrist camera with the gripper open.
+
+    Rendered once at ``supersample`` times the resolution and box-averaged, so edge pixels are fractional.
+    The mask depends only on the mount (the gripper is rigid in the camera frame), not on the arm pose.
+    """
+    if arm not in aloha.ARMS:
+        raise ValueError(f"arm must be one of {aloha.ARMS}, got {arm!r}")
+    if intrinsics is None:
+        _validate_size(width, height)
+        intrinsics = Camera.d405(int(width), int(height))
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
+    big = intrinsics.scaled(float(supersample))
+    scene = renderer.scene
+    qpos = scene.home_qpos()
+    qpos[scene.finger_qpos_adr[arm]] = aloha.FINGER_RANGE[1]
+    res = renderer.render(qpos, f"{arm}/wrist", intrinsics=big, rgb=False, depth=False, seg=True)
+    m = (res.seg == scene.label_id(f"{arm}/gripper")).astype(np.float32)
+    s = supersample
+    return m.reshape(intrinsics.height, s, intrinsics.width, s).mean(axis=(1, 3))
