@@ -1,0 +1,297 @@
+"""The evaluation grid: cells (method x camera x occlusion x task), per-episode seeds, a resumable runner
+with a progress bar, and the ``obact eval`` arguments and entry point.
+
+An *episode function* runs one rollout: ``episode_fn(spec: EpisodeSpec) -> Mapping`` returning at least
+``{"success": bool}`` plus any per-episode diagnostics (pose errors, roles, stage times; numpy/JAX scalars
+and arrays are converted to JSON).  A *batch episode function* does the same for a list of specs at once
+(``batch_episode_fn(specs: list[EpisodeSpec]) -> list[Mapping]``, same order), for vectorised rollouts;
+``run_grid`` hands it up to ``batch_size`` consecutive episodes of one cell.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from typing import Callable, Iterable, Mapping, Sequence
+
+from obact_jax.evaluate import paper as _paper
+from obact_jax.evaluate.results import REQUIRED_FIELDS, EpisodeStore, atomic_write_bytes, record_key
+from obact_jax.evaluate.stats import Z95, tally, wilson_interval
+
+OCCLUSION_NAMES: dict[str, bool] = {"off": False, "on": True}
+SEED_BITS = 31  # per-episode seeds fit in int32: valid for jax.random.key without x64 and for numpy
+
+
+@dataclasses.dataclass(frozen=True, order=True)
+class Cell:
+    """One column-row intersection of Table I: ``method`` ("tt", "bc"), ``camera`` ("static", "av"),
+    ``occlusion`` (bool), ``task`` (a name from ``paper.TASKS`` / ``obact_jax.sim.tasks.TASKS``)."""
+    method: str
+    camera: str
+    occlusion: bool
+    task: str
+
+    def __post_init__(self):
+        for f in ("method", "camera", "task"):
+            v = getattr(self, f)
+            if not isinstance(v, str) or not v or "|" in v:
+                raise ValueError(f"{f} must be a non-empty string without '|', got {v!r}")
+        if not isinstance(self.occlusion, bool):
+            raise ValueError(f"occlusion must be a bool, got {self.occlusion!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeSpec:
+    """What an episode function is asked to run: episode ``episode`` (0-based) of ``cell``, with ``seed``
+    (from ``episode_seed``) as the only source of randomness."""
+    cell: Cell
+    episode: int
+    seed: int
+
+    def key(self) -> tuple:
+        c = self.cell
+        return (c.method, c.camera, c.occlusion, c.task, self.episode)
+
+
+def expand_grid(methods: Sequence[str], cameras: Sequence[str], occlusions: Sequence[bool],
+                tasks: Sequence[str]) -> list[Cell]:
+    """All cells of the product, in the order method, camera, task, occlusion (outer to inner).
+    Raises ValueError on an empty or duplicated option list."""
+    for name, opts in (("methods", methods), ("cameras", cameras), ("occlusions", occlusions), ("tasks", tasks)):
+        if len(opts) == 0:
+            raise ValueError(f"{name} must not be empty")
+        if len(set(opts)) != len(opts):
+            raise ValueError(f"{name} has duplicates: {list(opts)}")
+    return [Cell(m, c, bool(o), t) for m in methods for c in cameras for t in tasks for o in occlusions]
+
+
+def episode_seed(seed: int, cell: Cell, episode: int, paired: bool = True) -> int:
+    """Deterministic per-episode seed in [0, 2**31).
+
+    Formula: the first 8 bytes (little-endian) of
+        SHA-256("obact-eval-v1|{seed}|{task}|{int(occlusion)}|{episode}")           (paired=True)
+        SHA-256("obact-eval-v1|{seed}|{task}|{int(occlusion)}|{episode}|{method}|{camera}")  (paired=False)
+    masked to the low 31 bits.  ``paired`` (the default) leaves method and camera out, so the static and
+    AV arms (and TT and BC) of one (task, occlusion, episode) see the same randomised scene: a paired
+    comparison, whose AV-minus-static difference has less variance than with independent scenes.
+    Seeds are independent of the grid's size and order, so growing ``--episodes`` or adding a cell keeps
+    every existing episode's seed.  Distinct (task, occlusion, episode) give distinct seeds barring a 2^-31
+    hash collision (tests check a full 5 x 2 x 1000 grid).
+    """
+    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    if isinstance(episode, bool) or int(episode) != episode or episode < 0:
+        raise ValueError(f"episode must be a non-negative int, got {episode!r}")
+    msg = f"obact-eval-v1|{int(seed)}|{cell.task}|{int(cell.occlusion)}|{int(episode)}"
+    if not paired:
+        msg += f"|{cell.method}|{cell.camera}"
+    h = hashlib.sha256(msg.encode()).digest()
+    return int.from_bytes(h[:8], "little") & ((1 << SEED_BITS) - 1)
+
+
+def episode_specs(cells: Sequence[Cell], episodes: int, seed: int, paired: bool = True) -> list[EpisodeSpec]:
+    """Every (cell, episode) of the grid, cell-major in ``cells`` order."""
+    if isinstance(episodes, bool) or int(episodes) != episodes or episodes < 1:
+        raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    return [EpisodeSpec(c, e, episode_seed(seed, c, e, paired)) for c in cells for e in range(int(episodes))]
+
+
+def _make_record(spec: EpisodeSpec, result: Mapping, wall_s: float) -> dict:
+    if not isinstance(result, Mapping):
+        raise ValueError(f"the episode function must return a mapping, got {type(result).__name__}")
+    if "success" not in result:
+        raise ValueError(f"the episode function's result lacks 'success' (keys: {sorted(result)})")
+    c = spec.cell
+    own = {"method": c.method, "camera": c.camera, "occlusion": c.occlusion, "task": c.task,
+           "episode": spec.episode, "seed": spec.seed}
+    for k, v in own.items():
+        if k in result and result[k] != v:
+            raise ValueError(f"the episode function returned {k}={result[k]!r} for an episode with {k}={v!r}")
+    rec = dict(result)
+    rec.update(own)
+    s = rec["success"]
+    if hasattr(s, "item"):
+        s = s.item()
+    if not isinstance(s, (bool, int)) or s not in (0, 1):
+        raise ValueError(f"'success' must be a bool, got {rec['success']!r}")
+    rec["success"] = bool(s)
+    rec.setdefault("wall_s", float(wall_s))
+    return rec
+
+
+def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequence[Cell], episodes: int,
+             seed: int, store: EpisodeStore | str | os.PathLike, progress: bool = True, *,
+             batch_episode_fn: Callable[[list[EpisodeSpec]], Sequence[Mapping]] | None = None,
+             batch_size: int = 16, paired: bool = True) -> list[dict]:
+    """Run every (cell, episode) not yet in ``store``, appending each record as it finishes.
+
+    ``batch_episode_fn`` is used when given (``episode_fn`` may then be None), else ``episode_fn``.  Episodes whose
+    key is in ``store.completed_keys()`` are skipped, so calling again after an interruption (an exception,
+    Ctrl-C, a crash) resumes where it stopped; exceptions from the episode function propagate after the
+    records already finished are safely on disk.  A record is the episode function's mapping plus
+    method, camera, occlusion, task, episode, seed and ``wall_s`` (for a batch: its wall time / its size).
+    Returns the store's records of this grid (every cell x episodes), in grid order.  Raises ValueError if
+    the store already holds one of these episodes under a different seed (another grid seed or pairing).
+    ``progress`` shows a tqdm bar over the whole grid (already-finished episodes counted as done).
+    """
+    if episode_fn is None and batch_episode_fn is None:
+        raise ValueError("episode_fn or batch_episode_fn must be given")
+    if isinstance(batch_size, bool) or int(batch_size) != batch_size or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+    if not isinstance(store, EpisodeStore):
+        store = EpisodeStore(store)
+    specs = episode_specs(cells, episodes, seed, paired)
+    if len({s.key() for s in specs}) != len(specs):
+        raise ValueError("cells has duplicates")
+    done = {record_key(r): r["seed"] for r in store.records()}
+    clash = [s for s in specs if s.key() in done and done[s.key()] != s.seed]
+    if clash:
+        # Same cell and episode index but another seed: the store was written with a different --seed or
+        # pairing, and resuming would silently mix two grids.
+        raise ValueError(f"{store.path} holds {len(clash)} episode(s) of this grid with other seeds (e.g. "
+                         f"{clash[0].key()}: stored {done[clash[0].key()]}, now {clash[0].seed}); it was written "
+                         "with another seed or pairing: use another output folder")
+    todo = [s for s in specs if s.key() not in done]
+
+    from tqdm.auto import tqdm
+    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), disable=not progress, desc="obact eval",
+               unit="ep", dynamic_ncols=True)
+    try:
+        if batch_episode_fn is None:
+            for spec in todo:
+                bar.set_postfix_str(f"{spec.cell.method}/{spec.cell.camera}/{spec.cell.task}"
+                                    f"/{'occ' if spec.cell.occlusion else 'no occ'}", refresh=False)
+                t0 = time.perf_counter()
+                res = episode_fn(spec)
+                rec = _make_record(spec, res, time.perf_counter() - t0)
+                store.append(rec)
+                bar.update(1)
+        else:
+            for batch in _batches(todo, int(batch_size)):
+                c = batch[0].cell
+                bar.set_postfix_str(f"{c.method}/{c.camera}/{c.task}/{'occ' if c.occlusion else 'no occ'}",
+                                    refresh=False)
+                t0 = time.perf_counter()
+                results = list(batch_episode_fn(list(batch)))
+                if len(results) != len(batch):
+                    raise ValueError(f"batch_episode_fn returned {len(results)} results for {len(batch)} episodes")
+                dt = (time.perf_counter() - t0) / len(batch)
+                recs = [_make_record(s, r, dt) for s, r in zip(batch, results)]
+                store.extend(recs)
+                bar.update(len(recs))
+    finally:
+        bar.close()
+    keys = {s.key(): i for i, s in enumerate(specs)}
+    recs = [r for r in store.records() if record_key(r) in keys]
+    recs.sort(key=lambda r: keys[record_key(r)])
+    return recs
+
+
+def _batches(specs: list[EpisodeSpec], size: int) -> Iterable[list[EpisodeSpec]]:
+    """Consecutive runs of at most ``size`` specs that share a cell (vectorised rollouts want one task)."""
+    batch: list[EpisodeSpec] = []
+    for s in specs:
+        if batch and (s.cell != batch[0].cell or len(batch) == size):
+            yield batch
+            batch = []
+        batch.append(s)
+    if batch:
+        yield batch
+
+
+# ---- command line -----------------------------------------------------------------------------------------
+
+def _csv(choices: Sequence[str], all_value: Sequence[str] | None = None):
+    def parse(text: str) -> list[str]:
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        if all_value is not None and items == ["all"]:
+            return list(all_value)
+        bad = [t for t in items if t not in choices]
+        if not items or bad:
+            raise argparse.ArgumentTypeError(f"expected a comma list of {list(choices)}"
+                                             + (" or 'all'" if all_value is not None else "") + f", got {text!r}")
+        if len(set(items)) != len(items):
+            raise argparse.ArgumentTypeError(f"duplicates in {text!r}")
+        return items
+    return parse
+
+
+def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
+    --method tt[,bc]  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
+    --seed 0  --out DIR  --batch-size 16  --unpaired  --no-progress  --no-paper."""
+    parser.add_argument("--method", type=_csv(_paper.METHODS), default=["tt"], help="comma list of tt, bc")
+    parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
+                        help="comma list of static, av")
+    parser.add_argument("--occlusion", type=_csv(tuple(OCCLUSION_NAMES)), default=list(OCCLUSION_NAMES),
+                        help="comma list of off, on")
+    parser.add_argument("--tasks", type=_csv(_paper.TASKS, _paper.TASKS), default=list(_paper.TASKS),
+                        help=f"'all' or a comma list of {', '.join(_paper.TASKS)}")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per cell")
+    parser.add_argument("--seed", type=int, default=0, help="grid seed; per-episode seeds derive from it")
+    parser.add_argument("--out", default="results/eval", help="output folder (episodes.jsonl, table.md, ...)")
+    parser.add_argument("--batch-size", type=int, default=16, help="episodes per batched rollout")
+    parser.add_argument("--unpaired", action="store_true",
+                        help="independent scenes per method/camera instead of shared (paired) ones")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--no-paper", action="store_true", help="leave the paper's numbers out of the table")
+    return parser
+
+
+OUTPUT_FILES = {"episodes": "episodes.jsonl", "table": "table.md", "chart": "success.png",
+                "summary": "summary.json"}
+
+
+def eval_main(args: argparse.Namespace, episode_fn: Callable[[EpisodeSpec], Mapping] | None = None, *,
+              batch_episode_fn: Callable[[list[EpisodeSpec]], Sequence[Mapping]] | None = None) -> int:
+    """Run ``obact eval`` from parsed ``add_eval_arguments`` options; returns the exit status (0).
+
+    Writes into ``args.out``: episodes.jsonl (every episode, appended as it finishes; a rerun resumes),
+    table.md (Table I shape, Wilson 95 % intervals, paper values), success.png (grouped bar chart) and
+    summary.json (per-cell successes, episodes, rate, Wilson interval); the last three atomically.
+    """
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    cells = expand_grid(args.method, args.camera, [OCCLUSION_NAMES[o] for o in args.occlusion], args.tasks)
+    out = args.out
+    os.makedirs(out, exist_ok=True)
+    store = EpisodeStore(os.path.join(out, OUTPUT_FILES["episodes"]))
+    recs = run_grid(episode_fn, cells, args.episodes, args.seed, store, progress=not args.no_progress,
+                    batch_episode_fn=batch_episode_fn, batch_size=args.batch_size, paired=not args.unpaired)
+    text = write_outputs(out, recs, methods=args.method, cameras=args.camera, tasks=args.tasks,
+                         paper=None if args.no_paper else _paper.PAPER_TABLE_I)
+    print(text)
+    print(f"wrote {', '.join(os.path.join(out, f) for f in OUTPUT_FILES.values())}")
+    return 0
+
+
+def write_outputs(out: str | os.PathLike, records: Sequence[Mapping], *, methods=None, cameras=None, tasks=None,
+                  paper=_paper.PAPER_TABLE_I) -> str:
+    """Write table.md, success.png and summary.json for ``records`` into folder ``out`` (each atomically);
+    returns the table's Markdown."""
+    from obact_jax.evaluate.plots import write_bar_chart
+    from obact_jax.evaluate.tables import write_table
+
+    out = os.fspath(out)
+    text = write_table(os.path.join(out, OUTPUT_FILES["table"]), records, methods=methods, cameras=cameras,
+                       tasks=tasks, paper=paper)
+    write_bar_chart(os.path.join(out, OUTPUT_FILES["chart"]), records, methods=methods, cameras=cameras,
+                    tasks=tasks, paper=paper)
+    cells = []
+    for (m, c, o, t), tl in sorted(tally(records).items()):
+        lo, hi = wilson_interval(tl.successes, tl.episodes, Z95)
+        cells.append({"method": m, "camera": c, "occlusion": o, "task": t, "successes": tl.successes,
+                      "episodes": tl.episodes, "rate": tl.rate, "wilson95": [lo, hi]})
+    atomic_write_bytes(os.path.join(out, OUTPUT_FILES["summary"]),
+                       (json.dumps({"cells": cells}, indent=1) + "\n").encode())
+    return text
+
+
+__all__ = ["Cell", "EpisodeSpec", "OCCLUSION_NAMES", "OUTPUT_FILES", "REQUIRED_FIELDS", "add_eval_arguments",
+           "episode_seed", "episode_specs", "eval_main", "expand_grid", "run_grid", "write_outputs"]

@@ -1,0 +1,177 @@
+"""The grid runner: seeds, resume after an interruption, batching, and the `obact eval` entry point."""
+
+import argparse
+import json
+import os
+import random
+
+import pytest
+
+from obact_jax.evaluate import paper
+from obact_jax.evaluate.grid import (
+    Cell, EpisodeSpec, add_eval_arguments, episode_seed, episode_specs, eval_main, expand_grid, run_grid,
+)
+from obact_jax.evaluate.results import EpisodeStore
+
+CELLS = expand_grid(["tt"], ["static", "av"], [False, True], ["pick_mug", "retrieve_pack"])
+
+
+def fake_episode(spec: EpisodeSpec) -> dict:
+    """A deterministic stand-in rollout: the outcome depends only on the spec."""
+    r = random.Random(spec.seed)
+    p = 0.7 if spec.cell.camera == "av" else 0.3
+    return {"success": r.random() < p, "pose_err_m": r.random() * 0.01, "roles": ["left", "right"]}
+
+
+def _strip(records):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in records]
+
+
+class Boom(RuntimeError):
+    pass
+
+
+def test_expand_grid_order_and_validation():
+    assert len(CELLS) == 8
+    assert CELLS[0] == Cell("tt", "static", False, "pick_mug")
+    assert CELLS[1] == Cell("tt", "static", True, "pick_mug")
+    assert CELLS[-1] == Cell("tt", "av", True, "retrieve_pack")
+    with pytest.raises(ValueError, match="cameras"):
+        expand_grid(["tt"], [], [False], ["pick_mug"])
+    with pytest.raises(ValueError, match="tasks"):
+        expand_grid(["tt"], ["av"], [False], ["pick_mug", "pick_mug"])
+    with pytest.raises(ValueError, match="occlusion"):
+        Cell("tt", "av", "on", "pick_mug")
+
+
+def test_episode_seeds_deterministic_distinct_and_paired():
+    cells = expand_grid(["tt", "bc"], ["static", "av"], [False, True], list(paper.TASKS))
+    a = episode_specs(cells, 1000, seed=0)
+    b = episode_specs(list(reversed(cells)), 1000, seed=0)
+    seed_of = {s.key(): s.seed for s in a}
+    assert all(seed_of[s.key()] == s.seed for s in b)  # independent of grid order
+    # Paired: one seed per (task, occlusion, episode), shared by every method/camera; all of those distinct.
+    scene = {}
+    for s in a:
+        scene.setdefault((s.cell.task, s.cell.occlusion, s.episode), set()).add(s.seed)
+    assert all(len(v) == 1 for v in scene.values())
+    assert len({next(iter(v)) for v in scene.values()}) == len(scene) == 5 * 2 * 1000
+    assert all(0 <= s.seed < 2**31 for s in a)
+    # Another grid seed changes every episode seed; unpaired seeds differ across method/camera too.
+    c = episode_specs(cells, 50, seed=1)
+    assert all(seed_of[s.key()] != s.seed for s in c)
+    unp = episode_specs(cells, 50, seed=0, paired=False)
+    assert len({s.seed for s in unp}) == len(unp)
+    # Documented formula, recomputed independently.
+    import hashlib
+    h = hashlib.sha256(b"obact-eval-v1|7|pick_mug|1|3").digest()
+    assert episode_seed(7, Cell("tt", "av", True, "pick_mug"), 3) == int.from_bytes(h[:8], "little") % 2**31
+    with pytest.raises(ValueError):
+        episode_seed(-1, CELLS[0], 0)
+
+
+def test_resume_after_interruption_matches_uninterrupted_run(tmp_path):
+    full = run_grid(fake_episode, CELLS, 5, 3, EpisodeStore(tmp_path / "full.jsonl"), progress=False)
+    assert len(full) == 40
+
+    calls = []
+
+    def flaky(spec, k=[13]):
+        if len(calls) == k[0]:
+            raise Boom("simulated crash")
+        calls.append(spec.key())
+        return fake_episode(spec)
+
+    store = EpisodeStore(tmp_path / "resumed.jsonl")
+    with pytest.raises(Boom):
+        run_grid(flaky, CELLS, 5, 3, store, progress=False)
+    assert len(store.records()) == 13  # every finished episode is on disk
+
+    resumed_calls = []
+
+    def counting(spec):
+        resumed_calls.append(spec.key())
+        return fake_episode(spec)
+
+    out = run_grid(counting, CELLS, 5, 3, store, progress=False)
+    assert len(resumed_calls) == 27 and not set(resumed_calls) & set(calls)  # only the missing ones ran
+    assert _strip(out) == _strip(full)
+    # Running again does nothing.
+    resumed_calls.clear()
+    assert _strip(run_grid(counting, CELLS, 5, 3, store, progress=False)) == _strip(full)
+    assert resumed_calls == []
+    # Growing --episodes keeps the old seeds and runs only the new episodes.
+    more = run_grid(counting, CELLS, 6, 3, store, progress=False)
+    assert len(resumed_calls) == 8 and len(more) == 48
+    assert _strip([r for r in more if r["episode"] < 5]) == _strip(full)
+
+
+def test_batched_matches_single_and_respects_cells(tmp_path):
+    single = run_grid(fake_episode, CELLS, 5, 0, EpisodeStore(tmp_path / "a.jsonl"), progress=False)
+    batches = []
+
+    def batch_fn(specs):
+        batches.append(specs)
+        return [fake_episode(s) for s in specs]
+
+    batched = run_grid(None, CELLS, 5, 0, EpisodeStore(tmp_path / "b.jsonl"), progress=False,
+                       batch_episode_fn=batch_fn, batch_size=2)
+    assert _strip(batched) == _strip(single)
+    assert all(len({s.cell for s in b}) == 1 and len(b) <= 2 for b in batches)
+    assert len(batches) == 8 * 3  # 5 episodes a cell -> 2 + 2 + 1
+
+
+def test_bad_episode_results_rejected(tmp_path):
+    with pytest.raises(ValueError, match="success"):
+        run_grid(lambda s: {"ok": True}, CELLS[:1], 1, 0, EpisodeStore(tmp_path / "e.jsonl"), progress=False)
+    with pytest.raises(ValueError, match="task"):
+        run_grid(lambda s: {"success": True, "task": "other"}, CELLS[:1], 1, 0, tmp_path / "f.jsonl",
+                 progress=False)
+    with pytest.raises(ValueError, match="results for"):
+        run_grid(None, CELLS[:1], 3, 0, tmp_path / "g.jsonl", progress=False, batch_episode_fn=lambda s: [])
+
+
+def _parse(argv):
+    return add_eval_arguments(argparse.ArgumentParser()).parse_args(argv)
+
+
+def test_eval_arguments():
+    a = _parse(["--method", "tt", "--camera", "static,av", "--occlusion", "off,on", "--tasks", "all",
+                "--episodes", "100", "--seed", "0", "--out", "DIR"])
+    assert a.method == ["tt"] and a.camera == ["static", "av"] and a.occlusion == ["off", "on"]
+    assert a.tasks == list(paper.TASKS) and a.episodes == 100 and a.seed == 0 and a.out == "DIR"
+    assert _parse(["--tasks", "pick_mug,insert_coin"]).tasks == ["pick_mug", "insert_coin"]
+    for bad in (["--camera", "static,moving"], ["--tasks", "pick_mugg"], ["--occlusion", "off,off"]):
+        with pytest.raises(SystemExit):
+            _parse(bad)
+
+
+def test_eval_main_tiny_grid_writes_all_outputs(tmp_path, capsys):
+    out = tmp_path / "eval"
+    args = _parse(["--tasks", "pick_mug", "--episodes", "3", "--out", str(out), "--no-progress"])
+    assert eval_main(args, fake_episode) == 0
+    names = sorted(os.listdir(out))
+    assert names == ["episodes.jsonl", "success.png", "summary.json", "table.md"]
+    assert len(open(out / "episodes.jsonl").read().splitlines()) == 2 * 2 * 3
+    summary = json.load(open(out / "summary.json"))
+    assert sum(c["episodes"] for c in summary["cells"]) == 12
+    assert "| TT AV |" in open(out / "table.md").read()
+    assert "TT AV" in capsys.readouterr().out
+
+
+def test_resume_refuses_a_store_from_another_seed(tmp_path):
+    store = EpisodeStore(tmp_path / "e.jsonl")
+    run_grid(fake_episode, CELLS[:2], 2, 0, store, progress=False)
+    with pytest.raises(ValueError, match="another seed"):
+        run_grid(fake_episode, CELLS[:2], 2, 1, store, progress=False)
+    with pytest.raises(ValueError, match="another seed"):
+        run_grid(fake_episode, CELLS[:2], 2, 0, store, progress=False, paired=False)
+    assert len(store.records()) == 4  # nothing appended by the refused runs
+
+
+def test_progress_bar_counts_the_whole_grid(tmp_path, capsys):
+    store = EpisodeStore(tmp_path / "e.jsonl")
+    run_grid(fake_episode, CELLS[:1], 2, 0, store, progress=False)
+    run_grid(fake_episode, CELLS[:2], 2, 0, store, progress=True)
+    err = capsys.readouterr().err
+    assert "obact eval" in err and "4/4" in err and "2/4" in err  # starts at the 2 already done
