@@ -23,7 +23,6 @@ import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from typing import Any, Callable
 
@@ -98,17 +97,10 @@ def machine_info() -> dict:
 
 
 def write_json_atomic(path: str, payload: Any) -> None:
-    """Write JSON to a temp file in the same folder, then rename (never a half-written file)."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2, default=float)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write JSON atomically (temp file + rename: never a half-written file)."""
+    from obact_jax._io import atomic_write_bytes
+
+    atomic_write_bytes(path, json.dumps(payload, indent=2, default=float).encode("utf-8"))
 
 
 class Bench:

@@ -15,6 +15,8 @@ import os
 import warnings
 from typing import Any, Iterable, Mapping
 
+from obact_jax._io import atomic_write_bytes  # noqa: F401 (re-exported)
+
 # Fields every record carries; (method, camera, occlusion, task, episode) identifies it.
 KEY_FIELDS: tuple[str, ...] = ("method", "camera", "occlusion", "task", "episode")
 REQUIRED_FIELDS: tuple[str, ...] = KEY_FIELDS + ("seed", "success")
@@ -175,18 +177,3 @@ class EpisodeStore:
             os.close(fd)
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same folder, fsync, then ``os.replace``."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)

@@ -15,38 +15,14 @@ from __future__ import annotations
 import io
 import json
 import os
-import tempfile
-from typing import Callable
 
 import jax
 import numpy as np
 
+from obact_jax._io import atomic_write, atomic_write_bytes  # noqa: F401 (re-exported for dataset.py)
 from obact_jax.imitation.act import ACTConfig, act_init
 
 FORMAT = 1
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temp file in the same folder + ``os.replace``."""
-    atomic_write(path, lambda f: f.write(data))
-
-
-def atomic_write(path: str | os.PathLike, write: Callable) -> None:
-    """Call ``write(file_object)`` on a temp file next to ``path`` then rename it into place."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=os.path.basename(path), dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def flatten_params(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
