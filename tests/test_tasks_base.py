@@ -1,0 +1,153 @@
+"""Shared task machinery: registry, configuration, seeded resets, poses, interpolation, exploration views."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from obact_jax.geometry import look_at
+from obact_jax.sim import aloha
+from obact_jax.sim.tasks import TASKS, TaskConfig, Trajectory, exploration_poses, get_task
+from obact_jax.sim.tasks import _common as C
+from obact_jax.sim.tasks.base import exploration_joints, interpolate
+
+
+def test_registry_has_the_five_tasks():
+    assert set(TASKS) == {"pick_mug", "hammer_nail", "open_drawer", "retrieve_pack", "insert_coin"}
+    for name in TASKS:
+        assert get_task(name).name == name
+    with pytest.raises(ValueError, match="name"):
+        get_task("juggle")
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="max_yaw_deg"):
+        TaskConfig(max_yaw_deg=200.0)
+    with pytest.raises(ValueError, match="actor"):
+        TaskConfig(actor="middle")
+    with pytest.raises(ValueError, match="x_range"):
+        TaskConfig(x_range=(0.1, -0.1))
+    with pytest.raises(ValueError, match="seed"):
+        get_task("pick_mug").randomise(-1)
+    with pytest.raises(ValueError, match="seed"):
+        get_task("pick_mug").randomise("abc")
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_randomise_is_deterministic_and_in_range(name):
+    task = get_task(name)
+    cfg = TaskConfig(occluders=True, distractors=True, max_yaw_deg=45.0)
+    a, b = task.randomise(7, cfg), task.randomise(7, cfg)
+    np.testing.assert_array_equal(a.T_world_obj, b.T_world_obj)
+    np.testing.assert_array_equal(a.occluder_poses, b.occluder_poses)
+    np.testing.assert_array_equal(a.distractor_poses, b.distractor_poses)
+    assert a.actor == b.actor and a.observer != a.actor
+    c = task.randomise(8, cfg)
+    assert not np.allclose(a.T_world_obj, c.T_world_obj)
+    yaws = [task.randomise(s, cfg).yaw for s in range(4)]
+    dev = [abs((y - task.nominal_yaw + math.pi) % (2 * math.pi) - math.pi) for y in yaws]
+    assert max(dev) <= math.radians(45.0) + 1e-9
+    xs = [task.randomise(s, cfg).T_world_obj[0, 3] for s in range(4)]
+    assert min(xs) >= cfg.x_range[0] and max(xs) <= cfg.x_range[1]
+    # Same seed through a jax key and through a numpy Generator are deterministic too.
+    k = jax.random.PRNGKey(3)
+    np.testing.assert_array_equal(task.randomise(k, cfg).T_world_obj, task.randomise(k, cfg).T_world_obj)
+
+
+def test_full_circle_yaw_covers_all_quadrants():
+    task = get_task("pick_mug")
+    yaws = np.array([task.randomise(s).yaw for s in range(40)])
+    quad = np.floor((yaws + math.pi) / (math.pi / 2)).astype(int)
+    assert set(quad) == {0, 1, 2, 3}
+
+
+def test_reset_is_deterministic():
+    task = get_task("hammer_nail")
+    cfg = TaskConfig(occluders=True)
+    ts = task.build(cfg)
+    st = task.randomise(2, cfg)
+    d1, d2 = task.reset(ts, st), task.reset(ts, st)
+    np.testing.assert_array_equal(d1.qpos, d2.qpos)
+    np.testing.assert_array_equal(d1.ctrl, d2.ctrl)
+    np.testing.assert_allclose(task.object_pose(ts, d1), st.T_world_obj, atol=1e-9)
+
+
+def test_look_at_numpy_matches_geometry_look_at():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        eye, tgt = rng.normal(size=3), rng.normal(size=3)
+        a = C.look_at_np(eye, tgt)
+        b = np.asarray(look_at(jnp.asarray(eye, jnp.float32), jnp.asarray(tgt, jnp.float32)).as_matrix())
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_pose_helpers_round_trip():
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    T = C.pose(C.quat_to_mat(q), rng.normal(size=3))
+    np.testing.assert_allclose(C.inv(T) @ T, np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(C.wxyz_xyz_to_pose(C.pose_to_wxyz_xyz(T)), T, atol=1e-12)
+
+
+def test_interpolate_hits_keyframes_and_is_continuous():
+    T0 = C.pose(None, (0.3, 0.0, 0.2))
+    T1 = C.pose(C.rot_z(1.0), (0.4, 0.1, 0.1))
+    T2 = C.pose(C.rot_z(-0.5), (0.35, -0.1, 0.15))
+    traj = Trajectory(np.array([1.0, 2.0]), np.stack([T1, T2]), np.array([0.0, 1.0]), np.array([True, False]))
+    t, T, g, weld, _ = interpolate(traj, T0, 1.0)
+    assert len(t) == 100 and np.allclose(np.diff(t), 0.02)
+    np.testing.assert_allclose(T[49], T1, atol=1e-9)  # t = 1.0
+    np.testing.assert_allclose(T[-1], T2, atol=1e-9)
+    assert g[24] == pytest.approx(0.5) and g[49] == pytest.approx(0.0) and g[-1] == pytest.approx(1.0)
+    assert weld[:50].all() and not weld[50:].any()
+    steps = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
+    assert steps.max() < 0.01  # no jumps at 50 Hz
+    with pytest.raises(ValueError, match="times"):
+        Trajectory(np.array([2.0, 1.0]), np.stack([T1, T2]), np.zeros(2), np.zeros(2, bool))
+
+
+def test_exploration_poses_geometry_and_reachability():
+    poses, arms = exploration_poses()
+    assert poses.shape == (6, 4, 4) and arms.count("left") == 3 and arms.count("right") == 3
+    centre = np.array([0.0, 0.5])
+    az = [math.degrees(math.atan2(*(p[:2, 3] - centre)[::-1])) % 360 for p in poses]
+    gaps = np.diff(np.sort(az + [min(az) + 360]))
+    np.testing.assert_allclose(gaps, 60.0, atol=1e-6)
+    for p, a in zip(poses, arms):
+        # Each pose looks at the workspace centre and is nearer its own arm's base than the other's.
+        d = np.array([0.0, 0.5, 0.06]) - p[:3, 3]
+        np.testing.assert_allclose(p[:3, 2], d / np.linalg.norm(d), atol=1e-9)
+        assert np.linalg.norm(p[:2, 3] - aloha.BASE_POS[a][:2]) < min(
+            np.linalg.norm(p[:2, 3] - aloha.BASE_POS[b][:2]) for b in aloha.ARMS if b != a) + 1e-9
+    q, ok = exploration_joints()
+    assert ok.all(), "every exploration pose must be reachable by its arm"
+    # The reached wrist camera pose matches the exploration pose (MuJoCo forward kinematics).
+    sc = aloha.build_scene()
+    d = mujoco.MjData(sc.model)
+    d.qpos[:] = sc.home_qpos()
+    for i, a in enumerate(arms):
+        d.qpos[sc.arm_qpos_adr[a]] = q[i]
+        mujoco.mj_forward(sc.model, d)
+        cid = sc.camera_id[f"{a}/wrist"]
+        R_cv = d.cam_xmat[cid].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+        np.testing.assert_allclose(d.cam_xpos[cid], poses[i][:3, 3], atol=6e-3)
+        np.testing.assert_allclose(R_cv, poses[i][:3, :3], atol=0.05)
+
+
+def test_demo_views_vary_around_the_demo_view():
+    task = get_task("pick_mug")
+    v = task.demo_views(8, seed=1)
+    assert v.shape == (8, 4, 4)
+    np.testing.assert_allclose(v[0], task.demo_view())
+    assert not np.allclose(v[1], v[2])
+    tgt = np.asarray(task.demo_target)
+    for T in v:  # all look roughly at the key part, from above
+        d = tgt - T[:3, 3]
+        assert np.dot(T[:3, 2], d / np.linalg.norm(d)) > 0.99
+        assert T[2, 3] > tgt[2]
+    m = task.demo_view(mirror=True)
+    np.testing.assert_allclose(m[:3, 3] * [1, -1, 1], task.demo_view()[:3, 3], atol=1e-12)

@@ -1,0 +1,137 @@
+"""Per-task physics: reset without interpenetration, a finite 20 s rollout with zero actions, the scripted
+oracle succeeding, a shifted trajectory failing, and key-part visibility from the demo/exploration views.
+
+The default run uses 3 seeds a task; the issue's 19-of-20 check per task (with and without occluders)
+is marked slow (``pytest -m slow``).
+"""
+
+import mujoco
+import numpy as np
+import pytest
+
+from obact_jax.sim import aloha
+from obact_jax.sim.tasks import TASKS, TaskConfig, get_task
+from obact_jax.sim.tasks import _common as C
+
+NAMES = sorted(TASKS)
+
+
+def _penetrations(ts, d):
+    """Contacts deeper than 1 mm between different bodies (welded objects' gripper contacts are excluded)."""
+    m = ts.model
+    bad = []
+    for c in d.contact[: d.ncon]:
+        if c.dist < -1e-3:
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            bad.append((mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, c.geom1),
+                        mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, c.geom2), float(c.dist), b1 != b2))
+    return bad
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_reset_has_no_interpenetration(name):
+    task = get_task(name)
+    cfg = TaskConfig(occluders=True, distractors=True)
+    ts = task.build(cfg)
+    for seed in range(3):
+        d = task.reset(ts, task.randomise(seed, cfg))
+        assert _penetrations(ts, d) == [], f"{name} seed {seed}"
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_zero_action_rollout_stays_finite_and_still(name):
+    task = get_task(name)
+    cfg = TaskConfig(occluders=True)
+    ts = task.build(cfg)
+    st = task.randomise(1, cfg)
+    d = task.reset(ts, st)
+    ctrl = d.ctrl.copy()
+    T0 = task.object_pose(ts, d)
+    for _ in range(int(20 * aloha.CONTROL_HZ)):
+        C.control_step(ts.scene, d, ctrl)
+    assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
+    T1 = task.object_pose(ts, d)
+    assert np.linalg.norm(T1[:3, 3] - T0[:3, 3]) < 0.01, "the object should rest where it was reset"
+    assert not task.success(ts, d), "doing nothing must not succeed"
+
+
+def _oracle_successes(name, seeds, occluders):
+    task = get_task(name)
+    cfg = TaskConfig(occluders=occluders)
+    ts = task.build(cfg)
+    out = []
+    for s in seeds:
+        st = task.randomise(s, cfg)
+        res, _ = task.execute(ts, st, task.oracle(ts, st))
+        out.append(res.success)
+    return out
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_oracle_succeeds_fast(name):
+    ok = _oracle_successes(name, range(3), occluders=False) + _oracle_successes(name, [3], occluders=True)
+    assert all(ok), f"{name}: {ok}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("occluders", [False, True])
+@pytest.mark.parametrize("name", NAMES)
+def test_oracle_succeeds_19_of_20(name, occluders):
+    ok = _oracle_successes(name, range(100, 120), occluders)
+    assert sum(ok) >= 19, f"{name} occluders={occluders}: {sum(ok)}/20"
+
+
+# Object-frame shifts that must break each task (the drawer's handle is 8 cm wide along y_obj, so a
+# shift along the bar can still grab it: use the vertical, which puts the pinch between two handles).
+WRONG_SHIFTS = {name: ((0.05, 0.0, 0.0), (0.0, 0.05, 0.0)) for name in NAMES}
+WRONG_SHIFTS["open_drawer"] = ((0.05, 0.0, 0.0), (0.0, 0.0, 0.05))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_shifted_trajectory_fails(name):
+    """The predicate can fail: the same oracle displaced by 5 cm (two directions) does not solve the task."""
+    task = get_task(name)
+    cfg = TaskConfig()
+    ts = task.build(cfg)
+    st = task.randomise(0, cfg)
+    traj = task.oracle(ts, st)
+    R = st.T_world_obj[:3, :3]
+    for dx in WRONG_SHIFTS[name]:
+        res, d = task.execute(ts, st, traj.shifted(R @ np.asarray(dx), st.actor))
+        assert not res.success, f"{name} shifted by {dx}"
+        assert np.isfinite(d.qpos).all()
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_demo_view_sees_the_key_part(name):
+    """From v*_demo (observer placed there by IK), >= 80 % of the key part is visible at the first frame."""
+    task = get_task(name)
+    cfg = TaskConfig(max_yaw_deg=45.0)
+    ts = task.build(cfg)
+    for seed in range(2):
+        st = task.randomise(seed, cfg)
+        q, ok, err, _ = task.observer_joints(st)
+        assert ok, f"{name} seed {seed}: demo view unreachable by {st.observer} ({err})"
+        d = task.reset(ts, st)
+        task.place_arm(ts, d, st.observer, q)
+        assert task.wrist_visibility(ts, d, st.observer) >= 0.8
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_occluders_hide_the_key_part_from_two_exploration_views(name):
+    task = get_task(name)
+    cfg = TaskConfig(occluders=True)
+    ts = task.build(cfg)
+    for seed in range(1):
+        st = task.randomise(seed, cfg)
+        d = task.reset(ts, st)
+        vis = task.exploration_visibility(ts, d)
+        assert (vis < 0.3).sum() >= 2, f"{name} seed {seed}: {np.round(vis, 2)}"
+        # The occluders are what hides the views they were placed for (not only self-occlusion): without
+        # them those views see more of the key part.
+        ts0 = task.build(TaskConfig())
+        d0 = task.reset(ts0, task.randomise(seed, TaskConfig()))
+        vis0 = task.exploration_visibility(ts0, d0)
+        for v in st.occluded_views[st.occluded_views >= 0]:
+            assert vis[v] < 0.3
+            assert vis0[v] >= vis[v]
