@@ -1,0 +1,259 @@
+"""The public renderer: projection -> tile binning -> compositing.
+
+    out = render(gaussians, camera, T_cam_world, tile_capacity=512)
+    out.rgb (H, W, 3), out.depth (H, W), out.alpha (H, W), out.features (H, W, C), out.num_overflow ()
+
+Stage 2, tile binning: the image is cut into ``tile_size`` x ``tile_size`` tiles (16 px).  Each tile
+keeps the front-most ``tile_capacity`` (static K) Gaussians whose screen extent overlaps it, in depth
+order.  Pairs beyond the capacity are dropped *and counted* in ``num_overflow``; when it is non-zero,
+raise the capacity (the result is then exact again).  Binning has no gradient (it only chooses indices).
+
+Depth is the *normalised* expected depth (gsplat's "ED"): ``sum_i w_i z_i / sum_i w_i``, 0 where
+nothing was drawn; ``depth_sum`` holds the unnormalised ``sum_i w_i z_i``.
+
+``render`` composes with ``jit``, ``vmap`` (e.g. over poses) and ``grad`` (Gaussian parameters, the
+intrinsics fx, fy, cx, cy, and ``T_cam_world``: differentiate ``render(g, cam, T @ SE3.exp(delta))``
+with respect to ``delta`` for an SE(3) tangent gradient).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from obact_jax._validate import check_finite, check_shape, is_concrete
+from obact_jax.geometry.camera import Camera
+from obact_jax.geometry.se3 import SE3
+from obact_jax.splat.composite import default_tile_batch, get_backend
+from obact_jax.splat.gaussians import Gaussians, validate_gaussians
+from obact_jax.splat.project import Projected, project_gaussians
+
+Array = jax.Array
+
+MODES = ("classic", "antialiased")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Render:
+    """One rendered view (leading batch axes when poses are batched)."""
+
+    rgb: Array  # (H, W, 3), background blended by the remaining transmittance
+    depth: Array  # (H, W) normalised expected depth; 0 where alpha == 0
+    depth_sum: Array  # (H, W) unnormalised sum_i w_i z_i
+    alpha: Array  # (H, W) accumulated opacity, 1 - final transmittance
+    features: Array  # (H, W, C) sum_i w_i f_i (no background)
+    num_overflow: Array  # () int32, Gaussian-tile pairs dropped because a tile was full
+    num_visible: Array  # () int32, Gaussians that survived culling
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderConfig:
+    """Static render settings (hashable; passed to jit as a static argument)."""
+
+    sh_degree: int
+    antialiased: bool = False
+    near: float = 0.01
+    far: float = 1e10
+    eps2d: float = 0.3
+    tile_size: int = 16
+    tile_capacity: int = 512
+    tile_batch: int | None = None
+    chunk: int | None = None
+    backend: str = "jax"
+
+
+# ----------------------------------------------------------------------------- shared pieces
+def payload_of(gaussians: Gaussians, proj: Projected) -> Array:
+    """Per-Gaussian values blended by the compositor: (N, 3 + 1 + C) = rgb, depth, features."""
+    return jnp.concatenate([proj.colors, proj.depths[:, None], gaussians.features.astype(proj.colors.dtype)], -1)
+
+
+def finish_render(out: Array, trans: Array, background: Array, num_overflow, num_visible) -> Render:
+    """Split the composited payload (H, W, 4 + C) into a Render."""
+    alpha = 1.0 - trans
+    rgb = out[..., :3] + trans[..., None] * background.astype(out.dtype)
+    depth_sum = out[..., 3]
+    drawn = alpha > 0
+    depth = jnp.where(drawn, depth_sum / jnp.where(drawn, alpha, 1.0), 0.0)
+    return Render(rgb, depth, depth_sum, alpha, out[..., 4:], jnp.asarray(num_overflow, jnp.int32),
+                  jnp.asarray(num_visible, jnp.int32))
+
+
+def depth_order(proj: Projected) -> Array:
+    """(N,) indices sorting valid Gaussians front to back; culled ones last."""
+    key = jnp.where(proj.valid, jax.lax.stop_gradient(proj.depths), jnp.inf)
+    return jnp.argsort(key, stable=True)
+
+
+def bin_tiles(proj: Projected, width: int, height: int, tile_size: int, capacity: int, tile_batch: int):
+    """Per tile, the front-most ``capacity`` overlapping Gaussians.
+
+    Returns tile_ids (n_tiles, capacity) int32 (N marks an empty slot; tiles row-major) and
+    num_overflow () int32 = sum over tiles of max(0, overlapping - capacity).
+    """
+    n = proj.means2d.shape[0]
+    order = depth_order(proj)
+    mu = jax.lax.stop_gradient(proj.means2d)[order]
+    r = proj.radii[order]
+    valid = proj.valid[order]
+    x_lo, x_hi = mu[:, 0] - r, mu[:, 0] + r
+    y_lo, y_hi = mu[:, 1] - r, mu[:, 1] + r
+    order_pad = jnp.concatenate([order.astype(jnp.int32), jnp.array([n], jnp.int32)])
+    n_ty, n_tx = -(-height // tile_size), -(-width // tile_size)
+    tiles = jnp.arange(n_ty * n_tx)
+    dtype = mu.dtype
+    x0s = ((tiles % n_tx) * tile_size).astype(dtype)
+    y0s = ((tiles // n_tx) * tile_size).astype(dtype)
+
+    def one_tile(origin):
+        x0, y0 = origin
+        hit = valid & (x_hi > x0) & (x_lo < x0 + tile_size) & (y_hi > y0) & (y_lo < y0 + tile_size)
+        (slots,) = jnp.nonzero(hit, size=capacity, fill_value=n)
+        return order_pad[slots], jnp.sum(hit, dtype=jnp.int32)
+
+    ids, counts = jax.lax.map(one_tile, (x0s, y0s), batch_size=tile_batch)
+    overflow = jnp.sum(jnp.maximum(counts - capacity, 0))
+    return ids, overflow
+
+
+def _bin_batch(n_tiles: int, n: int) -> int:
+    """Tiles binned together: small batches on CPU (cache-friendly), wide on accelerators."""
+    if jax.default_backend() == "cpu":
+        return max(1, min(n_tiles, 8))
+    return int(max(1, min(n_tiles, (1 << 24) // max(n, 1))))
+
+
+@partial(jax.jit, static_argnames=("config",))
+def _render_tiles(gaussians: Gaussians, camera: Camera, T_cam_world: SE3, background: Array, config: RenderConfig):
+    w, h, ts = camera.width, camera.height, config.tile_size
+    proj = project_gaussians(
+        gaussians, camera, T_cam_world, sh_degree=config.sh_degree, near=config.near, far=config.far,
+        eps2d=config.eps2d, antialiased=config.antialiased,
+    )
+    n_tiles = (-(-h // ts)) * (-(-w // ts))
+    tb = config.tile_batch or default_tile_batch(n_tiles, config.tile_capacity, ts)
+    tile_ids, overflow = bin_tiles(proj, w, h, ts, config.tile_capacity, _bin_batch(n_tiles, gaussians.means.shape[0]))
+    composite = get_backend(config.backend)
+    out, trans = composite(
+        tile_ids, proj.means2d, proj.conics, proj.opacities, payload_of(gaussians, proj),
+        width=w, height=h, tile_size=ts, tile_batch=tb, chunk=config.chunk,
+    )
+    return finish_render(out, trans, background, overflow, jnp.sum(proj.valid))
+
+
+# ----------------------------------------------------------------------------- boundary checks
+def validate_inputs(gaussians, camera, T_cam_world, background, sh_degree, mode) -> tuple[Array, int, bool]:
+    """Check the public arguments; returns (background (3,), sh_degree, antialiased)."""
+    validate_gaussians(gaussians)
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be an obact_jax.geometry.Camera, got {type(camera).__name__}")
+    if not (isinstance(camera.width, (int, np.integer)) and isinstance(camera.height, (int, np.integer))):
+        raise ValueError(f"camera width/height must be ints, got {camera.width!r} x {camera.height!r}")
+    if camera.width <= 0 or camera.height <= 0:
+        raise ValueError(f"camera image size must be positive, got {camera.width} x {camera.height}")
+    for name in ("fx", "fy", "cx", "cy"):
+        v = getattr(camera, name)
+        check_shape(f"camera.{name}", v, ())
+        check_finite(f"camera.{name}", v)
+    for name in ("fx", "fy"):
+        v = getattr(camera, name)
+        if is_concrete(v) and not float(np.asarray(v)) > 0:
+            raise ValueError(f"camera.{name} must be positive, got {float(np.asarray(v))}")
+    if not isinstance(T_cam_world, SE3):
+        raise ValueError(f"T_cam_world must be an obact_jax.geometry.SE3, got {type(T_cam_world).__name__}")
+    check_shape("T_cam_world.wxyz_xyz", T_cam_world.wxyz_xyz, (..., 7))
+    check_finite("T_cam_world", T_cam_world.wxyz_xyz)
+    if is_concrete(T_cam_world.wxyz_xyz):
+        qn = np.linalg.norm(np.asarray(T_cam_world.wxyz_xyz)[..., :4], axis=-1)
+        if np.any(qn == 0):
+            raise ValueError("T_cam_world has a zero-norm rotation quaternion")
+    if background is None:
+        background = jnp.zeros((3,), gaussians.means.dtype)
+    background = jnp.asarray(background, gaussians.means.dtype)
+    check_shape("background", background, (3,))
+    check_finite("background", background)
+    if sh_degree is None:
+        sh_degree = gaussians.sh_degree
+    if not isinstance(sh_degree, (int, np.integer)) or not 0 <= sh_degree <= gaussians.sh_degree:
+        raise ValueError(f"sh_degree must be an int in 0..{gaussians.sh_degree} (stored degree), got {sh_degree!r}")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    return background, int(sh_degree), mode == "antialiased"
+
+
+def _check_capacity(tile_capacity, tile_size, tile_batch):
+    if not isinstance(tile_capacity, (int, np.integer)) or tile_capacity < 1:
+        raise ValueError(f"tile_capacity must be a positive int, got {tile_capacity!r}")
+    if not isinstance(tile_size, (int, np.integer)) or tile_size < 1:
+        raise ValueError(f"tile_size must be a positive int, got {tile_size!r}")
+    if tile_batch is not None and (not isinstance(tile_batch, (int, np.integer)) or tile_batch < 1):
+        raise ValueError(f"tile_batch must be a positive int or None, got {tile_batch!r}")
+
+
+def _map_poses(fn, T_cam_world: SE3):
+    """Apply fn(pose) over any leading batch axes of T_cam_world.
+
+    On CPU the views run one after another (``lax.map``) so each keeps the compositor's early exit
+    (under ``vmap`` a ``lax.cond`` becomes a select that computes both branches); on accelerators
+    they are vectorised (``vmap``).  ``jax.vmap(render)`` by the caller also works, with vmap cost.
+    """
+    batch = T_cam_world.batch_shape
+    if not batch:
+        return fn(T_cam_world)
+    flat = SE3(T_cam_world.wxyz_xyz.reshape(-1, 7))
+    if jax.default_backend() == "cpu":
+        out = jax.lax.map(fn, flat)
+    else:
+        out = jax.vmap(fn)(flat)
+    return jax.tree_util.tree_map(lambda x: x.reshape(*batch, *x.shape[1:]), out)
+
+
+# ----------------------------------------------------------------------------- public entry
+def render(
+    gaussians: Gaussians,
+    camera: Camera,
+    T_cam_world: SE3,
+    *,
+    background=None,
+    sh_degree: int | None = None,
+    mode: str = "classic",
+    tile_capacity: int = 512,
+    tile_size: int = 16,
+    near: float = 0.01,
+    far: float = 1e10,
+    eps2d: float = 0.3,
+    backend: str = "jax",
+    tile_batch: int | None = None,
+    chunk: int | None = None,
+) -> Render:
+    """Render a Gaussian scene with the tile rasteriser.
+
+    gaussians: N Gaussians (float32, or float64 under x64); camera: intrinsics, image H x W;
+    T_cam_world: SE3 world -> camera (OpenCV axes), shape () or batched (B,) / (B1, B2, ...);
+    background: (3,) RGB behind the scene (default black); sh_degree: 0..gaussians.sh_degree
+    (default: all stored); mode: "classic" or "antialiased" (Mip-Splatting opacity compensation);
+    tile_capacity: static K Gaussians per tile (check ``num_overflow``); near/far: depth culling (m);
+    eps2d: screen-space low-pass (px); backend: compositor name (see ``composite.register_backend``);
+    tile_batch: tiles vectorised together (memory/speed trade-off; default automatic);
+    chunk: Gaussians per early-exit step of the compositor (a tile stops once all its pixels are opaque;
+    default 128 on CPU, 512 on accelerators).
+
+    Returns a :class:`Render` (leading axes = the pose batch axes).  Raises ValueError naming the
+    argument for invalid inputs (checked when concrete: inside jit only shapes are checked).
+    """
+    background, sh_degree, antialiased = validate_inputs(gaussians, camera, T_cam_world, background, sh_degree, mode)
+    _check_capacity(tile_capacity, tile_size, tile_batch)
+    if chunk is not None and (not isinstance(chunk, (int, np.integer)) or chunk < 1):
+        raise ValueError(f"chunk must be a positive int or None, got {chunk!r}")
+    get_backend(backend)
+    config = RenderConfig(
+        sh_degree=sh_degree, antialiased=antialiased, near=float(near), far=float(far), eps2d=float(eps2d),
+        tile_size=int(tile_size), tile_capacity=int(tile_capacity),
+        tile_batch=None if tile_batch is None else int(tile_batch), chunk=None if chunk is None else int(chunk), backend=backend,
+    )
+    return _map_poses(lambda T: _render_tiles(gaussians, camera, T, background, config), T_cam_world)
