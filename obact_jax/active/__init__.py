@@ -1,0 +1,26 @@
+"""Active vision (§III-B/C): role assignment, candidate views, scoring, gradient view refinement.
+
+    cands = filter_feasible(hemisphere_candidates(centre), feasible_fn)     # static (B,) + mask
+    sc = score_candidates(gaussians, camera, cands, demo_rgb, demo_mask)   # match score per view
+    res = refine_views(gaussians, camera, cands.T_world_cam[sc.top_k(4)], demo_rgb, demo_mask,
+                       grip_mask, feasible_fn=feasible_fn)                # eq. 7, multi-start
+    res.pose, res.valid
+"""
+
+from obact_jax.active.candidates import CandidateConfig, Candidates, FeasibleFn, filter_feasible, hemisphere_candidates
+from obact_jax.active.refine import DemoTarget, LossTerms, RefineConfig, RefineResult, demo_target, refine_views, view_loss
+from obact_jax.active.roles import RoleAssignment, assign_roles
+from obact_jax.active.score import (
+    INFEASIBLE_SCORE,
+    CandidateRenders,
+    CandidateScores,
+    render_candidates,
+    score_candidates,
+)
+
+__all__ = [
+    "CandidateConfig", "Candidates", "FeasibleFn", "hemisphere_candidates", "filter_feasible",
+    "CandidateRenders", "CandidateScores", "render_candidates", "score_candidates", "INFEASIBLE_SCORE",
+    "RefineConfig", "RefineResult", "LossTerms", "DemoTarget", "demo_target", "view_loss", "refine_views",
+    "RoleAssignment", "assign_roles",
+]

@@ -1,0 +1,163 @@
+"""Render every candidate view and score it against the demonstration (§III-C "Optimal View
+Initialization"): the confidence-weighted count of matches on the object, the same score as role
+assignment.  The object region of a rendered view comes from the label channel of the Gaussians
+(``features[..., obj_channel] > 0.5``), the stand-in for segmenting the render.
+
+Rendering is batched (a fixed batch size, the last batch padded, so one compile); the matcher runs
+on the host, one image at a time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from obact_jax.active.candidates import Candidates
+from obact_jax.geometry import SE3, Camera
+from obact_jax.splat import Gaussians, render
+from obact_jax.vision import Matcher, SiftMatcher, match_scores
+
+INFEASIBLE_SCORE = -1.0  # below every real score (>= 0); never NaN or inf
+
+
+@dataclasses.dataclass(frozen=True)
+class CandidateRenders:
+    """Host arrays. rgb: (B, H, W, 3) float32 in [0, 1]; obj_mask: (B, H, W) bool; alpha: (B, H, W);
+    num_overflow: (B,) int (tile-capacity overflow per view; > 0 means dropped Gaussians);
+    seconds: wall time of the rendering."""
+
+    rgb: np.ndarray
+    obj_mask: np.ndarray
+    alpha: np.ndarray
+    num_overflow: np.ndarray
+    seconds: float
+
+
+@dataclasses.dataclass(frozen=True)
+class CandidateScores:
+    """scores: (B,) float32, match score per candidate, INFEASIBLE_SCORE (-1) where infeasible;
+    order: (B,) candidate indices, best first; best_index: int; valid: False when no candidate is
+    feasible or the best has no match on the object; reason: '' or why not valid;
+    renders: the CandidateRenders; render_seconds / match_seconds: wall times."""
+
+    scores: np.ndarray
+    order: np.ndarray
+    best_index: int
+    valid: bool
+    reason: str
+    renders: CandidateRenders
+    render_seconds: float
+    match_seconds: float
+
+    def top_k(self, k: int) -> np.ndarray:
+        """Indices of the k best feasible candidates (fewer if fewer are feasible), (k',) int."""
+        feasible = self.scores[self.order] > INFEASIBLE_SCORE
+        return self.order[feasible][:k]
+
+
+@functools.partial(jax.jit, static_argnames=("obj_channel", "render_kwargs"))
+def _render_batch(gaussians, camera, T_world_cam, background, obj_channel, render_kwargs):
+    # render() maps over the pose batch itself: vmap on accelerators, lax.map on CPU (which keeps
+    # the compositor's per-view early exit that vmap would turn into compute-both-branches).
+    out = render(gaussians, camera, T_world_cam.inverse(), background=background, **dict(render_kwargs))
+    return out.rgb, out.features[..., obj_channel], out.alpha, out.num_overflow
+
+
+def render_candidates(
+    gaussians: Gaussians,
+    camera: Camera,
+    T_world_cam: SE3,
+    *,
+    obj_channel: int = 0,
+    batch_size: int = 32,
+    background=(0.0, 0.0, 0.0),
+    **render_kwargs,
+) -> CandidateRenders:
+    """Render B camera poses in fixed-size batches.
+
+    gaussians: scene with ``features[:, obj_channel]`` = 1 on the object, 0 elsewhere; camera:
+    intrinsics (H x W); T_world_cam: SE3 (B,) camera poses; batch_size: poses per jitted call;
+    background: (3,) RGB; render_kwargs: forwarded to ``splat.render`` (e.g. tile_capacity).
+    """
+    if not isinstance(T_world_cam, SE3) or len(T_world_cam.batch_shape) != 1:
+        raise ValueError("T_world_cam must be an SE3 with one batch axis (B,)")
+    if not 0 <= obj_channel < gaussians.num_features:
+        raise ValueError(f"obj_channel must index gaussians.features (C={gaussians.num_features}), got {obj_channel}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    b = T_world_cam.batch_shape[0]
+    q = np.asarray(T_world_cam.wxyz_xyz)
+    bs = min(batch_size, b)
+    bg = jnp.asarray(background, gaussians.means.dtype)
+    kw = tuple(sorted(render_kwargs.items()))
+    rgb, lab, alpha, ovf = [], [], [], []
+    t0 = time.perf_counter()
+    for s in range(0, b, bs):
+        chunk = q[s:s + bs]
+        n = chunk.shape[0]
+        if n < bs:  # pad with the last pose so every call has one shape (one compile)
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], bs - n, 0)])
+        out = _render_batch(gaussians, camera, SE3(jnp.asarray(chunk)), bg, obj_channel, kw)
+        out = jax.device_get(out)
+        rgb.append(out[0][:n]); lab.append(out[1][:n]); alpha.append(out[2][:n]); ovf.append(out[3][:n])
+    secs = time.perf_counter() - t0
+    rgb = np.clip(np.concatenate(rgb), 0.0, 1.0).astype(np.float32)
+    return CandidateRenders(rgb=rgb, obj_mask=np.concatenate(lab) > 0.5, alpha=np.concatenate(alpha),
+                            num_overflow=np.concatenate(ovf), seconds=secs)
+
+
+def score_candidates(
+    gaussians: Gaussians,
+    camera: Camera,
+    candidates: Candidates,
+    demo_image,
+    demo_mask,
+    *,
+    matcher: Matcher | None = None,
+    obj_channel: int = 0,
+    batch_size: int = 32,
+    background=(0.0, 0.0, 0.0),
+    min_mask_pixels: int = 4,
+    **render_kwargs,
+) -> CandidateScores:
+    """Render all candidates and score each by ``match_score`` against the demonstration image.
+
+    demo_image: (H', W', 3) float in [0, 1] or uint8; demo_mask: (H', W') object mask of the demo;
+    matcher: default ``SiftMatcher()``; a candidate whose rendered object mask has fewer than
+    ``min_mask_pixels`` pixels scores 0 (nothing of the object to match); infeasible candidates are
+    not matched and score INFEASIBLE_SCORE.  Returns CandidateScores.
+    """
+    demo_image = np.asarray(demo_image)
+    demo_mask = np.asarray(demo_mask)
+    if demo_image.ndim != 3 or demo_image.shape[-1] != 3:
+        raise ValueError(f"demo_image must have shape (H, W, 3), got {demo_image.shape}")
+    if demo_mask.shape != demo_image.shape[:2]:
+        raise ValueError(f"demo_mask must have shape {demo_image.shape[:2]}, got {demo_mask.shape}")
+    matcher = SiftMatcher() if matcher is None else matcher
+    renders = render_candidates(gaussians, camera, candidates.T_world_cam, obj_channel=obj_channel,
+                                batch_size=batch_size, background=background, **render_kwargs)
+    feasible = np.asarray(candidates.feasible, bool)
+    scores = np.full((candidates.count,), INFEASIBLE_SCORE, np.float32)
+    t0 = time.perf_counter()
+    todo = np.nonzero(feasible)[0]
+    has_obj = renders.obj_mask[todo].sum(axis=(1, 2)) >= min_mask_pixels
+    scores[todo[~has_obj]] = 0.0
+    idx = todo[has_obj]
+    if idx.size:
+        scores[idx] = match_scores(matcher, demo_image, demo_mask > 0.5, renders.rgb[idx], renders.obj_mask[idx])
+    match_secs = time.perf_counter() - t0
+    order = np.argsort(-scores, kind="stable")
+    best = int(order[0])
+    if not feasible.any():
+        valid, reason = False, "no feasible candidate"
+    elif scores[best] <= 0.0:
+        valid, reason = False, "no candidate has a match on the object"
+    else:
+        valid, reason = True, ""
+    return CandidateScores(scores=scores, order=order, best_index=best, valid=valid, reason=reason,
+                           renders=renders, render_seconds=renders.seconds, match_seconds=match_secs)

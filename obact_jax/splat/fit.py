@@ -1,0 +1,339 @@
+"""Sparse-view (3-view) Gaussian Splatting from RGB-D, with joint camera-pose refinement.
+
+The paper (section III-B) reconstructs the scene from the observer's three exploration images
+with InstantSplat: MASt3R gives a dense geometric initialisation and the camera poses, and
+Gaussians and poses are then optimised jointly.  No learned geometry model is available here,
+so the RGB-D depth stands in for MASt3R's point maps (DESIGN.md section 2), and the joint
+optimisation keeps InstantSplat's idea:
+
+0. ``register_views``: colour-aware trimmed ICP of each view's lifted depth onto the views before it
+   (view 0 is the anchor) corrects the reported poses, so the views agree geometrically before any
+   Gaussian is placed.  Without it each view's Gaussians explain that view's image perfectly whatever
+   its pose error, and the photometric loss has little left to correct the pose with.
+1. ``init_from_rgbd``: lift a fixed number of depth pixels of all views into world points
+   (through the *reported* camera poses), colour from the image, object label channels from the
+   segmentation, isotropic scale from the pixel footprint at the subsampling rate.
+2. ``fit_gaussians``: Adam on every Gaussian parameter and one SE(3) correction per view
+   (``T_world_cam_v = T_reported_v @ exp(delta_v)``; view 0 is the gauge anchor) with the 3DGS loss
+   ``(1 - l) L1 + l D-SSIM`` plus a depth L1, for a fixed number of steps; the Gaussian count is
+   fixed (no densification: static shapes under jit).
+3. ``align_to_robot``: Umeyama (Sim3) between the refined and the reported camera centres
+   maps the reconstruction frame to the robot frame (the paper's "Frame Alignment").
+
+Everything after the boundary checks is one jitted ``lax.scan``.
+
+Status: steps 1 and 3 and the Gaussian optimisation are tested; the pose refinement of steps 0 and 2
+(``FitConfig.refine_poses``) is implemented but NOT yet validated, so it is off by default: the
+reconstruction then trusts the reported poses, which the alignment maps to the robot frame exactly.
+Issue 6's acceptance (held-out PSNR >= 20 dB on Pick Mug, refined poses closer to the truth) is open.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from obact_jax import optim
+from obact_jax._validate import check_finite, check_shape
+from obact_jax.geometry.align import _umeyama_core
+from obact_jax.geometry.camera import Camera, depth_to_points
+from obact_jax.geometry.icp import _icp_impl
+from obact_jax.geometry.se3 import SE3, SO3, Sim3
+from obact_jax.splat.gaussians import Gaussians, rgb_to_sh0
+from obact_jax.splat.losses import l1, psnr, ssim
+from obact_jax.splat.rasterize import render
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    """Static settings of the sparse-view fit (hashable; a jit static argument)."""
+
+    num_gaussians: int = 8000
+    steps: int = 300
+    lr_means: float = 2e-4  # metres per step, about a tenth of a Gaussian's size
+    lr_log_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    lr_opacity: float = 5e-2
+    lr_sh: float = 2.5e-3 / 0.28  # 3DGS's colour rate, in SH0 units
+    lr_features: float = 1e-2
+    lr_pose: float = 2e-4  # tangent units (m, rad) per step
+    # Experimental, off by default: on the test scenes so far (synthetic 48-160 px views, and Pick Mug at
+    # 160x120 with 1 cm / 2 deg noise) ICP + joint refinement did not bring the poses closer to the truth
+    # and moved exact poses by 2-5 cm. See the module docstring.
+    refine_poses: bool = False
+    icp_points: int = 2000  # points per view for the ICP pre-registration; 0 disables it
+    icp_iterations: int = 30
+    icp_max_distance: float = 0.03
+    icp_color_weight: float = 0.05  # metres per unit of colour in the neighbour search
+    lambda_dssim: float = 0.2
+    lambda_depth: float = 0.5
+    init_opacity: float = 0.7
+    scale_factor: float = 1.0  # initial sigma = scale_factor * pixel footprint at the sampling rate
+    tile_capacity: int = 256
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        for name in ("num_gaussians", "steps", "tile_capacity"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < (1 if name != "steps" else 0):
+                raise ValueError(f"FitConfig.{name} must be a positive int, got {v!r}")
+        if not 0.0 < self.init_opacity < 1.0:
+            raise ValueError(f"FitConfig.init_opacity must be in (0, 1), got {self.init_opacity}")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """Output of :func:`fit_gaussians` (V = number of views, S = steps)."""
+
+    gaussians: Gaussians  # in the reconstruction frame
+    T_world_cam: SE3  # (V,) refined camera poses, reconstruction frame
+    T_world_cam_reported: SE3  # (V,) the input (robot-reported) poses
+    T_robot_recon: Sim3  # () maps reconstruction-frame points to the robot (world) frame
+    losses: Array  # (S,) total loss per step
+    num_overflow: Array  # () int32, max tile overflow seen in the last step (0 = exact renders)
+    valid: Array  # () bool: finite losses and a well-posed alignment
+
+
+def _check_views(images, depths, T_world_cam, camera, labels):
+    check_shape("images", images, (None, camera.height, camera.width, 3))
+    v = images.shape[0]
+    check_shape("depths", depths, (v, camera.height, camera.width))
+    check_finite("images", images)
+    if not isinstance(T_world_cam, SE3):
+        raise ValueError(f"T_world_cam must be an SE3 batch of shape ({v},), got {type(T_world_cam).__name__}")
+    check_shape("T_world_cam.wxyz_xyz", T_world_cam.wxyz_xyz, (v, 7))
+    check_finite("T_world_cam", T_world_cam.wxyz_xyz)
+    if labels is not None:
+        check_shape("labels", labels, (v, camera.height, camera.width, None))
+        check_finite("labels", labels)
+    if v < 1:
+        raise ValueError("images must hold at least one view")
+
+
+def _as_float_image(images) -> Array:
+    images = jnp.asarray(images)
+    if images.dtype == jnp.uint8:
+        return images.astype(jnp.float32) / 255.0
+    return images.astype(jnp.float32)
+
+
+def init_from_rgbd(
+    key: Array,
+    images: Array,
+    depths: Array,
+    T_world_cam: SE3,
+    camera: Camera,
+    labels: Array | None = None,
+    *,
+    num_gaussians: int = 8000,
+    init_opacity: float = 0.7,
+    scale_factor: float = 1.0,
+) -> Gaussians:
+    """Gaussians from subsampled depth pixels of V RGB-D views.
+
+    images: (V, H, W, 3) uint8 or float in [0, 1]; depths: (V, H, W) metres (0/non-finite = none);
+    T_world_cam: SE3 (V,) OpenCV camera poses; labels: optional (V, H, W, C) float channels (e.g. an
+    object mask), copied to ``features``.  Exactly ``num_gaussians`` Gaussians are returned; when fewer
+    valid pixels exist the surplus ones are placed at a valid point with opacity ~0 (logit -12), so the
+    shape is fixed and they draw nothing.
+    """
+    _check_views(images, depths, T_world_cam, camera, labels)
+    imgs = _as_float_image(images)
+    v, h, w = depths.shape
+    pts_cam, valid = jax.vmap(lambda d: depth_to_points(d, camera))(jnp.asarray(depths, jnp.float32))
+    pts_world = T_world_cam[:, None, None] @ pts_cam  # (V, H, W, 3)
+    flat_valid = valid.reshape(-1)
+    num_valid = jnp.sum(flat_valid)
+    # Uniform sample without replacement among valid pixels (Gumbel top-k).
+    if num_gaussians > flat_valid.shape[0]:
+        raise ValueError(f"num_gaussians ({num_gaussians}) exceeds the pixel count of the views ({flat_valid.shape[0]})")
+    g = jax.random.gumbel(key, flat_valid.shape)
+    _, idx = jax.lax.top_k(jnp.where(flat_valid, g, -jnp.inf), num_gaussians)
+    chosen_valid = flat_valid[idx]
+    means = pts_world.reshape(-1, 3)[idx]
+    means = jnp.where(chosen_valid[:, None], means, means[0])
+    colors = imgs.reshape(-1, 3)[idx]
+    z = jnp.asarray(depths, jnp.float32).reshape(-1)[idx]
+    # Footprint: one pixel spans z / f metres; sampling 1 of every (valid / N) pixels widens it.
+    stride = jnp.sqrt(jnp.maximum(num_valid / num_gaussians, 1.0))
+    f = 0.5 * (camera.fx + camera.fy)
+    sigma = scale_factor * jnp.where(chosen_valid, z, 1.0) / f * stride
+    log_scales = jnp.broadcast_to(jnp.log(jnp.maximum(sigma, 1e-5))[:, None], (num_gaussians, 3))
+    logit = math.log(init_opacity / (1 - init_opacity))
+    opacity_logits = jnp.where(chosen_valid, logit, -12.0)
+    quats = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32), (num_gaussians, 4))
+    feats = (
+        jnp.zeros((num_gaussians, 0), jnp.float32)
+        if labels is None
+        else jnp.asarray(labels, jnp.float32).reshape(-1, labels.shape[-1])[idx]
+    )
+    return Gaussians(
+        means=means.astype(jnp.float32),
+        log_scales=log_scales.astype(jnp.float32),
+        quats=quats,
+        opacity_logits=opacity_logits.astype(jnp.float32),
+        sh=rgb_to_sh0(colors)[:, None, :].astype(jnp.float32),
+        features=feats,
+    )
+
+
+def _sample_view_points(key, image, depth, camera: Camera, num: int):
+    """num lifted points of one view in its camera frame: (num, 3), colours (num, 3), valid (num,)."""
+    pts, valid = depth_to_points(depth, camera)
+    flat = valid.reshape(-1)
+    num = min(num, flat.shape[0])  # small images: use every pixel
+    _, idx = jax.lax.top_k(jnp.where(flat, jax.random.gumbel(key, flat.shape), -jnp.inf), num)
+    return pts.reshape(-1, 3)[idx], image.reshape(-1, 3)[idx], flat[idx]
+
+
+@partial(jax.jit, static_argnames=("num", "iterations", "max_distance", "color_weight"))
+def _register(key, images, depths, T_reported: SE3, camera: Camera, num, iterations, max_distance, color_weight):
+    v = images.shape[0]
+    keys = jax.random.split(key, v)
+    pts, cols, ok = jax.vmap(lambda k, im, d: _sample_view_points(k, im, d, camera, num))(keys, images, depths)
+    corrections = [SE3.identity((), jnp.float32)]
+    world = [T_reported[0] @ pts[0]]
+    fracs = [jnp.ones((), jnp.float32)]
+    for i in range(1, v):
+        dst = jnp.concatenate(world, 0)
+        dst_ok = jnp.concatenate([ok[j] for j in range(i)], 0)
+        dst_col = jnp.concatenate([cols[j] for j in range(i)], 0)
+        src = T_reported[i] @ pts[i]
+        res = _icp_impl(src, dst, SE3.identity((), jnp.float32), ok[i], dst_ok, cols[i], dst_col, color_weight,
+                        max_distance, iterations, 0.1)
+        corrections.append(res.T_dst_src)
+        world.append(res.T_dst_src @ src)
+        fracs.append(res.inlier_fraction)
+    C = SE3(jnp.stack([c.wxyz_xyz for c in corrections]))
+    return C @ T_reported, jnp.stack(fracs)
+
+
+def register_views(key: Array, images: Array, depths: Array, T_world_cam: SE3, camera: Camera, *,
+                   num_points: int = 2000, iterations: int = 30, max_distance: float = 0.03,
+                   color_weight: float = 0.05):
+    """Correct reported poses by colour-aware ICP of each view onto the views before it (view 0 fixed).
+
+    images: (V, H, W, 3); depths: (V, H, W); T_world_cam: SE3 (V,). Returns (T_world_cam_registered
+    SE3 (V,), overlap (V,) float: fraction of each view's points with a partner; 1 for view 0).
+    """
+    _check_views(images, depths, T_world_cam, camera, None)
+    return _register(key, _as_float_image(images), jnp.asarray(depths, jnp.float32), T_world_cam, camera,
+                     int(num_points), int(iterations), float(max_distance), float(color_weight))
+
+
+def _view_loss(g: Gaussians, camera: Camera, T_world_cam: SE3, image, depth, config: FitConfig):
+    out = render(g, camera, T_world_cam.inverse(), background=jnp.asarray(config.background, jnp.float32),
+                 tile_capacity=config.tile_capacity)
+    rgb = out.rgb
+    photo = (1 - config.lambda_dssim) * l1(rgb, image) + config.lambda_dssim * (1 - ssim(rgb, image))
+    has_depth = jnp.isfinite(depth) & (depth > 0) & (out.alpha > 0.5)
+    d_loss = l1(out.depth, jnp.where(has_depth, depth, 0.0), has_depth)
+    return photo + config.lambda_depth * d_loss, out.num_overflow
+
+
+@partial(jax.jit, static_argnames=("config",))
+def _fit(g0: Gaussians, images, depths, T_reported: SE3, camera: Camera, config: FitConfig):
+    v = images.shape[0]
+    params = {"g": g0, "delta": jnp.zeros((v, 6), jnp.float32)}
+    lr = dict(means=config.lr_means, log_scales=config.lr_log_scales, quats=config.lr_quats,
+              opacity_logits=config.lr_opacity, sh=config.lr_sh, features=config.lr_features)
+    labels = {"g": Gaussians(**{k: k for k in lr}), "delta": "pose"}
+    transforms = {k: optim.adam(val) for k, val in lr.items()}
+    transforms["pose"] = optim.adam(config.lr_pose if config.refine_poses else 0.0)
+    opt = optim.multi_transform(transforms, labels)
+    # View 0 anchors the gauge (the scene may otherwise drift with all cameras together).
+    pose_mask = jnp.arange(v)[:, None] > 0
+
+    def total_loss(p):
+        T = T_reported @ SE3.exp(p["delta"] * pose_mask)
+        losses, overflow = jax.vmap(lambda Tv, im, d: _view_loss(p["g"], camera, Tv, im, d, config))(
+            T, images, depths
+        )
+        return jnp.mean(losses), jnp.max(overflow)
+
+    def step(carry, _):
+        p, s = carry
+        (loss, overflow), grads = jax.value_and_grad(total_loss, has_aux=True)(p)
+        upd, s = opt.update(grads, s, p)
+        return (optim.apply_updates(p, upd), s), (loss, overflow)
+
+    (p, _), (losses, overflows) = jax.lax.scan(step, (params, opt.init(params)), None, length=config.steps)
+    T_refined = T_reported @ SE3.exp(p["delta"] * pose_mask)
+    last_overflow = overflows[-1] if config.steps > 0 else jnp.zeros((), jnp.int32)
+    return p["g"], T_refined, losses, last_overflow
+
+
+def align_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3) -> tuple[Sim3, Array]:
+    """Sim3 taking reconstruction-frame points to the robot frame, from camera centres (Umeyama).
+
+    T_world_cam_recon, T_world_cam_reported: SE3 (V,), V >= 3.  Returns (T_robot_recon, valid) where
+    valid is False when the centres are (nearly) collinear and the similarity is not determined.
+    """
+    src = T_world_cam_recon.translation()
+    dst = T_world_cam_reported.translation()
+    sim = _umeyama_core(src, dst, jnp.ones(src.shape[:1], src.dtype), True)
+    c = src - jnp.mean(src, axis=0)
+    sv = jnp.linalg.svd(c, compute_uv=False)
+    well_posed = (src.shape[0] >= 3) & (sv[1] > 1e-3 * jnp.maximum(sv[0], 1e-12))
+    return sim, well_posed
+
+
+def fit_gaussians(
+    key: Array,
+    images: Array,
+    depths: Array,
+    T_world_cam: SE3,
+    camera: Camera,
+    labels: Array | None = None,
+    config: FitConfig = FitConfig(),
+) -> FitResult:
+    """Reconstruct a scene from V (typically 3) RGB-D views with reported poses.
+
+    images: (V, H, W, 3) uint8 or float; depths: (V, H, W) metres; T_world_cam: SE3 (V,) reported
+    (noisy) OpenCV camera poses in the robot frame; labels: optional (V, H, W, C) channels.
+    Returns a :class:`FitResult`; ``valid`` is False if the loss became non-finite or the camera
+    centres cannot fix a similarity (V < 3 or collinear), in which case ``T_robot_recon`` is identity.
+    """
+    _check_views(images, depths, T_world_cam, camera, labels)
+    imgs = _as_float_image(images)
+    depths = jnp.asarray(depths, jnp.float32)
+    k_reg, k_init = jax.random.split(key)
+    T_start = T_world_cam
+    if config.icp_points > 0 and config.refine_poses and imgs.shape[0] > 1:
+        T_start, _ = _register(k_reg, imgs, depths, T_world_cam, camera, config.icp_points, config.icp_iterations,
+                               config.icp_max_distance, config.icp_color_weight)
+    g0 = init_from_rgbd(k_init, imgs, depths, T_start, camera, labels, num_gaussians=config.num_gaussians,
+                        init_opacity=config.init_opacity, scale_factor=config.scale_factor)
+    g, T_refined, losses, overflow = _fit(g0, imgs, depths, T_start, camera, config)
+    if imgs.shape[0] >= 3:
+        sim, well_posed = align_to_robot(T_refined, T_world_cam)
+    else:
+        sim, well_posed = Sim3.identity(), jnp.asarray(False)
+    finite = jnp.all(jnp.isfinite(losses)) & jnp.all(jnp.isfinite(g.means))
+    ok = finite & well_posed
+    sim = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), sim, Sim3.identity())
+    return FitResult(g, T_refined, T_world_cam, sim, losses, jnp.asarray(overflow, jnp.int32), ok)
+
+
+def render_in_robot_frame(result: FitResult, camera: Camera, T_robot_cam: SE3, **render_kwargs):
+    """Render the fitted scene from a camera pose given in the robot frame (SE3, () or (B,))."""
+    T_recon_cam = result.T_robot_recon.inverse().transform_pose(T_robot_cam)
+    return render(result.gaussians, camera, T_recon_cam.inverse(), **render_kwargs)
+
+
+def heldout_psnr(result: FitResult, camera: Camera, image: Array, T_robot_cam: SE3, mask: Array | None = None,
+                 background=(0.0, 0.0, 0.0), tile_capacity: int = 256):
+    """PSNR (dB) of the fitted scene rendered at a held-out view (robot frame) against its image (H, W, 3)."""
+    img = _as_float_image(image)
+    check_shape("image", img, (camera.height, camera.width, 3))
+    out = render_in_robot_frame(result, camera, T_robot_cam, background=jnp.asarray(background, jnp.float32),
+                                tile_capacity=tile_capacity)
+    return psnr(out.rgb, img, mask)

@@ -1,0 +1,69 @@
+"""Sparse-view fit: initialisation from RGB-D, the joint optimisation loop, frame alignment."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from obact_jax.geometry import SE3, SO3, Camera, Sim3, look_at
+from obact_jax.splat import Gaussians, render
+from obact_jax.splat.fit import FitConfig, align_to_robot, fit_gaussians, init_from_rgbd
+from obact_jax.splat.losses import psnr
+
+
+@pytest.fixture(scope="module")
+def views():
+    rng = np.random.default_rng(0)
+    n = 1500
+    p = np.c_[rng.uniform(-0.15, 0.15, (n, 2)), np.zeros(n)].astype(np.float32)
+    c = np.stack([0.5 + 0.4 * np.sin(p[:, 0] * 40), 0.5 + 0.4 * np.cos(p[:, 1] * 30), 0.3 * np.ones(n)], -1)
+    g = Gaussians.from_points(jnp.asarray(p), jnp.asarray(c.astype(np.float32)), scales=0.008, opacity=0.95)
+    cam = Camera.d405(48, 36)
+    eyes = [(0.3 * np.cos(a), 0.3 * np.sin(a), 0.3) for a in np.radians([0, 60, 120])]
+    T = SE3(jnp.stack([look_at(jnp.array(e, jnp.float32), jnp.zeros(3)).wxyz_xyz for e in eyes]))
+    out = render(g, cam, T.inverse(), tile_capacity=2048)
+    assert int(out.num_overflow.max()) == 0
+    return cam, T, out.rgb, out.depth
+
+
+def test_init_from_rgbd_reproduces_the_views(views):
+    cam, T, imgs, deps = views
+    g0 = init_from_rgbd(jax.random.key(0), imgs, deps, T, cam, num_gaussians=1200)
+    assert g0.num_gaussians == 1200 and bool(jnp.all(jnp.isfinite(g0.means)))
+    re = render(g0, cam, T[0].inverse(), tile_capacity=2048)
+    assert float(psnr(re.rgb, imgs[0])) > 18.0
+    # more Gaussians requested than valid pixels: the surplus is invisible, shapes stay fixed
+    sparse = deps.at[:, 4:].set(0.0)
+    g1 = init_from_rgbd(jax.random.key(1), imgs, sparse, T, cam, num_gaussians=600)
+    valid_pixels = int(jnp.sum(sparse > 0))
+    assert valid_pixels < 600
+    assert int(jnp.sum(g1.opacities > 0.01)) == valid_pixels
+
+
+def test_fit_lowers_the_loss_and_aligns_to_the_robot_frame(views):
+    cam, T, imgs, deps = views
+    init = render(init_from_rgbd(jax.random.key(0), imgs, deps, T, cam, num_gaussians=1200), cam, T[1].inverse(),
+                  tile_capacity=2048)
+    res = fit_gaussians(jax.random.key(0), imgs, deps, T, cam,
+                        config=FitConfig(num_gaussians=1200, steps=25, tile_capacity=2048))
+    assert bool(res.valid) and int(res.num_overflow) == 0
+    losses = np.asarray(res.losses)
+    assert np.all(np.isfinite(losses)) and losses[-1] < 0.7 * losses[0]
+    # default: poses are trusted; the alignment from camera centres is then the identity
+    np.testing.assert_allclose(res.T_world_cam.as_matrix(), T.as_matrix(), atol=1e-6)
+    np.testing.assert_allclose(res.T_robot_recon.as_matrix(), np.eye(4), atol=1e-4)
+    fitted = render(res.gaussians, cam, T[1].inverse(), tile_capacity=2048)
+    assert float(psnr(fitted.rgb, imgs[1])) > float(psnr(init.rgb, imgs[1])) + 1.0
+
+
+def test_align_to_robot_recovers_a_similarity_and_flags_collinear(x64):
+    rng = np.random.default_rng(3)
+    s = Sim3.from_scale_rotation_translation(1.3, SO3.exp(jnp.asarray(rng.normal(size=3))), rng.normal(size=3))
+    recon = SE3.exp(jnp.asarray(rng.normal(size=(3, 6))))
+    robot = s.transform_pose(recon)
+    est, ok = align_to_robot(recon, robot)
+    assert bool(ok)
+    np.testing.assert_allclose(est.as_matrix(), s.as_matrix(), atol=1e-9)
+    line = SE3.from_translation(jnp.asarray([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]]))
+    _, ok2 = align_to_robot(line, line)
+    assert not bool(ok2)
