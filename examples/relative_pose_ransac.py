@@ -6,7 +6,7 @@
 import jax
 import jax.numpy as jnp
 
-from obact_jax.geometry import SE3, SO3, procrustes_ransac, rotation_angle
+from obact_jax.geometry import SE3, procrustes_ransac, rotation_angle
 
 key = jax.random.key(0)
 k_pose, k_pts, k_noise, k_out, k_mask, k_ransac = jax.random.split(key, 6)

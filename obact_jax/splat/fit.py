@@ -36,14 +36,13 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from obact_jax import optim
 from obact_jax._validate import check_finite, check_shape
 from obact_jax.geometry.align import _umeyama_core
 from obact_jax.geometry.camera import Camera, depth_to_points
 from obact_jax.geometry.icp import _icp_impl
-from obact_jax.geometry.se3 import SE3, SO3, Sim3
+from obact_jax.geometry.se3 import SE3, Sim3
 from obact_jax.splat.gaussians import Gaussians, rgb_to_sh0
 from obact_jax.splat.losses import l1, psnr, ssim
 from obact_jax.splat.rasterize import render

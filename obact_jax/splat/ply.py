@@ -18,11 +18,11 @@ size does not match the header raises ``ValueError``.
 from __future__ import annotations
 
 import os
-import tempfile
 
 import jax.numpy as jnp
 import numpy as np
 
+from obact_jax._io import atomic_write_bytes
 from obact_jax.splat.gaussians import Gaussians, validate_gaussians
 
 _PLY_TYPES = {
@@ -68,18 +68,7 @@ def save_ply(path: str | os.PathLike, gaussians: Gaussians) -> None:
     header += f"element vertex {n}\n"
     header += "".join(f"property float {name}\n" for name in names)
     header += "end_header\n"
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".ply.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(header.encode("ascii"))
-            f.write(data.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, header.encode("ascii") + data.tobytes())
 
 
 def _parse_header(raw: bytes, path: str):

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import tempfile
 
 import numpy as np
 
+from obact_jax._io import atomic_write
 from obact_jax.sim import aloha
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import Task, TaskConfig
@@ -67,20 +66,10 @@ class Episode:
 
     def save(self, path: str) -> None:
         """Write an .npz atomically (temp file + rename)."""
-        d = os.path.dirname(os.path.abspath(path))
-        os.makedirs(d, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=d, suffix=".npz")
-        os.close(fd)
-        try:
-            meta = {k: getattr(self, k) for k in _META_FIELDS}
-            meta["labels"] = np.array(self.labels)
-            np.savez_compressed(tmp, **{k: getattr(self, k) for k in _ARRAY_FIELDS},
-                                **{f"meta_{k}": np.asarray(v) for k, v in meta.items()})
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        meta = {k: getattr(self, k) for k in _META_FIELDS}
+        meta["labels"] = np.array(self.labels)
+        atomic_write(path, lambda f: np.savez_compressed(f, **{k: getattr(self, k) for k in _ARRAY_FIELDS},
+                                                         **{f"meta_{k}": np.asarray(v) for k, v in meta.items()}))
 
     @staticmethod
     def load(path: str) -> "Episode":
