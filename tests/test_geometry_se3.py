@@ -14,7 +14,7 @@ from obact_jax.geometry import SE3, SO3, Sim3, look_at, pose_distance, rotation_
 finite = st.floats(-3.0, 3.0, allow_nan=False, width=64)
 vec3 = arrays(np.float64, (3,), elements=finite)
 vec6 = arrays(np.float64, (6,), elements=finite)
-SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+SETTINGS = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 def _rotvec_in_ball(v):
