@@ -15,6 +15,7 @@ randomised yaw is nominal + U(-max_yaw_deg, max_yaw_deg).  Gripper commands are 
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import functools
 import math
@@ -298,7 +299,7 @@ def SE3_to_np(T: SE3) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------
 # The task base class
 # --------------------------------------------------------------------------------------------------
-class Task:
+class Task(abc.ABC):
     """Base class of the five tasks.  Subclasses set the class attributes and implement the abstract
     methods; everything else (scene compilation, reset, oracle execution, views) is shared."""
 
@@ -317,26 +318,29 @@ class Task:
     demo_target: tuple[float, float, float] = (0.0, 0.0, 0.05)  # look-at point in the object frame
 
     # ---- to implement --------------------------------------------------------------------------
+    @abc.abstractmethod
     def objects(self, config: TaskConfig) -> tuple[aloha.ObjectSpec, ...]:
-        """Task ObjectSpecs (free bodies, at placeholder poses; reset sets the pose)."""
-        raise NotImplementedError
+        """Task ObjectSpecs (free bodies at nominal poses; ``reset`` sets the real pose)."""
 
     def children(self) -> tuple[C.ChildBody, ...]:
         """Slide-jointed bodies under the task objects (drawers, nail)."""
         return ()
 
     def T_gripper_welded(self) -> np.ndarray:
-        """Pose of the welded object in the gripper link frame (4, 4)."""
-        raise NotImplementedError
+        """Pose of the welded object in the gripper link frame (4, 4). Only tasks with ``welded`` set use it."""
+        raise ValueError(f"task {self.name!r} has no welded object")
 
+    @abc.abstractmethod
     def oracle(self, ts: TaskScene, state: TaskState) -> Trajectory:
-        raise NotImplementedError
+        """Privileged scripted trajectory of the actor (end-effector keyframes in its base frame)."""
 
+    @abc.abstractmethod
     def success(self, ts: TaskScene, data: mujoco.MjData) -> bool:
-        raise NotImplementedError
+        """The task's success predicate on the physics state."""
 
+    @abc.abstractmethod
     def progress(self, ts: TaskScene, data: mujoco.MjData) -> float:
-        raise NotImplementedError
+        """Dense progress in [0, 1] for debugging."""
 
     def reset_extra(self, ts: TaskScene, state: TaskState, data: mujoco.MjData) -> None:
         """Hook for task-specific initial state (after object poses are written)."""
