@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from obact_jax.imitation._tree import unflatten_params
 from obact_jax.imitation.layers import ParamRNG, pooled_init
 
 Array = jax.Array
@@ -153,14 +154,7 @@ def load_resnet18_npz(path: str | os.PathLike) -> dict:
         if arr.ndim == 4:
             arr = arr.transpose(2, 3, 1, 0)  # OIHW -> HWIO
         flat[name] = jnp.asarray(arr, jnp.float32)
-    out: dict = {}
-    for name, arr in flat.items():
-        node = out
-        *parents, leaf = name.split(".")
-        for k in parents:
-            node = node.setdefault(k, {})
-        node[leaf] = arr
-    return out
+    return unflatten_params(flat, sep=".")
 
 
 # --------------------------------------------------------------------------- small CNN

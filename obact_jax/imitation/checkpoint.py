@@ -20,6 +20,7 @@ import jax
 import numpy as np
 
 from obact_jax._io import atomic_write, atomic_write_bytes  # noqa: F401 (re-exported for dataset.py)
+from obact_jax.imitation._tree import unflatten_params
 from obact_jax.imitation.act import ACTConfig, act_init
 
 FORMAT = 1
@@ -36,17 +37,6 @@ def flatten_params(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
             out.update(flatten_params(v, name))
         else:
             out[name] = np.asarray(v)
-    return out
-
-
-def unflatten_params(flat: dict[str, np.ndarray]) -> dict:
-    out: dict = {}
-    for name, arr in flat.items():
-        node = out
-        *parents, leaf = name.split("/")
-        for k in parents:
-            node = node.setdefault(k, {})
-        node[leaf] = arr
     return out
 
 
