@@ -31,6 +31,8 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from obact_jax.sim import textures
+
 ARMS: tuple[str, ...] = ("left", "right")
 JOINT_NAMES: tuple[str, ...] = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 LINK_NAMES: tuple[str, ...] = (
@@ -169,8 +171,10 @@ class ObjectSpec:
             raise ValueError(f"object {self.name!r} needs at least one geom")
 
 
-def objects_to_mjcf(objects: Sequence[ObjectSpec]) -> tuple[str, str]:
-    """MJCF for task objects: (asset xml, worldbody xml).  Geoms are named ``<object>/g<i>``."""
+def objects_to_mjcf(objects: Sequence[ObjectSpec], textured: bool = False) -> tuple[str, str]:
+    """MJCF for task objects: (asset xml, worldbody xml).  Geoms are named ``<object>/g<i>``.
+
+    textured: geoms without a material get the procedural texture of ``sim.textures`` (cube-mapped)."""
     assets, bodies = [], []
     for obj in objects:
         joint = f'<freejoint name="{obj.name}/free"/>' if obj.free else ""
@@ -178,6 +182,11 @@ def objects_to_mjcf(objects: Sequence[ObjectSpec]) -> tuple[str, str]:
         for i, g in enumerate(obj.geoms):
             gname = f"{obj.name}/g{i}"
             extra = ""
+            if g.material is None and textured:
+                path = textures.texture_file(gname)
+                assets.append(f'<texture name="{gname}/tex" type="cube" file="{path}"/>')
+                assets.append(f'<material name="{gname}/mat" texture="{gname}/tex"/>')
+                extra += f' material="{gname}/mat"'
             if g.material is not None:
                 mat = g.material
                 if mat.texture_file is not None:
@@ -306,6 +315,8 @@ class SceneConfig:
     default: it adds many box pairs that make MJX slow, and the motion checker (``motion.py``) rejects
     such paths anyway using a copy of the model with them on.  Robot-table and robot-object contacts
     are always on (world and object geoms: contype 1; robot geoms: contype 2, conaffinity 1 or 3).
+    textured: task-object geoms without a material get a procedural texture (``sim.textures``) so feature
+    matching works on them; False keeps them flat-shaded.
     cone: friction cone, 'elliptic' (better grasps) or 'pyramidal' (MJX 3.17 fails to trace an elliptic
     cone in a scene with no possible contacts, e.g. ``table=False`` and no objects).
     """
@@ -318,6 +329,7 @@ class SceneConfig:
     offscreen: tuple[int, int] = (1280, 960)
     robot_self_collision: bool = False
     cone: str = "elliptic"
+    textured: bool = True
 
     def __post_init__(self):
         if not self.timestep > 0:
@@ -330,7 +342,7 @@ class SceneConfig:
 
 def scene_mjcf(config: SceneConfig = SceneConfig(), objects: Sequence[ObjectSpec] = ()) -> str:
     """The whole scene as an MJCF string (robot, table, lights, ``objects``)."""
-    obj_assets, obj_bodies = objects_to_mjcf(objects)
+    obj_assets, obj_bodies = objects_to_mjcf(objects, textured=config.textured)
     table = (
         '<geom name="table" type="box" size="0.9 0.45 0.02" pos="0 0.5 -0.02" material="table_mat" '
         'contype="1" conaffinity="1" condim="3"/>'

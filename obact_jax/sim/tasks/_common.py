@@ -19,7 +19,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
-from obact_jax.sim import aloha
+from obact_jax.sim import aloha, textures
 
 VIEW_BODY = "tasks_view"  # mocap body carrying the free view camera
 VIEW_CAMERA = "tasks_view/cam"
@@ -159,11 +159,17 @@ _GEOM_ENUM = {
 }
 
 
-def _add_geom(body, name: str, g: aloha.GeomSpec) -> None:
+def _add_geom(spec, body, name: str, g: aloha.GeomSpec, textured: bool) -> None:
     size = list(g.size) + [0.0] * (3 - len(g.size))
     kw = dict(name=name, type=_GEOM_ENUM[g.type], size=size, pos=list(g.pos), quat=list(g.quat),
               rgba=list(g.rgba), friction=list(g.friction))
     geom = body.add_geom(**kw)
+    if textured and g.material is None:  # the same procedural texture as aloha.objects_to_mjcf gives
+        spec.add_texture(name=f"{name}/tex", type=mujoco.mjtTexture.mjTEXTURE_CUBE,
+                         file=textures.texture_file(name))
+        mat = spec.add_material(name=f"{name}/mat")
+        mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = f"{name}/tex"
+        geom.material = f"{name}/mat"
     if g.mass is not None:
         geom.mass = g.mass
     if g.collide:
@@ -206,7 +212,7 @@ def extend_scene(
                            range=list(c.range), frictionloss=c.frictionloss, damping=c.damping,
                            armature=c.armature)
         for i, g in enumerate(c.geoms):
-            _add_geom(body, f"{c.parent}/{c.name}_g{i}", g)
+            _add_geom(spec, body, f"{c.parent}/{c.name}_g{i}", g, scene.config.textured)
     for obj, T_gl_obj in welds:
         T_obj_gl = inv(np.asarray(T_gl_obj, float))
         for arm in aloha.ARMS:

@@ -41,8 +41,7 @@ class HammerNail(Task):
     def objects(self, config: TaskConfig):
         block = aloha.ObjectSpec(
             "nail_block",
-            (aloha.GeomSpec("box", BLOCK_HALF, pos=(0, 0, BLOCK_HALF[2]), rgba=(0.6, 0.45, 0.25, 1.0), mass=1.0,
-                            material=aloha.MaterialSpec("checker", (0.62, 0.46, 0.26), (0.5, 0.36, 0.2), (2, 2))),),
+            (aloha.GeomSpec("box", BLOCK_HALF, pos=(0, 0, BLOCK_HALF[2]), rgba=(0.6, 0.45, 0.25, 1.0), mass=1.0),),
             pos=(0.0, 0.5, 0.0),
         )
         hammer = aloha.ObjectSpec(

@@ -39,8 +39,7 @@ class PickMug(Task):
     def objects(self, config: TaskConfig):
         handle = dict(rgba=_HANDLE_RGBA, mass=0.01, friction=_HANDLE_FRICTION)
         geoms = (
-            aloha.GeomSpec("cylinder", (RADIUS, HALF_H), pos=(0, 0, HALF_H), rgba=_MUG_RGBA, mass=0.07,
-                           material=aloha.MaterialSpec("checker", (0.92, 0.9, 0.85), (0.3, 0.45, 0.8), (3, 2))),
+            aloha.GeomSpec("cylinder", (RADIUS, HALF_H), pos=(0, 0, HALF_H), rgba=_MUG_RGBA, mass=0.07),
             aloha.GeomSpec("box", (0.02, HANDLE_HALF_T, 0.006), pos=(0.055, 0, 0.082), **handle),
             aloha.GeomSpec("box", (0.02, HANDLE_HALF_T, 0.006), pos=(0.055, 0, 0.030), **handle),
             aloha.GeomSpec("box", (0.006, HANDLE_HALF_T, 0.032), pos=(0.069, 0, 0.056), **handle),

@@ -49,8 +49,7 @@ class RetrievePack(Task):
         box = aloha.ObjectSpec("bin", g, pos=(0.0, 0.5, 0.0))
         pkg = aloha.ObjectSpec(
             "package",
-            (aloha.GeomSpec("box", PKG_HALF, rgba=(0.9, 0.55, 0.1, 1.0), mass=0.08, friction=(2.0, 0.03, 0.001),
-                            material=aloha.MaterialSpec("checker", (0.92, 0.58, 0.12), (0.6, 0.3, 0.05), (2, 2))),),
+            (aloha.GeomSpec("box", PKG_HALF, rgba=(0.9, 0.55, 0.1, 1.0), mass=0.08, friction=(2.0, 0.03, 0.001)),),
             pos=(0.0, 0.5, 0.2),
         )
         return (box, pkg)
