@@ -81,6 +81,16 @@ class Camera:
         sx, sy = w / self.width, h / self.height
         return Camera(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, w, h)
 
+    def crop(self, x0: int, y0: int, width: int, height: int) -> "Camera":
+        """The camera of the window [y0:y0+height, x0:x0+width] of this image (same focal length,
+        principal point shifted): a crop of a pinhole image is itself a pinhole image."""
+        if not (isinstance(width, (int, np.integer)) and isinstance(height, (int, np.integer))) or width < 1 or height < 1:
+            raise ValueError(f"crop width and height must be positive ints, got {width}, {height}")
+        if not (0 <= x0 and 0 <= y0 and x0 + width <= self.width and y0 + height <= self.height):
+            raise ValueError(f"crop window x0={x0}, y0={y0}, {width}x{height} is not inside the "
+                             f"{self.width}x{self.height} image")
+        return Camera(self.fx, self.fy, self.cx - x0, self.cy - y0, int(width), int(height))
+
     def K(self) -> Array:
         """3x3 intrinsic matrix (..., 3, 3)."""
         fx, fy, cx, cy = jnp.broadcast_arrays(self.fx, self.fy, self.cx, self.cy)

@@ -101,6 +101,17 @@ class FitResult:
     valid: Array  # () bool: finite losses and a well-posed alignment
 
 
+def _view_cameras(camera: Camera, v: int) -> Camera:
+    """One Camera with (V,) leaves: a single camera is shared by every view; a batched one (e.g. a crop
+    window per view, see ``Camera.crop``) must have one entry per view."""
+    fx = jnp.asarray(camera.fx)
+    if fx.ndim == 0:
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (v,)), camera)
+    if fx.shape != (v,):
+        raise ValueError(f"camera must be one Camera or a batch of {v} (one per view), got leaves of shape {fx.shape}")
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), camera)
+
+
 def _check_views(images, depths, T_world_cam, camera, labels):
     check_shape("images", images, (None, camera.height, camera.width, 3))
     v = images.shape[0]
@@ -147,7 +158,8 @@ def init_from_rgbd(
     _check_views(images, depths, T_world_cam, camera, labels)
     imgs = _as_float_image(images)
     v, h, w = depths.shape
-    pts_cam, valid = jax.vmap(lambda d: depth_to_points(d, camera))(jnp.asarray(depths, jnp.float32))
+    cams = _view_cameras(camera, v)
+    pts_cam, valid = jax.vmap(lambda d, c: depth_to_points(d, c))(jnp.asarray(depths, jnp.float32), cams)
     pts_world = T_world_cam[:, None, None] @ pts_cam  # (V, H, W, 3)
     flat_valid = valid.reshape(-1)
     num_valid = jnp.sum(flat_valid)
@@ -163,7 +175,7 @@ def init_from_rgbd(
     z = jnp.asarray(depths, jnp.float32).reshape(-1)[idx]
     # Footprint: one pixel spans z / f metres; sampling 1 of every (valid / N) pixels widens it.
     stride = jnp.sqrt(jnp.maximum(num_valid / num_gaussians, 1.0))
-    f = 0.5 * (camera.fx + camera.fy)
+    f = jnp.broadcast_to((0.5 * (cams.fx + cams.fy))[:, None, None], (v, h, w)).reshape(-1)[idx]
     sigma = scale_factor * jnp.where(chosen_valid, z, 1.0) / f * stride
     log_scales = jnp.broadcast_to(jnp.log(jnp.maximum(sigma, 1e-5))[:, None], (num_gaussians, 3))
     logit = math.log(init_opacity / (1 - init_opacity))
@@ -253,9 +265,14 @@ def _fit(g0: Gaussians, images, depths, T_reported: SE3, camera: Camera, config:
 
     def total_loss(p):
         T = T_reported @ SE3.exp(p["delta"] * pose_mask)
-        losses, overflow = jax.vmap(lambda Tv, im, d: _view_loss(p["g"], camera, Tv, im, d, config))(
-            T, images, depths
-        )
+        # lax.map, not vmap, on the CPU: vmap turns the compositor's per-tile early exit into
+        # computing every chunk (measured 2.4 s vs ~0.5 s per step for 3 views of 96 x 72)
+        per_view = lambda args: _view_loss(p["g"], args[3], args[0], args[1], args[2], config)  # noqa: E731
+        views = (T, images, depths, camera)
+        if jax.default_backend() == "cpu":
+            losses, overflow = jax.lax.map(per_view, views)
+        else:
+            losses, overflow = jax.vmap(per_view)(views)
         return jnp.mean(losses), jnp.max(overflow)
 
     def step(carry, _):
@@ -297,9 +314,11 @@ def fit_gaussians(
     """Reconstruct a scene from V (typically 3) RGB-D views with reported poses.
 
     images: (V, H, W, 3) uint8 or float; depths: (V, H, W) metres; T_world_cam: SE3 (V,) reported
-    (noisy) OpenCV camera poses in the robot frame; labels: optional (V, H, W, C) channels.
-    Returns a :class:`FitResult`; ``valid`` is False if the loss became non-finite or the camera
-    centres cannot fix a similarity (V < 3 or collinear), in which case ``T_robot_recon`` is identity.
+    (noisy) OpenCV camera poses in the robot frame; camera: one Camera for every view, or a batch with
+    (V,) leaves (e.g. a crop window per view, ``Camera.crop``); labels: optional (V, H, W, C) channels.
+    Returns a :class:`FitResult`; ``valid`` is False if the loss became non-finite or, with pose
+    refinement, the camera centres cannot fix a similarity (V < 3 or collinear); ``T_robot_recon`` is
+    then identity.  Without pose refinement the reconstruction frame is the robot frame (identity).
     """
     _check_views(images, depths, T_world_cam, camera, labels)
     imgs = _as_float_image(images)
@@ -307,12 +326,17 @@ def fit_gaussians(
     k_reg, k_init = jax.random.split(key)
     T_start = T_world_cam
     if config.icp_points > 0 and config.refine_poses and imgs.shape[0] > 1:
+        if jnp.asarray(camera.fx).ndim != 0:
+            raise ValueError("FitConfig.refine_poses with ICP needs one shared camera, not per-view cameras")
         T_start, _ = _register(k_reg, imgs, depths, T_world_cam, camera, config.icp_points, config.icp_iterations,
                                config.icp_max_distance, config.icp_color_weight)
     g0 = init_from_rgbd(k_init, imgs, depths, T_start, camera, labels, num_gaussians=config.num_gaussians,
                         init_opacity=config.init_opacity, scale_factor=config.scale_factor)
-    g, T_refined, losses, overflow = _fit(g0, imgs, depths, T_start, camera, config)
-    if imgs.shape[0] >= 3:
+    g, T_refined, losses, overflow = _fit(g0, imgs, depths, T_start, _view_cameras(camera, imgs.shape[0]), config)
+    if not config.refine_poses:
+        # the poses were not moved: the reconstruction frame is the robot frame, exactly (any V)
+        sim, well_posed = Sim3.identity(), jnp.asarray(True)
+    elif imgs.shape[0] >= 3:
         sim, well_posed = align_to_robot(T_refined, T_world_cam)
     else:
         sim, well_posed = Sim3.identity(), jnp.asarray(False)
