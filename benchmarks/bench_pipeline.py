@@ -1,0 +1,163 @@
+"""The active-vision loop (``active.pipeline.plan_view``) on this CPU: per-stage wall time against the
+paper's Table III, candidate renders per second, and the loop's acceptance rates over seeded scenes.
+
+    .venv/bin/python benchmarks/bench_pipeline.py [--task pick_mug] [--seeds 5] [--fast] [--no-occ-seeds 5]
+
+Per scene: a demonstration view is recorded (observer at v*_demo), the scene is reset and stages 1-8 run.
+The first scene of a process includes the JIT compiles: it is reported apart (``compile_s``), the
+medians are over the rest.  Measured besides time, from the simulator's truth:
+- occluded scenes: key-part visibility (segmentation) at the reached view vs at the observer's best
+  exploration view (by match score, what the static baseline uses): rate of "reached > best";
+- unoccluded scenes: distance of the reached camera from v*_demo in the object frame (the nearer of
+  the two mirror demo views): rate within 10 cm / 20 deg;
+- roles: whether the observer is the arm whose exploration cameras are nearer to v*_demo.
+Every scene's record is kept in the JSON (``scenes``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from harness import RESULTS_DIR, Bench, Timing  # noqa: E402
+
+from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, plan_view  # noqa: E402
+from obact_jax.demo import CAPTURE, record_demo_view  # noqa: E402
+from obact_jax.geometry import Camera  # noqa: E402
+from obact_jax.sim import motion, noise  # noqa: E402
+from obact_jax.sim.render import SceneRenderer  # noqa: E402
+from obact_jax.sim.tasks import get_task  # noqa: E402
+from obact_jax.sim.tasks import _common as C  # noqa: E402
+from obact_jax.sim.tasks.base import TaskConfig, exploration_poses  # noqa: E402
+
+
+def demo_view_error(task, T_world_obj: np.ndarray, T_world_cam: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) from a camera pose to the nearer of the two mirror v*_demo, object frame."""
+    T_obj_cam = C.inv(T_world_obj) @ T_world_cam
+    best = (math.inf, math.inf)
+    for mirror in (False, True):
+        D = task.demo_view(mirror)
+        dt = float(np.linalg.norm(T_obj_cam[:3, 3] - D[:3, 3]))
+        c = np.clip((np.trace(D[:3, :3].T @ T_obj_cam[:3, :3]) - 1) / 2, -1, 1)
+        dr = math.degrees(math.acos(c))
+        if dt + dr / 200.0 < best[0] + best[1] / 200.0:
+            best = (dt, dr)
+    return best
+
+
+def nearer_arm(task, state) -> str:
+    """The arm whose three exploration cameras are nearer (mean distance) to v*_demo's camera centre."""
+    poses, arms = exploration_poses()
+    eye = (state.T_world_obj @ task.demo_view(state.demo_mirror))[:3, 3]
+    d = {a: np.mean([np.linalg.norm(poses[i][:3, 3] - eye) for i in range(6) if arms[i] == a]) for a in set(arms)}
+    return min(d, key=d.get)
+
+
+def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, renderer, checker) -> dict:
+    state = task.randomise(seed, ts.config)
+    calib = noise.sample_calibration(jax.random.PRNGKey(seed))
+    camera = Camera.d405(*CAPTURE)
+    demo = record_demo_view(task, ts, state, calib, renderer, camera)
+    data = task.reset(ts, state)
+    t0 = time.perf_counter()
+    plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=checker, seed=seed)
+    wall = time.perf_counter() - t0
+    rec = {"seed": seed, "occluders": occluders, "valid": plan.valid, "reason": plan.reason,
+           "observer": plan.observer, "nearer_arm": nearer_arm(task, state), "timings_s": dict(plan.timings),
+           "compute_s": plan.compute_seconds, "wall_s": wall, "exploration_sim_s": plan.exploration_sim_s,
+           "heldout_psnr_db": plan.heldout_psnr, "goal_source": plan.goal_source}
+    if plan.candidates is not None:
+        rec["feasible_candidates"] = plan.candidates.num_feasible
+    if plan.scores is not None:
+        n = plan.candidates.count
+        rec["candidate_renders_per_s"] = n / max(plan.scores.render_seconds, 1e-9)
+    if plan.refine is not None:
+        rec["refine_loss_init"] = float(plan.refine.initial_losses[plan.refine.start])
+        rec["refine_loss_final"] = float(plan.refine.loss)
+    best = plan.best_exploration_view()
+    rec["vis_best_exploration"] = plan.exploration.views[best].key_visibility
+    if plan.reached is not None:
+        rec["vis_reached"] = plan.reached.key_visibility
+        dt, dr = demo_view_error(task, task.object_pose(ts, data), plan.reached.T_world_cam_true)
+        rec["demo_view_error_m"], rec["demo_view_error_deg"] = dt, dr
+    return rec
+
+
+def _rate(xs) -> float | None:
+    xs = list(xs)
+    return float(np.mean(xs)) if xs else None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--task", default="pick_mug")
+    ap.add_argument("--seeds", type=int, default=5, help="occluded scenes")
+    ap.add_argument("--no-occ-seeds", type=int, default=0, help="unoccluded scenes")
+    ap.add_argument("--fast", action="store_true", help="PipelineConfig.fast()")
+    ap.add_argument("--out-dir", default=RESULTS_DIR)
+    ap.add_argument("--name", default="pipeline")
+    args = ap.parse_args()
+    config = PipelineConfig.fast() if args.fast else PipelineConfig()
+    task = get_task(args.task)
+    scenes = []
+    for occ, n in ((True, args.seeds), (False, args.no_occ_seeds)):
+        if n <= 0:
+            continue
+        ts = task.build(TaskConfig(occluders=occ))
+        renderer, checker = SceneRenderer(ts.scene), motion.CollisionChecker(ts.scene)
+        for seed in range(n):
+            rec = run_scene(task, ts, seed, occ, config, renderer, checker)
+            scenes.append(rec)
+            print(f"[{len(scenes)}/{args.seeds + args.no_occ_seeds}] {'occ' if occ else 'no occ'} seed {seed}: "
+                  f"valid={rec['valid']} compute {rec['compute_s']:.1f} s, vis {rec['vis_best_exploration']:.2f} -> "
+                  f"{rec.get('vis_reached', float('nan')):.2f}", flush=True)
+    bench = Bench(args.name, {"task": args.task, "fast": args.fast, "config": repr(config)}, args.out_dir)
+    for stage in (*STAGES, "compute"):
+        times = [r["compute_s"] if stage == "compute" else r["timings_s"].get(stage) for r in scenes]
+        times = [t for t in times if t is not None]
+        if not times:
+            continue
+        rest = times[1:] or times
+        bench.add(stage, Timing(times[0], float(np.median(rest)), float(np.min(rest)), float(np.max(rest)),
+                                len(rest), rest))
+    ratios = {}
+    for stage, paper in PAPER_TABLE_III.items():
+        row = bench._find(stage, {})
+        if row is not None:
+            ratios[stage] = paper / row["median_s"]
+    occ = [r for r in scenes if r["occluders"] and "vis_reached" in r]
+    free = [r for r in scenes if not r["occluders"] and "demo_view_error_m" in r]
+    summary = {
+        "scenes": len(scenes), "valid_rate": _rate(r["valid"] for r in scenes),
+        "roles_nearer_arm_rate": _rate(r["observer"] == r["nearer_arm"] for r in scenes),
+        "occ_visibility_gain_rate": _rate(r["vis_reached"] > r["vis_best_exploration"] for r in occ),
+        "occ_vis_best_exploration_mean": _rate(r["vis_best_exploration"] for r in occ),
+        "occ_vis_reached_mean": _rate(r["vis_reached"] for r in occ),
+        "no_occ_within_10cm_20deg_rate": _rate(r["demo_view_error_m"] <= 0.10 and r["demo_view_error_deg"] <= 20
+                                               for r in free),
+        "refine_lowered_loss_rate": _rate(r["refine_loss_final"] <= r["refine_loss_init"] for r in scenes
+                                          if "refine_loss_init" in r),
+        "heldout_psnr_db_median": float(np.nanmedian([r["heldout_psnr_db"] for r in scenes])) if scenes else None,
+        "candidate_renders_per_s_median": float(np.median([r["candidate_renders_per_s"] for r in scenes
+                                                           if "candidate_renders_per_s" in r] or [np.nan])),
+        "paper_over_ours": ratios,
+    }
+    bench.finish({"summary": summary, "scenes": scenes})
+    print("\nstage            first (s)  median (s)  paper Table III (s)")
+    for row in bench.rows:
+        p = PAPER_TABLE_III.get(row["variant"], sum(PAPER_TABLE_III.values()) if row["variant"] == "compute" else None)
+        print(f"{row['variant']:<16} {row['compile_s']:9.1f}  {row['median_s']:10.1f}  {'' if p is None else f'{p:.0f}'}")
+    for k, v in summary.items():
+        print(f"{k}: {v}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,96 @@
+"""Exploration (§III-B): both arms visit the six shared exploration poses, three each, two at a time.
+
+Views 0-2 belong to the left arm, 3-5 to the right (``sim.tasks.base.exploration_poses``); the arms move
+together to the pairs (0, 3), (1, 4), (2, 5) along collision-checked joint paths through the physics
+and capture RGB-D + segmentation at each.  Every pose comes from IK with the *believed* calibration,
+and every reported camera pose from the believed forward kinematics, so the reconstruction and the
+frame alignment see the same calibration errors a real robot would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import mujoco
+import numpy as np
+
+from obact_jax.active import robot
+from obact_jax.geometry import Camera
+from obact_jax.sim import motion, noise
+from obact_jax.sim.render import SceneRenderer
+from obact_jax.sim.tasks.base import Task, TaskScene, exploration_joints, exploration_poses
+
+PAIRS = ((0, 3), (1, 4), (2, 5))  # two at a time: one view of each arm per move
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Exploration:
+    """The six exploration captures.  views: 6 Observations (index = exploration pose; a view whose
+    pose was unreachable or whose path collided holds an empty image and ``reached[v] = False``);
+    arms: (6,) arm of each view; reached: (6,) bool; T_world_cam_target: (6, 4, 4) requested poses;
+    sim_seconds: simulated motion time; wall_seconds: wall time (IK, physics, rendering)."""
+
+    views: tuple
+    arms: tuple
+    reached: np.ndarray
+    T_world_cam_target: np.ndarray
+    sim_seconds: float
+    wall_seconds: float
+
+    def of_arm(self, arm: str) -> list[int]:
+        """Indices of the arm's views (3)."""
+        return [i for i, a in enumerate(self.arms) if a == arm]
+
+    def images(self, arm: str) -> list[np.ndarray]:
+        return [self.views[i].rgb for i in self.of_arm(arm)]
+
+    def masks(self, arm: str) -> list[np.ndarray]:
+        return [self.views[i].obj_mask for i in self.of_arm(arm)]
+
+
+def _empty(arm: str, camera: Camera, T_target: np.ndarray) -> robot.Observation:
+    h, w = camera.height, camera.width
+    return robot.Observation(arm, np.zeros((h, w, 3), np.uint8), np.zeros((h, w), np.float32),
+                             np.zeros((h, w), np.int32), np.zeros((h, w), bool), camera, T_target.copy(),
+                             T_target.copy(), np.zeros(6), 0.0)
+
+
+def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibration, camera: Camera, *,
+            renderer: SceneRenderer | None = None, checker: motion.CollisionChecker | None = None,
+            seed: int = 0) -> Exploration:
+    """Visit the six exploration poses (``data`` is advanced in place; the arms end at views 2 and 5).
+
+    camera: wrist intrinsics of the captures (e.g. ``Camera.d405(320, 240)``); seed: IK seeds.
+    """
+    t0 = time.perf_counter()
+    renderer = SceneRenderer(ts.scene) if renderer is None else renderer
+    checker = motion.CollisionChecker(ts.scene) if checker is None else checker
+    poses, arms = exploration_poses()
+    # start IK at the nominal solutions: the believed calibration is close to it, and a far IK branch
+    # (forearm rolled by pi) would sweep the arm through the scene
+    q_nominal, _ = exploration_joints()
+    q_true = np.zeros((6, 6))
+    ok = np.zeros(6, bool)
+    for arm in sorted(set(arms)):
+        idx = [i for i, a in enumerate(arms) if a == arm]
+        q_cmd, reach, _, _ = robot.camera_ik(calib, arm, poses[idx], seed=seed, q_init=q_nominal[idx],
+                                             local=True)
+        q_true[idx] = robot.true_joints(calib, arm, q_cmd)
+        ok[idx] = reach
+    views: list = [None] * 6
+    reached = np.zeros(6, bool)
+    sim_s = 0.0
+    for pair in PAIRS:
+        goals = {arms[v]: q_true[v] for v in pair if ok[v]}
+        plans = robot.plan_moves(checker, data, goals) if goals else {}
+        go = {a: p.path for a, p in plans.items() if p.valid}
+        if go:
+            sim_s += robot.drive(task, ts, data, go)
+        for v in pair:
+            if arms[v] in go:
+                views[v] = robot.capture(renderer, task, ts, data, calib, arms[v], camera)
+                reached[v] = True
+            else:
+                views[v] = _empty(arms[v], camera, poses[v])
+    return Exploration(tuple(views), tuple(arms), reached, poses, sim_s, time.perf_counter() - t0)

@@ -1,0 +1,388 @@
+"""The whole active-vision loop (§III-B and §III-C) on the simulated ALOHA: ``plan_view`` runs
+
+    1 exploration (six views, both arms)          5 candidates (hemisphere, IK-feasible set V of eq. 1)
+    2 role assignment (observer / actor)          6 initialisation (render all, match-score, best k)
+    3 sparse-view 3DGS from the observer's views  7 refinement (eq. 7 on SE(3), k starts in parallel)
+    4 object centre (box of object Gaussians)     8 move the observer there and capture the real view
+
+and returns a ``ViewPlan`` holding every intermediate and each stage's wall time (the paper's Table III).
+
+Image windows.  The D405-like wrist camera sees the whole workspace (87 deg); a task object covers about
+50 x 60 of 320 x 240 pixels.  Reconstruction, candidate renders and eq. 7 therefore work on fixed-size
+windows of the full-resolution image (``PipelineConfig.window``; the camera of a window is the same
+pinhole with a shifted principal point, ``Camera.crop``): per exploration view a window around the
+object's segmentation centroid, and for virtual views the centre window (every candidate looks at the
+object centre), which also keeps the lower image where the gripper appears, so eq. 7's gripper term acts.
+The demonstration image is used through the same centre window.
+
+Frames.  Everything is in the robot (world) frame as the robot believes it (reported poses with
+calibration noise).  With ``FitConfig.refine_poses`` off (the default, see ``splat.fit``) the
+reconstruction frame is the robot frame; otherwise the fit's Umeyama similarity maps between them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from obact_jax.active import robot
+from obact_jax.active.candidates import CandidateConfig, Candidates, filter_feasible, hemisphere_candidates
+from obact_jax.active.explore import Exploration, explore
+from obact_jax.active.refine import RefineConfig, RefineResult, refine_views
+from obact_jax.active.roles import RoleAssignment, assign_roles
+from obact_jax.active.score import CandidateScores, score_candidates
+from obact_jax.geometry import SE3, Camera
+from obact_jax.sim import ik, motion, noise
+from obact_jax.sim.render import SceneRenderer, gripper_mask
+from obact_jax.sim.tasks.base import CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG, Task, TaskScene
+from obact_jax.splat import render
+from obact_jax.splat.fit import FitConfig, FitResult, fit_gaussians, heldout_psnr
+from obact_jax.vision import SiftMatcher
+
+STAGES = ("exploration", "roles", "reconstruction", "centre", "candidates", "initialisation", "refinement", "move")
+# The paper's Table III (RTX 4080, seconds): InstantSplat init 20 + 3DGS training 23, view init 3,
+# differentiable rendering 12.
+PAPER_TABLE_III = {"reconstruction": 43.0, "initialisation": 3.0, "refinement": 12.0}
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """Static settings of ``plan_view`` (hashable).
+
+    window: (width, height) of the image windows (see the module docstring); fit / refine: the
+    reconstruction and eq.-7 settings; candidates: the hemisphere grid; candidate_ik: IK used for the
+    feasible set (believed calibration); top_k: refinement starts; max_features: SIFT keypoints per image
+    when scoring candidates; render_batch: candidate renders per jitted call.
+    """
+
+    window: tuple[int, int] = (112, 84)
+    fit: FitConfig = FitConfig(num_gaussians=4000, steps=30, tile_capacity=1024)
+    candidates: CandidateConfig = CandidateConfig()
+    candidate_ik: ik.IKConfig = ik.IKConfig(n_seeds=16, n_iters=60, pos_tol=CAMERA_POS_TOL,
+                                            rot_tol_deg=CAMERA_ROT_TOL_DEG)
+    top_k: int = 2
+    max_features: int = 500
+    refine: RefineConfig = RefineConfig(steps=30, tile_capacity=1024)
+    render_batch: int = 24
+    tile_capacity: int = 1024
+
+    def __post_init__(self):
+        w, h = self.window
+        if not (isinstance(w, int) and isinstance(h, int) and w >= 16 and h >= 16):
+            raise ValueError(f"window must be two ints >= 16, got {self.window}")
+        if self.top_k < 1 or self.render_batch < 1 or self.max_features < 8:
+            raise ValueError("top_k and render_batch must be >= 1 and max_features >= 8")
+
+    @staticmethod
+    def fast() -> "PipelineConfig":
+        """A cheap preset for tests and quick looks: fewer Gaussians, steps and candidates."""
+        return PipelineConfig(
+            window=(96, 72), fit=FitConfig(num_gaussians=2500, steps=15, tile_capacity=1024),
+            candidates=CandidateConfig(radii=(0.28, 0.36), elevations_deg=(25.0, 40.0, 55.0),
+                                       azimuths_deg=tuple(float(a) for a in range(0, 360, 30))),
+            top_k=1, refine=RefineConfig(steps=12, tile_capacity=1024), render_batch=24)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ViewPlan:
+    """Everything ``plan_view`` computed (host arrays; poses (4, 4) robot frame, OpenCV cameras).
+
+    valid / reason: whether a view was reached, else why not ('' when valid); observer / actor: arms;
+    exploration, roles: stages 1-2; fit: FitResult (None if not reached); heldout_psnr: dB on an actor
+    view inside the reconstructed region (nan if none); centre: (3,) object centre; candidates,
+    scores: stages 5-6; refine: RefineResult; T_world_cam_init / _refined / _goal: the best candidate,
+    the refined view, and the view finally driven to (a fallback when the refined one is unreachable);
+    goal_source: 'refined', 'refined-start<k>', 'candidate<i>' or ''; moved: the observer was driven
+    (``data`` advanced); reached: Observation there (None if not moved); work_camera: the centre
+    window's camera; demo_window / demo_window_mask / grip_mask: eq. 7 inputs; renders: name -> (rgb,
+    object mask) of the 3DGS at the initial and refined views; timings: stage -> wall seconds
+    (exploration also as simulated seconds in ``exploration_sim_s``); compile_note: first-call JIT
+    compiles are inside the timings of the first plan in a process.
+    """
+
+    valid: bool
+    reason: str
+    observer: str
+    actor: str
+    exploration: Exploration
+    roles: RoleAssignment
+    fit: FitResult | None = None
+    heldout_psnr: float = float("nan")
+    centre: np.ndarray | None = None
+    candidates: Candidates | None = None
+    scores: CandidateScores | None = None
+    refine: RefineResult | None = None
+    T_world_cam_init: np.ndarray | None = None
+    T_world_cam_refined: np.ndarray | None = None
+    T_world_cam_goal: np.ndarray | None = None
+    goal_source: str = ""
+    moved: bool = False
+    reached: robot.Observation | None = None
+    work_camera: Camera | None = None
+    demo_window: np.ndarray | None = None
+    demo_window_mask: np.ndarray | None = None
+    grip_mask: np.ndarray | None = None
+    renders: dict = dataclasses.field(default_factory=dict)
+    timings: dict = dataclasses.field(default_factory=dict)
+    exploration_sim_s: float = 0.0
+
+    @property
+    def compute_seconds(self) -> float:
+        """Wall time of stages 2-7 (the computation; exploration and moving are robot time)."""
+        return float(sum(self.timings.get(k, 0.0) for k in STAGES[1:-1]))
+
+    def best_exploration_view(self) -> int:
+        """Index (0-5) of the observer's exploration view with the highest match score."""
+        idx = self.exploration.of_arm(self.observer)
+        s = np.asarray(self.roles.view_scores[self.observer])
+        return idx[int(np.argmax(s))]
+
+
+# ---------------------------------------------------------------------------------------------- windows
+def centre_window(camera: Camera, size: tuple[int, int]) -> tuple[int, int]:
+    """Top-left corner (x0, y0) of the centred window of ``size`` = (w, h)."""
+    w, h = size
+    if w > camera.width or h > camera.height:
+        raise ValueError(f"window {size} is larger than the {camera.width}x{camera.height} image")
+    return (camera.width - w) // 2, (camera.height - h) // 2
+
+
+def object_window(mask: np.ndarray, size: tuple[int, int]) -> tuple[int, int]:
+    """Top-left corner of the window of ``size`` centred on the mask centroid, clamped inside the image
+    (the image centre when the mask is empty)."""
+    H, W = mask.shape
+    w, h = size
+    ys, xs = np.nonzero(mask)
+    cx, cy = (xs.mean(), ys.mean()) if xs.size else (W / 2.0, H / 2.0)
+    x0 = int(np.clip(round(cx - w / 2.0), 0, W - w))
+    y0 = int(np.clip(round(cy - h / 2.0), 0, H - h))
+    return x0, y0
+
+
+def _cut(a: np.ndarray, x0: int, y0: int, size: tuple[int, int]) -> np.ndarray:
+    return a[y0:y0 + size[1], x0:x0 + size[0]]
+
+
+def _stack_cameras(cams: list[Camera]) -> Camera:
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]), *cams)
+
+
+def demo_window(demo: robot.Observation, size: tuple[int, int]):
+    """(rgb float32 (h, w, 3) in [0, 1], object mask (h, w) bool, window camera) of the demo's centre window."""
+    x0, y0 = centre_window(demo.camera, size)
+    rgb = _cut(demo.rgb, x0, y0, size).astype(np.float32) / 255.0
+    return rgb, _cut(demo.obj_mask, x0, y0, size), demo.camera.crop(x0, y0, *size)
+
+
+# ---------------------------------------------------------------------------------------------- stages
+def reconstruct(key, views: list, config: PipelineConfig) -> FitResult:
+    """Stage 3: the sparse-view fit on object windows of ``views`` (robot.Observations, V >= 1);
+    the object label (channel 0) comes from the segmentation."""
+    imgs, deps, labs, cams = [], [], [], []
+    for v in views:
+        x0, y0 = object_window(v.obj_mask, config.window)
+        imgs.append(_cut(v.rgb, x0, y0, config.window))
+        deps.append(_cut(v.depth, x0, y0, config.window))
+        labs.append(_cut(v.obj_mask, x0, y0, config.window).astype(np.float32)[..., None])
+        cams.append(v.camera.crop(x0, y0, *config.window))
+    T = robot.to_se3(np.stack([v.T_world_cam_reported for v in views]))
+    return fit_gaussians(key, np.stack(imgs), np.stack(deps), T, _stack_cameras(cams), np.stack(labs), config.fit)
+
+
+def object_centre(fit: FitResult, min_opacity: float = 0.3):
+    """Stage 4: centre (3,) of the axis-aligned box of the object-labelled, visible Gaussians (robot
+    frame), and whether any exist."""
+    g = fit.gaussians
+    lab = np.asarray(g.features[:, 0]) > 0.5
+    op = 1.0 / (1.0 + np.exp(-np.asarray(g.opacity_logits)))
+    sel = lab & (op > min_opacity)
+    if not sel.any():
+        return np.zeros(3), False
+    pts = np.asarray(fit.T_robot_recon.apply(jnp.asarray(g.means[sel])), np.float64)
+    return 0.5 * (pts.min(0) + pts.max(0)), True
+
+
+def _to_recon(fit: FitResult, T_robot_cam: np.ndarray) -> SE3:
+    return fit.T_robot_recon.inverse().transform_pose(robot.to_se3(T_robot_cam))
+
+
+def _render_view(fit: FitResult, camera: Camera, T_robot_cam: np.ndarray, tile_capacity: int):
+    out = render(fit.gaussians, camera, _to_recon(fit, T_robot_cam).inverse(), tile_capacity=tile_capacity)
+    return np.clip(np.asarray(out.rgb), 0, 1), np.asarray(out.features[..., 0]) > 0.5
+
+
+def _feasible_fn(calib, arm, checker, data, config: PipelineConfig):
+    """T_world_cam SE3 (B,) -> (B,) bool: believed-IK reachable and collision-free for ``arm``."""
+    adr = checker.scene.arm_qpos_adr[arm]
+
+    def fn(T: SE3):
+        M = robot.to_matrix(T)
+        q, ok, _, _ = robot.camera_ik(calib, arm, M, config=config.candidate_ik)
+        qt = robot.true_joints(calib, arm, q)
+        out = np.zeros(len(M), bool)
+        qpos = data.qpos.copy()
+        for i in np.nonzero(ok)[0]:
+            qpos[adr] = qt[i]
+            out[i] = not checker.in_collision(qpos)
+        return out
+
+    return fn
+
+
+def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibration, demo: robot.Observation, *,
+              exploration: Exploration | None = None, roles: RoleAssignment | None = None,
+              force_actor: str | None = None, config: PipelineConfig = PipelineConfig(),
+              renderer: SceneRenderer | None = None, checker: motion.CollisionChecker | None = None, seed: int = 0,
+              progress: Callable[[str], None] | None = None) -> ViewPlan:
+    """Stages 1-8 for the current scene in ``data`` (advanced in place by the robot's motions).
+
+    demo: the demonstration capture at v*_demo (its rgb, obj_mask and camera are used);
+    exploration / roles: reuse stages 1-2 when given; force_actor: fix the actor (tasks whose tool is
+    already in one gripper); progress: called with a short message as each stage starts.
+    Degenerate cases (nothing seen, no matches, no feasible candidate, unreachable goal) give
+    ``valid=False`` with a reason; nothing raises for them and no pose is NaN.
+    """
+    say = progress or (lambda msg: None)
+    renderer = SceneRenderer(ts.scene) if renderer is None else renderer
+    checker = motion.CollisionChecker(ts.scene) if checker is None else checker
+    timings: dict[str, float] = {}
+    key = jax.random.PRNGKey(seed)
+
+    def clock(name, t0):
+        timings[name] = time.perf_counter() - t0
+
+    # 1. exploration
+    t0 = time.perf_counter()
+    if exploration is None:
+        say("exploring: six views, two at a time")
+        exploration = explore(task, ts, data, calib, demo.camera, renderer=renderer, checker=checker, seed=seed)
+    clock("exploration", t0)
+    # 2. roles
+    say("assigning observer and actor")
+    t0 = time.perf_counter()
+    if roles is None:
+        arms = tuple(dict.fromkeys(exploration.arms))
+        roles = assign_roles(demo.rgb, demo.obj_mask, {a: exploration.images(a) for a in arms},
+                             {a: exploration.masks(a) for a in arms})
+    if force_actor is not None and roles.actor != force_actor:
+        roles = dataclasses.replace(roles, actor=force_actor, observer=roles.observer if roles.observer != force_actor
+                                    else roles.actor)
+    clock("roles", t0)
+    observer, actor = roles.observer, roles.actor
+    base = dict(observer=observer, actor=actor, exploration=exploration, roles=roles, timings=timings,
+                exploration_sim_s=exploration.sim_seconds)
+    idx = [i for i in exploration.of_arm(observer) if exploration.reached[i] and exploration.views[i].obj_mask.any()]
+    if not idx:
+        return ViewPlan(False, "the observer saw the object in none of its exploration views", **base)
+    # 3. reconstruction
+    say(f"reconstructing from {len(idx)} observer views")
+    t0 = time.perf_counter()
+    # always three views, so the fit compiles once: a missing view is replaced by the observer's best one
+    # (counted twice; the paper's setting always has three)
+    best_first = sorted(idx, key=lambda i: -float(np.asarray(roles.view_scores[observer])[
+        exploration.of_arm(observer).index(i)]))
+    views = [exploration.views[i] for i in idx] + [exploration.views[best_first[0]]] * (3 - len(idx))
+    fit = fit_gaussians_views = reconstruct(key, views[:max(3, len(idx))], config)
+    jax.block_until_ready(fit.losses)
+    clock("reconstruction", t0)
+    base["fit"] = fit
+    psnr = float("nan")
+    held = [i for i in exploration.of_arm(actor) if exploration.reached[i] and exploration.views[i].obj_mask.any()]
+    if held:
+        v = exploration.views[held[0]]
+        x0, y0 = object_window(v.obj_mask, config.window)
+        cam = v.camera.crop(x0, y0, *config.window)
+        out = render(fit.gaussians, cam, _to_recon(fit, v.T_world_cam_reported).inverse(),
+                     tile_capacity=config.tile_capacity)
+        covered = np.asarray(out.alpha) > 0.5
+        if covered.any():
+            psnr = float(heldout_psnr(fit_gaussians_views, cam, _cut(v.rgb, x0, y0, config.window),
+                                      robot.to_se3(v.T_world_cam_reported), mask=jnp.asarray(covered),
+                                      tile_capacity=config.tile_capacity))
+    base["heldout_psnr"] = psnr
+    if not bool(fit.valid):
+        return ViewPlan(False, "the reconstruction failed (non-finite loss or ill-posed alignment)", **base)
+    # 4. centre
+    t0 = time.perf_counter()
+    centre, ok = object_centre(fit)
+    clock("centre", t0)
+    base["centre"] = centre
+    if not ok:
+        return ViewPlan(False, "no object Gaussians in the reconstruction (empty object mask)", **base)
+    # 5. candidates
+    say("sampling candidate views and checking reachability")
+    t0 = time.perf_counter()
+    feasible = _feasible_fn(calib, observer, checker, data, config)
+    cands = filter_feasible(hemisphere_candidates(centre, config.candidates), feasible)
+    clock("candidates", t0)
+    base["candidates"] = cands
+    if cands.num_feasible == 0:
+        return ViewPlan(False, "no feasible candidate view", **base)
+    # 6. initialisation
+    x0, y0 = centre_window(demo.camera, config.window)
+    work = demo.camera.crop(x0, y0, *config.window)
+    d_rgb, d_mask, _ = demo_window(demo, config.window)
+    grip = gripper_mask(renderer, observer, intrinsics=work)
+    base.update(work_camera=work, demo_window=d_rgb, demo_window_mask=d_mask, grip_mask=grip)
+    say(f"rendering and scoring {cands.num_feasible} feasible candidates")
+    t0 = time.perf_counter()
+    cands_recon = dataclasses.replace(cands, T_world_cam=_to_recon(fit, robot.to_matrix(cands.T_world_cam)))
+    scores = score_candidates(fit.gaussians, work, cands_recon, d_rgb, d_mask,
+                              matcher=SiftMatcher(max_features=config.max_features), batch_size=config.render_batch,
+                              tile_capacity=config.tile_capacity)
+    clock("initialisation", t0)
+    base["scores"] = scores
+    if not scores.valid:
+        return ViewPlan(False, scores.reason, **base)
+    top = scores.top_k(config.top_k)
+    T_init = robot.to_matrix(cands.T_world_cam)[top[0]]
+    base["T_world_cam_init"] = T_init
+    # 7. refinement (in the reconstruction frame; feasibility judged in the robot frame)
+    say(f"refining the best {len(top)} views by gradient descent (eq. 7)")
+    t0 = time.perf_counter()
+    starts = _to_recon(fit, robot.to_matrix(cands.T_world_cam)[top])
+
+    def feasible_recon(T_recon: SE3):
+        return feasible(fit.T_robot_recon.transform_pose(T_recon))
+
+    ref = refine_views(fit.gaussians, work, starts, d_rgb, d_mask, grip, config=config.refine,
+                       feasible_fn=feasible_recon)
+    clock("refinement", t0)
+    T_ref = robot.to_matrix(fit.T_robot_recon.transform_pose(ref.pose))
+    base.update(refine=ref, T_world_cam_refined=T_ref)
+    base["renders"] = {"initial": _render_view(fit, work, T_init, config.tile_capacity),
+                       "refined": _render_view(fit, work, T_ref, config.tile_capacity)}
+    # 8. move: the refined view, else the other refined starts, else the scored candidates in order
+    say("moving the observer")
+    t0 = time.perf_counter()
+    goals = [("refined", T_ref)] if ref.valid else []
+    fin = robot.to_matrix(fit.T_robot_recon.transform_pose(ref.final_poses))
+    for k in np.argsort(ref.final_losses):
+        if int(k) != ref.start:
+            goals.append((f"refined-start{int(k)}", fin[int(k)]))
+    allc = robot.to_matrix(cands.T_world_cam)
+    goals += [(f"candidate{int(i)}", allc[int(i)]) for i in scores.top_k(8)]
+    q_now = data.qpos[ts.scene.arm_qpos_adr[observer]].copy()
+    reached = None
+    for source, T_goal in goals:
+        q_cmd, ok, _, _ = robot.camera_ik(calib, observer, T_goal[None], seed=seed, q_init=q_now[None])
+        if not ok[0]:
+            continue
+        plan = robot.plan_moves(checker, data, {observer: robot.true_joints(calib, observer, q_cmd[0])})[observer]
+        if not plan.valid:
+            continue
+        robot.drive(task, ts, data, {observer: plan.path})
+        reached = robot.capture(renderer, task, ts, data, calib, observer, demo.camera)
+        base.update(T_world_cam_goal=T_goal, goal_source=source, moved=True, reached=reached)
+        break
+    clock("move", t0)
+    if reached is None:
+        return ViewPlan(False, "no refined or candidate view could be reached without collision", **base)
+    reason = "" if ref.valid else f"refinement invalid ({ref.reason}); moved to {base['goal_source']}"
+    return ViewPlan(ref.valid or reached is not None, reason, **base)

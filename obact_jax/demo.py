@@ -1,0 +1,147 @@
+"""``obact demo``: the whole active-vision loop on an embedded scene (Pick Mug with an occluder).
+
+Records the demonstration view, runs ``active.pipeline.plan_view`` (stages 1-8) with a progress line
+per stage, writes PNGs of every stage and a ``summary.json`` into the output folder, and prints the
+stage timing table next to the paper's Table III and the key-part visibility at the best exploration
+view versus at the reached view.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+
+import cv2
+import jax
+import numpy as np
+
+from obact_jax._io import atomic_write_bytes
+from obact_jax.active import robot
+from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, ViewPlan, plan_view
+from obact_jax.geometry import Camera
+from obact_jax.sim import motion, noise
+from obact_jax.sim.render import SceneRenderer
+from obact_jax.sim.tasks import get_task
+from obact_jax.sim.tasks.base import TaskConfig
+
+DEFAULT_TASK = "pick_mug"
+DEFAULT_SEED = 0
+CAPTURE = (320, 240)
+
+
+def record_demo_view(task, ts, state, calib, renderer, camera: Camera) -> robot.Observation:
+    """The demonstration image: the observer's wrist camera at v*_demo (believed IK) in the reset scene."""
+    data = task.reset(ts, state)
+    T_world_cam = state.T_world_obj @ task.demo_view(state.demo_mirror)
+    q_cmd, _, _, _ = robot.camera_ik(calib, state.observer, T_world_cam[None])
+    task.place_arm(ts, data, state.observer, robot.true_joints(calib, state.observer, q_cmd[0]))
+    return robot.capture(renderer, task, ts, data, calib, state.observer, camera)
+
+
+def _png(path: str, rgb: np.ndarray) -> None:
+    img = rgb if rgb.dtype == np.uint8 else (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
+    if not ok:
+        raise RuntimeError(f"could not encode {path}")
+    atomic_write_bytes(path, buf.tobytes())
+
+
+def _overlay(rgb: np.ndarray, grip: np.ndarray, obj: np.ndarray | None = None) -> np.ndarray:
+    """Render with the gripper mask tinted red (and the object mask outlined green)."""
+    out = np.clip(rgb, 0, 1).copy()
+    g = np.clip(grip, 0, 1)[..., None]
+    out = out * (1 - 0.5 * g) + 0.5 * g * np.array([1.0, 0.1, 0.1])
+    if obj is not None and obj.any():
+        edge = obj & ~cv2.erode(obj.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        out[edge] = (0.1, 1.0, 0.2)
+    return out
+
+
+def write_pictures(out: str, demo: robot.Observation, plan: ViewPlan) -> list[str]:
+    """PNGs of every stage; returns their names."""
+    names = []
+
+    def put(name, img):
+        _png(os.path.join(out, name), img)
+        names.append(name)
+
+    put("demo.png", demo.rgb)
+    if plan.demo_window is not None:
+        put("demo_window.png", plan.demo_window)
+    for i, v in enumerate(plan.exploration.views):
+        role = "observer" if v.arm == plan.observer else "actor"
+        put(f"explore_{i}_{v.arm}_{role}.png", v.rgb)
+    for k, (rgb, m) in plan.renders.items():
+        put(f"3dgs_{k}.png", _overlay(rgb, plan.grip_mask, m))
+    if plan.reached is not None:
+        put("reached.png", plan.reached.rgb)
+    return names
+
+
+def timing_table(plan: ViewPlan) -> str:
+    rows = ["| stage | this run (s) | paper Table III (s, RTX 4080) |", "|---|---:|---:|"]
+    for s in STAGES:
+        if s in plan.timings:
+            extra = f" (simulated {plan.exploration_sim_s:.1f} s of motion)" if s == "exploration" else ""
+            paper = PAPER_TABLE_III.get(s)
+            rows.append(f"| {s}{extra} | {plan.timings[s]:.1f} | {'' if paper is None else f'{paper:.0f}'} |")
+    rows.append(f"| **compute (stages 2-7)** | **{plan.compute_seconds:.1f}** | **{sum(PAPER_TABLE_III.values()):.0f}** |")
+    return "\n".join(rows)
+
+
+def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: int = DEFAULT_SEED,
+             occluders: bool = True, config: PipelineConfig = PipelineConfig(), stream=sys.stderr) -> dict:
+    """Run the demo and write its outputs into ``out``; returns the summary dict (also summary.json)."""
+    t_start = time.perf_counter()
+
+    def say(msg):
+        print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", file=stream, flush=True)
+
+    os.makedirs(out, exist_ok=True)
+    say(f"building {task_name} (occluders {'on' if occluders else 'off'}), seed {seed}")
+    task = get_task(task_name)
+    cfg = TaskConfig(occluders=occluders)
+    ts = task.build(cfg)
+    state = task.randomise(seed, cfg)
+    calib = noise.sample_calibration(jax.random.PRNGKey(seed))
+    renderer = SceneRenderer(ts.scene)
+    checker = motion.CollisionChecker(ts.scene)
+    camera = Camera.d405(*CAPTURE)
+    say("recording the demonstration view v*_demo")
+    demo = record_demo_view(task, ts, state, calib, renderer, camera)
+    data = task.reset(ts, state)
+    plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=checker, seed=seed,
+                     progress=say)
+    say("writing pictures")
+    pictures = write_pictures(out, demo, plan)
+    best = plan.best_exploration_view()
+    vis_best = plan.exploration.views[best].key_visibility
+    vis_max = max(plan.exploration.views[i].key_visibility for i in plan.exploration.of_arm(plan.observer))
+    vis_reached = plan.reached.key_visibility if plan.reached is not None else float("nan")
+    summary = {
+        "task": task_name, "seed": seed, "occluders": occluders, "valid": plan.valid, "reason": plan.reason,
+        "observer": plan.observer, "actor": plan.actor, "task_observer": state.observer,
+        "timings_s": plan.timings, "compute_s": plan.compute_seconds, "exploration_sim_s": plan.exploration_sim_s,
+        "heldout_psnr_db": plan.heldout_psnr, "feasible_candidates": None if plan.candidates is None
+        else plan.candidates.num_feasible, "candidates": None if plan.candidates is None else plan.candidates.count,
+        "refine_initial_losses": None if plan.refine is None else plan.refine.initial_losses.tolist(),
+        "refine_final_losses": None if plan.refine is None else plan.refine.final_losses.tolist(),
+        "goal_source": plan.goal_source, "key_visibility": {
+            "best_exploration_view": {"index": best, "visibility": vis_best},
+            "max_over_observer_views": vis_max, "reached_view": vis_reached},
+        "pictures": pictures, "wall_s": time.perf_counter() - t_start,
+    }
+    atomic_write_bytes(os.path.join(out, "summary.json"),
+                       json.dumps(summary, indent=2, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+                       .encode())
+    print(timing_table(plan))
+    print()
+    fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:.0f} %"  # noqa: E731
+    print(f"observer: {plan.observer}, actor: {plan.actor}; plan {'valid' if plan.valid else 'INVALID: ' + plan.reason}")
+    print(f"key-part visibility: best exploration view (#{best}, by match score) {fmt(vis_best)}, "
+          f"reached view {fmt(vis_reached)} (best of the observer's three: {fmt(vis_max)})")
+    print(f"held-out PSNR {plan.heldout_psnr:.1f} dB; outputs in {os.path.abspath(out)}")
+    return summary

@@ -1,0 +1,127 @@
+"""The active-vision loop: image windows, per-view crop cameras in the fit, degenerate plans, and the whole
+of ``plan_view`` on Pick Mug (one scene in the default suite; the 20-scene acceptance rates are slow tests,
+also measured by benchmarks/bench_pipeline.py)."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from obact_jax.active import robot  # noqa: E402
+from obact_jax.active.explore import Exploration  # noqa: E402
+from obact_jax.active.pipeline import PipelineConfig, centre_window, object_window, plan_view  # noqa: E402
+from obact_jax.active.roles import RoleAssignment  # noqa: E402
+from obact_jax.geometry import Camera, project  # noqa: E402
+from obact_jax.geometry.se3 import SE3  # noqa: E402
+from obact_jax.splat.fit import init_from_rgbd  # noqa: E402
+
+CAM = Camera.d405(320, 240)
+
+
+def test_crop_camera_projects_like_the_full_image():
+    pts = jnp.array([[0.02, -0.01, 0.3], [-0.05, 0.04, 0.5], [0.0, 0.0, 0.4]])
+    crop = CAM.crop(100, 60, 96, 72)
+    assert (crop.width, crop.height) == (96, 72)
+    uv_full, _, _ = project(CAM, pts)
+    uv_crop, _, _ = project(crop, pts)
+    np.testing.assert_allclose(np.asarray(uv_crop), np.asarray(uv_full) - np.array([100, 60]), atol=1e-4)
+    with pytest.raises(ValueError, match="crop window"):
+        CAM.crop(300, 0, 96, 72)
+    with pytest.raises(ValueError, match="positive"):
+        CAM.crop(0, 0, 0, 72)
+
+
+def test_windows_centre_on_the_object_and_stay_inside():
+    assert centre_window(CAM, (112, 84)) == (104, 78)
+    m = np.zeros((240, 320), bool)
+    m[100:120, 200:230] = True
+    x0, y0 = object_window(m, (96, 72))
+    assert abs((x0 + 48) - 214.5) <= 1 and abs((y0 + 36) - 109.5) <= 1
+    m[:] = False
+    m[0:5, 315:320] = True  # a corner: the window is clamped inside the image
+    assert object_window(m, (96, 72)) == (320 - 96, 0)
+    assert object_window(np.zeros((240, 320), bool), (96, 72)) == (112, 84)  # empty: image centre
+
+
+def test_fit_init_with_per_view_crop_cameras_lifts_the_right_points():
+    # a tilted plane seen by one camera: the window's crop camera must lift the window's pixels onto it
+    rng = np.random.default_rng(0)
+    u, v = np.meshgrid(np.arange(320) + 0.5, np.arange(240) + 0.5)
+    depth = (0.4 + 0.0005 * (u - 160) + 0.0003 * (v - 120)).astype(np.float32)
+    img = rng.random((240, 320, 3)).astype(np.float32)
+    x0, y0, w, h = 150, 90, 64, 48
+    crops = [(0, 0), (x0, y0)]
+    cams = [CAM.crop(a, b, w, h) for a, b in crops]
+    batched = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]), *cams)
+    imgs = np.stack([img[b:b + h, a:a + w] for a, b in crops])
+    deps = np.stack([depth[b:b + h, a:a + w] for a, b in crops])
+    T = SE3.identity((2,), jnp.float32)
+    g = init_from_rgbd(jax.random.PRNGKey(0), imgs, deps, T, batched, num_gaussians=500)
+    # every Gaussian projects (full camera) onto a pixel whose depth equals its z
+    uv, z, _ = project(CAM, g.means)
+    uv, z = np.asarray(uv), np.asarray(z)
+    col, row = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    inside_a = (col < w) & (row < h)
+    inside_b = (col >= x0) & (col < x0 + w) & (row >= y0) & (row < y0 + h)
+    assert np.all(inside_a | inside_b)
+    assert inside_b.sum() > 100 and inside_a.sum() > 100  # both windows contributed
+    np.testing.assert_allclose(z, depth[row, col], atol=2e-3)
+    with pytest.raises(ValueError, match="one per view"):
+        init_from_rgbd(jax.random.PRNGKey(0), imgs[:1], deps[:1], SE3.identity((1,), jnp.float32), batched,
+                       num_gaussians=100)
+
+
+@pytest.fixture(scope="module")
+def mug():
+    from obact_jax.sim import noise
+    from obact_jax.sim.tasks import TaskConfig, get_task
+    task = get_task("pick_mug")
+    cfg = TaskConfig(occluders=True)
+    ts = task.build(cfg)
+    return task, ts, cfg, noise.perfect_calibration()
+
+
+def _blank_observation(arm: str) -> robot.Observation:
+    z = np.zeros((240, 320))
+    return robot.Observation(arm, np.zeros((240, 320, 3), np.uint8), z.astype(np.float32), z.astype(np.int32),
+                             z.astype(bool), CAM, np.eye(4), np.eye(4), np.zeros(6), 0.0)
+
+
+def test_plan_without_any_object_view_is_invalid_with_a_reason(mug):
+    task, ts, cfg, calib = mug
+    state = task.randomise(0, cfg)
+    data = task.reset(ts, state)
+    arms = ("left",) * 3 + ("right",) * 3
+    expl = Exploration(tuple(_blank_observation(a) for a in arms), arms, np.ones(6, bool), np.tile(np.eye(4), (6, 1, 1)),
+                       0.0, 0.0)
+    roles = RoleAssignment("left", "right", {"left": np.zeros(3), "right": np.zeros(3)}, {"left": 0.0, "right": 0.0},
+                           False, "no matches")
+    demo = _blank_observation("left")
+    plan = plan_view(task, ts, data, calib, demo, exploration=expl, roles=roles, config=PipelineConfig.fast())
+    assert not plan.valid and "none of its exploration views" in plan.reason
+    assert plan.reached is None and not plan.moved
+
+
+def test_plan_view_end_to_end_on_pick_mug(mug):
+    """Stages 1-8 on one occluded scene: a valid plan, lower eq.-7 loss after refinement, a reached view
+    that shows the key part, finite numbers everywhere."""
+    from obact_jax.demo import record_demo_view
+    from obact_jax.sim.render import SceneRenderer
+    task, ts, cfg, calib = mug
+    state = task.randomise(0, cfg)
+    renderer = SceneRenderer(ts.scene)
+    demo = record_demo_view(task, ts, state, calib, renderer, CAM)
+    assert demo.obj_mask.sum() > 500
+    data = task.reset(ts, state)
+    plan = plan_view(task, ts, data, calib, demo, config=PipelineConfig.fast(), renderer=renderer)
+    assert plan.valid, plan.reason
+    assert plan.moved and plan.reached is not None
+    assert plan.refine.loss <= plan.refine.initial_losses[plan.refine.start] + 1e-6
+    assert np.isfinite(plan.heldout_psnr) and plan.heldout_psnr > 10.0
+    assert np.all(np.isfinite(plan.T_world_cam_goal))
+    assert plan.reached.key_visibility > 0.3
+    assert set(plan.timings) >= {"exploration", "roles", "reconstruction", "initialisation", "refinement", "move"}
