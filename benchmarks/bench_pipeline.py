@@ -17,7 +17,6 @@ Every scene's record is kept in the JSON (``scenes``).
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
@@ -35,30 +34,8 @@ from obact_jax.geometry import Camera  # noqa: E402
 from obact_jax.sim import motion, noise  # noqa: E402
 from obact_jax.sim.render import SceneRenderer  # noqa: E402
 from obact_jax.sim.tasks import get_task  # noqa: E402
-from obact_jax.sim.tasks import _common as C  # noqa: E402
-from obact_jax.sim.tasks.base import TaskConfig, exploration_poses  # noqa: E402
-
-
-def demo_view_error(task, T_world_obj: np.ndarray, T_world_cam: np.ndarray) -> tuple[float, float]:
-    """(metres, degrees) from a camera pose to the nearer of the two mirror v*_demo, object frame."""
-    T_obj_cam = C.inv(T_world_obj) @ T_world_cam
-    best = (math.inf, math.inf)
-    for mirror in (False, True):
-        D = task.demo_view(mirror)
-        dt = float(np.linalg.norm(T_obj_cam[:3, 3] - D[:3, 3]))
-        c = np.clip((np.trace(D[:3, :3].T @ T_obj_cam[:3, :3]) - 1) / 2, -1, 1)
-        dr = math.degrees(math.acos(c))
-        if dt + dr / 200.0 < best[0] + best[1] / 200.0:
-            best = (dt, dr)
-    return best
-
-
-def nearer_arm(task, state) -> str:
-    """The arm whose three exploration cameras are nearer (mean distance) to v*_demo's camera centre."""
-    poses, arms = exploration_poses()
-    eye = (state.T_world_obj @ task.demo_view(state.demo_mirror))[:3, 3]
-    d = {a: np.mean([np.linalg.norm(poses[i][:3, 3] - eye) for i in range(6) if arms[i] == a]) for a in set(arms)}
-    return min(d, key=d.get)
+from obact_jax.evaluate.views import demo_view_error, nearer_arm  # noqa: E402
+from obact_jax.sim.tasks.base import TaskConfig  # noqa: E402
 
 
 def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, renderer, checker) -> dict:

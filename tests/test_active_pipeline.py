@@ -125,3 +125,50 @@ def test_plan_view_end_to_end_on_pick_mug(mug):
     assert np.all(np.isfinite(plan.T_world_cam_goal))
     assert plan.reached.key_visibility > 0.3
     assert set(plan.timings) >= {"exploration", "roles", "reconstruction", "initialisation", "refinement", "move"}
+
+
+def _run_scenes(occluders: bool, n: int):
+    import jax
+    from obact_jax.demo import record_demo_view
+    from obact_jax.evaluate.views import demo_view_error, nearer_arm
+    from obact_jax.sim import motion, noise
+    from obact_jax.sim.render import SceneRenderer
+    from obact_jax.sim.tasks import TaskConfig, get_task
+    task = get_task("pick_mug")
+    ts = task.build(TaskConfig(occluders=occluders))
+    renderer, checker = SceneRenderer(ts.scene), motion.CollisionChecker(ts.scene)
+    out = []
+    for seed in range(n):
+        state = task.randomise(seed, ts.config)
+        calib = noise.sample_calibration(jax.random.PRNGKey(seed))
+        demo = record_demo_view(task, ts, state, calib, renderer, CAM)
+        data = task.reset(ts, state)
+        plan = plan_view(task, ts, data, calib, demo, renderer=renderer, checker=checker, seed=seed)
+        err = (demo_view_error(task, task.object_pose(ts, data), plan.reached.T_world_cam_true)
+               if plan.reached is not None else (np.inf, np.inf))
+        out.append(dict(plan=plan, nearer=nearer_arm(task, state), err=err,
+                        vis_best=plan.exploration.views[plan.best_exploration_view()].key_visibility,
+                        vis_reached=plan.reached.key_visibility if plan.reached is not None else 0.0))
+    return out
+
+
+@pytest.mark.slow
+def test_acceptance_occluded_reached_view_shows_more_of_the_key_part():
+    """Issue 6: with occluders, the reached view shows more of the key part than the best exploration
+    view in >= 80 % of 20 scenes; refinement never raises the loss; roles pick the nearer arm >= 90 %."""
+    res = _run_scenes(True, 20)
+    gain = np.mean([r["vis_reached"] > r["vis_best"] for r in res])
+    roles = np.mean([r["plan"].observer == r["nearer"] for r in res])
+    lowered = [r["plan"].refine.loss <= r["plan"].refine.initial_losses[r["plan"].refine.start] + 1e-6
+               for r in res if r["plan"].refine is not None]
+    assert all(lowered)
+    assert roles >= 0.9, f"observer = nearer arm in {roles:.0%}"
+    assert gain >= 0.8, f"visibility gain in {gain:.0%}"
+
+
+@pytest.mark.slow
+def test_acceptance_unoccluded_reached_view_near_the_demo_view():
+    """Issue 6: without occluders the reached view is within 10 cm / 20 deg of v*_demo in >= 80 % of 20."""
+    res = _run_scenes(False, 20)
+    ok = np.mean([r["err"][0] <= 0.10 and r["err"][1] <= 20.0 for r in res])
+    assert ok >= 0.8, f"within 10 cm / 20 deg in {ok:.0%}: {[tuple(np.round(r['err'], 3)) for r in res]}"

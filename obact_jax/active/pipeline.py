@@ -13,7 +13,7 @@ windows of the full-resolution image (``PipelineConfig.window``; the camera of a
 pinhole with a shifted principal point, ``Camera.crop``): per exploration view a window around the
 object's segmentation centroid, and for virtual views the centre window (every candidate looks at the
 object centre), which also keeps the lower image where the gripper appears, so eq. 7's gripper term acts.
-The demonstration image is used through the same centre window.
+The demonstration image is used through a window of the same size around its object.
 
 Frames.  Everything is in the robot (world) frame as the robot believes it (reported poses with
 calibration noise).  With ``FitConfig.refine_poses`` off (the default, see ``splat.fit``) the
@@ -94,8 +94,8 @@ class ViewPlan:
     """Everything ``plan_view`` computed (host arrays; poses (4, 4) robot frame, OpenCV cameras).
 
     valid / reason: whether a view was reached, else why not ('' when valid); observer / actor: arms;
-    exploration, roles: stages 1-2; fit: FitResult (None if not reached); heldout_psnr: dB on an actor
-    view inside the reconstructed region (nan if none); centre: (3,) object centre; candidates,
+    exploration, roles: stages 1-2; fit: FitResult (None if not reached); heldout_psnr: dB on the actor's
+    exploration view nearest the observer's, inside the reconstructed region (alpha > 0.5; nan if none); centre: (3,) object centre; candidates,
     scores: stages 5-6; refine: RefineResult; T_world_cam_init / _refined / _goal: the best candidate,
     the refined view, and the view finally driven to (a fallback when the refined one is unreachable);
     goal_source: 'refined', 'refined-start<k>', 'candidate<i>' or ''; moved: the observer was driven
@@ -174,8 +174,9 @@ def _stack_cameras(cams: list[Camera]) -> Camera:
 
 
 def demo_window(demo: robot.Observation, size: tuple[int, int]):
-    """(rgb float32 (h, w, 3) in [0, 1], object mask (h, w) bool, window camera) of the demo's centre window."""
-    x0, y0 = centre_window(demo.camera, size)
+    """(rgb float32 (h, w, 3) in [0, 1], object mask (h, w) bool, window camera) of the window around the
+    demo's object (matching is translation-invariant and eq. 7 re-centres, so it need not be the centre one)."""
+    x0, y0 = object_window(demo.obj_mask, size)
     rgb = _cut(demo.rgb, x0, y0, size).astype(np.float32) / 255.0
     return rgb, _cut(demo.obj_mask, x0, y0, size), demo.camera.crop(x0, y0, *size)
 
@@ -295,7 +296,12 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     psnr = float("nan")
     held = [i for i in exploration.of_arm(actor) if exploration.reached[i] and exploration.views[i].obj_mask.any()]
     if held:
-        v = exploration.views[held[0]]
+        # the actor's view nearest the observer's (60 deg from its nearest one): a novel view whose
+        # object side the observer saw at least partly
+        obs_c = np.stack([exploration.views[i].T_world_cam_reported[:3, 3] for i in idx])
+        near = min(held, key=lambda i: np.min(np.linalg.norm(obs_c - exploration.views[i].T_world_cam_reported[:3, 3],
+                                                             axis=1)))
+        v = exploration.views[near]
         x0, y0 = object_window(v.obj_mask, config.window)
         cam = v.camera.crop(x0, y0, *config.window)
         out = render(fit.gaussians, cam, _to_recon(fit, v.T_world_cam_reported).inverse(),

@@ -1,0 +1,30 @@
+"""The ``obact`` command line: subcommands and their options parse; bad options fail with a message."""
+
+import pytest
+
+from obact_jax.cli import build_parser, main
+
+
+def test_help_and_version(capsys):
+    assert main([]) == 0
+    assert "demo" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+
+
+def test_demo_and_eval_options_parse():
+    p = build_parser()
+    a = p.parse_args(["demo"])
+    assert (a.command, a.task, a.seed, a.no_occluder, a.out) == ("demo", "pick_mug", 0, False, "obact_demo")
+    a = p.parse_args(["eval", "--method", "tt", "--camera", "static,av", "--occlusion", "off,on", "--tasks", "all",
+                      "--episodes", "3", "--seed", "1"])
+    assert a.camera == ["static", "av"] and a.occlusion == ["off", "on"] and a.episodes == 3 and len(a.tasks) == 5
+
+
+def test_bad_options_fail_with_a_message(capsys):
+    with pytest.raises(SystemExit):
+        main(["demo", "--task", "juggle"])
+    assert "--task must be one of" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["eval", "--camera", "moving"])
