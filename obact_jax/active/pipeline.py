@@ -62,13 +62,20 @@ class PipelineConfig:
     """
 
     window: tuple[int, int] = (112, 84)
-    fit: FitConfig = FitConfig(num_gaussians=4000, steps=30, tile_capacity=1024)
+    # a 30-step fit wants faster scale/colour/opacity rates than 3DGS's 30k-step schedule: on Pick Mug the
+    # training-view PSNR went 23.2 -> 26.1 dB (loss 0.057 -> 0.031) with these
+    fit: FitConfig = FitConfig(num_gaussians=4000, steps=30, tile_capacity=1024, lr_log_scales=0.03, lr_sh=0.03,
+                               lr_opacity=0.1, scale_factor=0.7)
     candidates: CandidateConfig = CandidateConfig()
     candidate_ik: ik.IKConfig = ik.IKConfig(n_seeds=16, n_iters=60, pos_tol=CAMERA_POS_TOL,
                                             rot_tol_deg=CAMERA_ROT_TOL_DEG)
-    top_k: int = 2
+    # One start and small steps (at most 6 cm / 9 deg over 30 steps).  Measured on unoccluded Pick Mug: the
+    # match-score initialisation lands 4-11 cm / 13-20 deg from v*_demo, but eq. 7 with the descriptor-pyramid
+    # stand-in for DINOv2 ranks views 130 deg away higher in some scenes (Spearman rho with the true distance
+    # -0.38..0.30), so multi-start selection by loss and long refinements walked away from the demo view.
+    top_k: int = 1
     max_features: int = 500
-    refine: RefineConfig = RefineConfig(steps=30, tile_capacity=1024)
+    refine: RefineConfig = RefineConfig(steps=30, trans_scale=0.002, rot_scale=0.005, tile_capacity=1024)
     render_batch: int = 24
     tile_capacity: int = 1024
 
@@ -83,10 +90,12 @@ class PipelineConfig:
     def fast() -> "PipelineConfig":
         """A cheap preset for tests and quick looks: fewer Gaussians, steps and candidates."""
         return PipelineConfig(
-            window=(96, 72), fit=FitConfig(num_gaussians=2500, steps=15, tile_capacity=1024),
+            window=(96, 72), fit=FitConfig(num_gaussians=2500, steps=15, tile_capacity=1024, lr_log_scales=0.03,
+                                           lr_sh=0.03, lr_opacity=0.1, scale_factor=0.7),
             candidates=CandidateConfig(radii=(0.28, 0.36), elevations_deg=(25.0, 40.0, 55.0),
                                        azimuths_deg=tuple(float(a) for a in range(0, 360, 30))),
-            top_k=1, refine=RefineConfig(steps=12, tile_capacity=1024), render_batch=24)
+            top_k=1, refine=RefineConfig(steps=12, trans_scale=0.002, rot_scale=0.005, tile_capacity=1024),
+            render_batch=24)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

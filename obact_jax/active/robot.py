@@ -101,8 +101,11 @@ def _camera_ik(calib, arm, T, seed, q_init, config):
 
 
 def true_joints(calib: noise.Calibration, arm: str, q_command: np.ndarray) -> np.ndarray:
-    """Where commanded readings really put the joints, (..., 6) float64."""
-    return np.asarray(noise.command_to_true(calib, arm, jnp.asarray(q_command, jnp.float32)), np.float64)
+    """Where commanded readings really put the joints, (..., 6) float64, clipped to the joint limits (a
+    command at a limit with an encoder offset cannot drive the joint past its stop: exploration view 3's
+    wrist angle sits at the limit, and unclipped its path was always refused)."""
+    q = np.asarray(noise.command_to_true(calib, arm, jnp.asarray(q_command, jnp.float32)), np.float64)
+    return np.clip(q, aloha.JOINT_LIMITS[:, 0], aloha.JOINT_LIMITS[:, 1])
 
 
 def reported_camera_pose(calib: noise.Calibration, arm: str, q_true: np.ndarray) -> np.ndarray:
