@@ -223,7 +223,8 @@ def _csv(choices: Sequence[str], all_value: Sequence[str] | None = None):
 def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
     --method tt[,bc]  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
-    --seed 0  --out DIR  --batch-size 16  --unpaired  --no-progress  --no-paper."""
+    --seed 0  --out DIR  --batch-size 16  --unpaired  --no-progress  --no-paper  --perfect-calibration
+    --reassign-actor."""
     parser.add_argument("--method", type=_csv(_paper.METHODS), default=["tt"], help="comma list of tt, bc")
     parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
                         help="comma list of static, av")
@@ -239,6 +240,11 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
                         help="independent scenes per method/camera instead of shared (paired) ones")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--no-paper", action="store_true", help="leave the paper's numbers out of the table")
+    parser.add_argument("--perfect-calibration", action="store_true",
+                        help="no calibration error (default: one sampled error per run, the same robot throughout)")
+    parser.add_argument("--reassign-actor", action="store_true",
+                        help="let the observer execute when only it can reach the transferred trajectory "
+                             "(not in the paper)")
     return parser
 
 

@@ -559,14 +559,21 @@ class Task(abc.ABC):
         traj: Trajectory,
         data: mujoco.MjData | None = None,
         before_step: Callable[[int, float, mujoco.MjData, np.ndarray], None] | None = None,
+        encoder_offset: np.ndarray | None = None,
     ) -> tuple[RolloutResult, mujoco.MjData]:
         """Run a trajectory on the actor through IK with position targets at 50 Hz; the observer holds its
         joints.  before_step(i, t_i, data, action (7,)) is called before control step i is applied
-        (t_i = i / 50 s; action = actor joint targets + normalised gripper), for recording."""
+        (t_i = i / 50 s; action = actor joint targets + normalised gripper), for recording.
+
+        encoder_offset: (6,) rad, the actor's encoder error (``noise.Calibration.encoder_offset[arm]``:
+        reading = truth + offset).  IK then runs on readings (the start is the reading of the true joints)
+        and a commanded reading puts the joint at ``reading - offset``; ``q`` of the result holds the
+        commanded readings.  None: no encoder error."""
         sc = ts.scene
         d = self.reset(ts, state) if data is None else data
         arm = state.actor
-        q0 = d.qpos[sc.arm_qpos_adr[arm]].copy()
+        off = np.zeros(6) if encoder_offset is None else np.asarray(encoder_offset, np.float64).reshape(6)
+        q0 = d.qpos[sc.arm_qpos_adr[arm]].copy() + off
         g0 = C.gripper_opening(d.ctrl[sc.arm_ctrl_adr[arm][6]])
         t, q, g, weld, ok = trajectory_joints(arm, traj, q0, float(g0))
         ctrl = d.ctrl.copy()
@@ -574,7 +581,7 @@ class Task(abc.ABC):
         n_settle = int(round(self.settle_s * aloha.CONTROL_HZ))
         for i in range(len(t) + n_settle):
             j = min(i, len(t) - 1)
-            ctrl[sc.arm_ctrl_adr[arm][:6]] = q[j]
+            ctrl[sc.arm_ctrl_adr[arm][:6]] = q[j] - off
             ctrl[sc.arm_ctrl_adr[arm][6]] = C.gripper_target(g[j])
             if weld_id is not None:
                 d.eq_active[weld_id] = int(weld[j])

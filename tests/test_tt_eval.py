@@ -1,0 +1,222 @@
+"""Trajectory-transfer episodes on the simulated ALOHA (evaluate/tt.py): the frame chain against MuJoCo's own
+poses, the relative object pose on a rendered Pick Mug scene, encoder error in ``Task.execute``, and a tiny
+``obact eval --method tt`` grid end to end.
+
+The synthetic-world version of the frame chain (both role assignments, the paper-literal equations) is in
+test_transfer.py; here the same chain is checked against the simulator's poses (MuJoCo bodies, sites and
+cameras), which catches convention slips between our kinematics and the scene.
+"""
+
+import argparse
+import json
+import os
+
+import mujoco
+import numpy as np
+import pytest
+
+from obact_jax.evaluate import tt
+from obact_jax.evaluate.grid import Cell, EpisodeSpec, add_eval_arguments, episode_seed
+from obact_jax.sim import aloha
+from obact_jax.sim.tasks import _common as C
+from obact_jax.sim.tasks import TaskConfig, get_task
+from obact_jax.sim.tasks.base import EXPLORATION_ARMS, exploration_joints
+
+TASK = "pick_mug"
+
+
+@pytest.fixture(scope="module")
+def perfect():
+    calib = tt.run_calibration(0, perfect=True)
+    return calib, tt.record_tt_demo(TASK, calib)
+
+
+def _pose_err(a, b):
+    return tt.pose_error(a, b)
+
+
+def test_demo_record_is_consistent_and_cached(perfect):
+    calib, demo = perfect
+    assert demo.success and demo.task == TASK and {demo.observer, demo.actor} == set(aloha.ARMS)
+    assert demo.T_C_EA.shape == (len(demo.times), 4, 4) and demo.obs.obj_mask.sum() >= tt.MIN_OBJECT_PIXELS
+    # with zero calibration error the reported camera pose is the true (MuJoCo) one
+    assert max(_pose_err(demo.obs.T_world_cam_reported, demo.obs.T_world_cam_true)) < 1e-4
+    # the camera-frame trajectory is the true keyframes seen from the true demo camera
+    want = C.inv(demo.obs.T_world_cam_true)[None] @ demo.T_world_EA_true
+    dt, dr = _pose_err(demo.T_C_EA, want)
+    assert dt < 1e-4 and dr < 0.02, (dt, dr)
+    assert tt.record_tt_demo(TASK, calib) is demo  # cached per (task, calibration)
+    # one sampled calibration per run seed (what ``obact eval`` uses), deterministic and not the perfect one
+    noisy = tt.run_calibration(0)
+    assert tt._calib_fingerprint(noisy) != tt._calib_fingerprint(calib)
+    assert tt._calib_fingerprint(noisy) == tt._calib_fingerprint(tt.run_calibration(0))
+    assert tt._calib_fingerprint(noisy) != tt._calib_fingerprint(tt.run_calibration(1))
+
+
+@pytest.mark.parametrize("observer", aloha.ARMS)
+def test_frame_chain_matches_simulator_truth_for_both_role_assignments(perfect, observer):
+    """Zero calibration error: true Delta^C from MuJoCo's camera and object poses, then the believed chain
+    (our FK, hand-eye, bases) must land the demo keyframes rigidly on the moved object, in the actor's base
+    as MuJoCo has it, whichever arm observes (one of the two is swapped w.r.t. the demo)."""
+    calib, demo = perfect
+    task = get_task(TASK)
+    ts = task.build(TaskConfig())
+    sc = ts.scene
+    renderer, _ = tt.scene_tools(ts)
+    actor = [a for a in aloha.ARMS if a != observer][0]
+    state = task.randomise(7)
+    d = task.reset(ts, state)
+    # the observer at one of its exploration poses (teleported), the truth read from MuJoCo
+    qn, _ = exploration_joints()
+    view = 1 if observer == "left" else 4
+    task.place_arm(ts, d, observer, qn[view])
+    T_cam = tt.robot.to_matrix(renderer.camera_pose(d, f"{observer}/wrist"))
+    T_obj = task.object_pose(ts, d)
+    delta = tt.true_delta_cam(demo.obs.T_world_cam_true, demo.T_world_obj, T_cam, T_obj)
+    T_A_EA, T_world_EA = tt.transferred_in_world(calib, demo, delta, observer, actor, qn[view])
+    # direct: demo keyframes from MuJoCo's ee site (demo actor at its keyframe joints), moved with the object
+    d2 = task.reset(ts, state)
+    ee_demo = []
+    for q in demo.q_actor_keyframes:
+        d2.qpos[sc.arm_qpos_adr[demo.actor]] = q
+        mujoco.mj_kinematics(ts.model, d2)
+        ee_demo.append(C.ee_pose_world(sc, d2, demo.actor))
+    want_world = T_obj @ C.inv(demo.T_world_obj) @ np.stack(ee_demo)
+    base = C.body_pose(sc, d, ts.model.body(f"{actor}/base_link").id)
+    want_base = C.inv(base)[None] @ want_world
+    dt, dr = _pose_err(T_A_EA, want_base)
+    assert dt < 2e-4 and dr < 0.03, (observer, dt, dr)
+    dt, dr = _pose_err(T_world_EA, want_world)
+    assert dt < 2e-4 and dr < 0.03, (observer, dt, dr)
+    # and a wrong role bookkeeping (actor base taken for the observer's) is far off: the check can fail
+    bad, _ = tt.transferred_in_world(calib, demo, delta, observer, observer, qn[view])
+    assert _pose_err(bad, want_base)[0] > 0.1
+
+
+def test_execute_encoder_offset_moves_the_true_joints(perfect):
+    """A commanded reading puts the joint at reading - offset: the same trajectory with a waist offset ends
+    with the true waist shifted by -offset, and a zero offset equals none."""
+    task = get_task(TASK)
+    ts = task.build(TaskConfig())
+    state = task.randomise(3)
+    traj = task.oracle(ts, state)
+    adr = ts.scene.arm_qpos_adr[state.actor]
+    off = np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.0])
+    r0, d0 = task.execute(ts, state, traj)
+    rz, dz = task.execute(ts, state, traj, encoder_offset=np.zeros(6))
+    r1, d1 = task.execute(ts, state, traj, encoder_offset=off)
+    np.testing.assert_array_equal(d0.qpos, dz.qpos)
+    shift = d1.qpos[adr] - d0.qpos[adr]
+    assert abs(shift[0] + 0.03) < 3e-3, shift
+    # the readings differ only on the way from the (believed) start to the first keyframe
+    k = int(round(traj.times[0] * aloha.CONTROL_HZ))
+    np.testing.assert_allclose(r1.q[k:], r0.q[k:], atol=2e-3)
+
+
+def test_static_episode_pose_within_bounds_and_succeeds(perfect):
+    """Perfect calibration, static camera, unoccluded Pick Mug.  Measured on this episode (seed 0 grid,
+    episode 1): Delta^C 1.8 mm / 0.36 deg (key-part centre 0.3 mm), transfer 0.7 mm, success.  Over 8
+    episodes with sampled calibration: Delta^C 1-9 mm / 0.3-1.7 deg at the camera origin, key-part centre
+    0.4-3.6 mm (the rotation error times the ~0.3 m camera distance dominates the Delta^C translation)."""
+    calib, demo = perfect
+    cell = Cell("tt", "static", False, TASK)
+    spec = EpisodeSpec(cell, 1, episode_seed(0, cell, 1))
+    rec = tt.tt_episode(spec, calib=calib, demo=demo)
+    json.dumps(rec)  # JSON-able as returned
+    assert rec["pose_valid"] and rec["num_inliers"] >= 6
+    assert rec["delta_err_m"] < 0.01 and rec["delta_err_deg"] < 2.0, (rec["delta_err_m"], rec["delta_err_deg"])
+    assert rec["key_point_err_m"] < 0.005
+    assert rec["transfer_err_truedelta_m"] < 1e-3  # no calibration error: only the estimate is off
+    assert rec["transfer_err_m"] < 0.01
+    assert rec["success"] and rec["failure"] == "" and rec["ik_ok"] > 0.95
+    assert rec["test_view"] == f"exploration{rec['static_view']}"
+    assert EXPLORATION_ARMS[rec["static_view"]] == rec["observer"]
+    assert set(rec["times"]) >= {"explore", "roles", "view", "match", "pose", "transfer", "execute"}
+
+
+def _args(tmp_path, *extra):
+    p = add_eval_arguments(argparse.ArgumentParser())
+    return p.parse_args(["--method", "tt", "--camera", "static", "--occlusion", "off", "--tasks", TASK,
+                         "--episodes", "3", "--seed", "0", "--out", str(tmp_path), "--no-progress", *extra])
+
+
+def test_tiny_grid_end_to_end_writes_all_outputs_and_resumes(tmp_path, perfect):
+    args = _args(tmp_path)
+    args.perfect_calibration = True  # reuses the module's demo (a sampled calibration records its own)
+    assert tt.run_eval(args) == 0
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    recs = [json.loads(x) for x in lines]
+    assert len(recs) == 3 and sorted(r["episode"] for r in recs) == [0, 1, 2]
+    for r in recs:
+        assert r["method"] == "tt" and r["camera"] == "static" and r["occlusion"] is False
+        for k in ("success", "observer", "actor", "num_matches", "delta_err_m", "times", "failure", "seed"):
+            assert k in r, k
+    n_ok = sum(r["success"] for r in recs)
+    table = (tmp_path / "table.md").read_text()
+    assert f"{n_ok}/3" in table
+    assert (tmp_path / "success.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["cells"][0]["episodes"] == 3
+    # a second run resumes: nothing new is run or appended
+    assert tt.run_eval(args) == 0
+    assert (tmp_path / "episodes.jsonl").read_text().splitlines() == lines
+
+
+def test_bc_is_refused_clearly(tmp_path):
+    p = add_eval_arguments(argparse.ArgumentParser())
+    args = p.parse_args(["--method", "tt,bc", "--out", str(tmp_path), "--no-progress"])
+    with pytest.raises(ValueError, match="not implemented: issue 8/9"):
+        tt.run_eval(args)
+    assert not os.path.exists(tmp_path / "episodes.jsonl")
+
+
+def test_bad_camera_mode_raises(perfect):
+    calib, demo = perfect
+    cell = Cell("tt", "static", False, TASK)
+    with pytest.raises(ValueError, match="camera_mode"):
+        tt.tt_episode(EpisodeSpec(cell, 0, 1), calib=calib, demo=demo, camera_mode="moving")
+
+
+@pytest.mark.slow
+def test_av_episode_runs_end_to_end(perfect):
+    """One AV episode with the cheap pipeline preset: either the reached view is used or the static
+    fallback is flagged with the pipeline's reason."""
+    from obact_jax.active.pipeline import PipelineConfig
+
+    calib, demo = perfect
+    cell = Cell("tt", "av", False, TASK)
+    rec = tt.tt_episode(EpisodeSpec(cell, 0, episode_seed(0, cell, 0)), calib=calib, demo=demo,
+                        pipeline_config=PipelineConfig.fast())
+    json.dumps(rec)
+    if rec["av_fallback"]:
+        assert rec["av_reason"] and rec["test_view"].startswith("exploration")
+    else:
+        assert rec["test_view"] == "av" and rec["observer_moved"]
+    assert "reconstruction" in rec["av_timings"]
+
+
+def test_failure_labels_follow_the_documented_order():
+    ok = dict(success=False, roles_valid=True, pose_valid=True, test_view_ok=True, transfer_err_m=0.002,
+              transfer_err_deg=1.0, ik_ok=1.0)
+    assert tt._failure({**ok, "success": True}) == ""
+    assert tt._failure({**ok, "roles_valid": False, "pose_valid": False}) == "roles"
+    assert tt._failure({**ok, "pose_valid": False}) == "pose"
+    assert tt._failure({**ok, "pose_valid": False, "test_view_ok": False}) == "view"
+    assert tt._failure({**ok, "transfer_err_m": 0.02, "ik_ok": 0.5}) == "transfer"
+    assert tt._failure({**ok, "transfer_err_deg": 9.0}) == "transfer"
+    assert tt._failure({**ok, "ik_ok": 0.9}) == "ik"
+    assert tt._failure(ok) == "physics"
+
+
+def test_pose_error_is_precise_near_identity_and_symmetric():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    for ang in (1e-5, 1e-3, 0.5, 3.0):
+        axis = rng.normal(size=3)
+        R = Rotation.from_rotvec(axis / np.linalg.norm(axis) * ang).as_matrix()
+        a, b = np.eye(4), np.eye(4)
+        a[:3, :3], a[:3, 3] = R, [0.1, 0.0, 0.0]
+        dt, dr = tt.pose_error(a, b)
+        assert dt == pytest.approx(0.1) and dr == pytest.approx(np.degrees(ang), rel=1e-6, abs=1e-9)
+        assert tt.pose_error(b, a) == pytest.approx((dt, dr))
