@@ -184,7 +184,8 @@ def objects_to_mjcf(objects: Sequence[ObjectSpec], textured: bool = False) -> tu
             extra = ""
             if g.material is None and textured:
                 path = textures.texture_file(gname)
-                assets.append(f'<texture name="{gname}/tex" type="cube" file="{path}"/>')
+                assets.append(f'<texture name="{gname}/tex" type="cube" file="{path}" gridsize="{textures.GRID_SIZE[0]} '
+                              f'{textures.GRID_SIZE[1]}" gridlayout="{textures.GRID_LAYOUT}"/>')
                 assets.append(f'<material name="{gname}/mat" texture="{gname}/tex"/>')
                 extra += f' material="{gname}/mat"'
             if g.material is not None:

@@ -7,6 +7,9 @@ pattern of smooth colour noise and a few large discs, deterministic in the geom 
 the texture by the geom's rgba, so the object keeps its colour (a red handle stays red, in shades).  The discs are
 large (3-10 mm on a 10 cm object) so they survive rendering at 320 x 240 from 30 cm.
 
+The six cube faces differ (a 4 x 3 grid image, MuJoCo's ``gridlayout``): one image on every face would repeat
+the pattern every 90 deg around an object and let matching "succeed" from the wrong side.
+
 MuJoCo reads textures from files, so the PNG is written once to a cache folder
 (``$OBACT_CACHE`` or ``~/.cache/obact_jax``) and reused.
 """
@@ -22,7 +25,9 @@ import numpy as np
 from obact_jax._io import atomic_write_bytes
 
 TEXTURE_SIZE = 256
-_VERSION = 2  # bump when the pattern changes (cached files are keyed by it)
+_VERSION = 3
+GRID_SIZE = (3, 4)  # rows, columns of the face grid
+GRID_LAYOUT = ".U..LFRB.D.."  # MuJoCo's cross layout: up, left, front, right, back, down  # bump when the pattern changes (cached files are keyed by it)
 
 
 def cache_dir() -> str:
@@ -30,7 +35,7 @@ def cache_dir() -> str:
                         "textures")
 
 
-def texture_image(name: str, size: int = TEXTURE_SIZE) -> np.ndarray:
+def face_image(name: str, size: int = TEXTURE_SIZE) -> np.ndarray:
     """(size, size, 3) uint8 RGB pattern, a multiplier of the geom colour (mostly light grey)."""
     seed = int.from_bytes(hashlib.sha256(f"{name}|{_VERSION}".encode()).digest()[:8], "little")
     rng = np.random.default_rng(seed)
@@ -50,8 +55,19 @@ def texture_image(name: str, size: int = TEXTURE_SIZE) -> np.ndarray:
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
+def texture_image(name: str, size: int = TEXTURE_SIZE) -> np.ndarray:
+    """(3 size, 4 size, 3) uint8: six different faces in ``GRID_LAYOUT`` (unused cells black)."""
+    rows, cols = GRID_SIZE
+    img = np.zeros((rows * size, cols * size, 3), np.uint8)
+    for k, c in enumerate(GRID_LAYOUT):
+        if c != ".":
+            r, q = divmod(k, cols)
+            img[r * size:(r + 1) * size, q * size:(q + 1) * size] = face_image(f"{name}/{c}", size)
+    return img
+
+
 def texture_file(name: str) -> str:
-    """Path of the cached PNG for geom ``name``, written on first use (atomically)."""
+    """Path of the cached grid PNG for geom ``name``, written on first use (atomically)."""
     img = texture_image(name)
     digest = hashlib.sha256(img.tobytes()).hexdigest()[:16]
     path = os.path.join(cache_dir(), f"{digest}.png")

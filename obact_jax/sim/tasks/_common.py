@@ -166,7 +166,8 @@ def _add_geom(spec, body, name: str, g: aloha.GeomSpec, textured: bool) -> None:
     geom = body.add_geom(**kw)
     if textured and g.material is None:  # the same procedural texture as aloha.objects_to_mjcf gives
         spec.add_texture(name=f"{name}/tex", type=mujoco.mjtTexture.mjTEXTURE_CUBE,
-                         file=textures.texture_file(name))
+                         file=textures.texture_file(name), gridsize=list(textures.GRID_SIZE),
+                         gridlayout=textures.GRID_LAYOUT)
         mat = spec.add_material(name=f"{name}/mat")
         mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = f"{name}/tex"
         geom.material = f"{name}/mat"
