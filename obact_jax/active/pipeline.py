@@ -298,7 +298,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     best_first = sorted(idx, key=lambda i: -float(np.asarray(roles.view_scores[observer])[
         exploration.of_arm(observer).index(i)]))
     views = [exploration.views[i] for i in idx] + [exploration.views[best_first[0]]] * (3 - len(idx))
-    fit = fit_gaussians_views = reconstruct(key, views[:max(3, len(idx))], config)
+    fit = reconstruct(key, views[:max(3, len(idx))], config)
     jax.block_until_ready(fit.losses)
     clock("reconstruction", t0)
     base["fit"] = fit
@@ -317,7 +317,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
                      tile_capacity=config.tile_capacity)
         covered = np.asarray(out.alpha) > 0.5
         if covered.any():
-            psnr = float(heldout_psnr(fit_gaussians_views, cam, _cut(v.rgb, x0, y0, config.window),
+            psnr = float(heldout_psnr(fit, cam, _cut(v.rgb, x0, y0, config.window),
                                       robot.to_se3(v.T_world_cam_reported), mask=jnp.asarray(covered),
                                       tile_capacity=config.tile_capacity))
     base["heldout_psnr"] = psnr
@@ -399,5 +399,6 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     clock("move", t0)
     if reached is None:
         return ViewPlan(False, "no refined or candidate view could be reached without collision", **base)
+    # valid = a view was reached; a fallback from an invalid refinement says so in the reason
     reason = "" if ref.valid else f"refinement invalid ({ref.reason}); moved to {base['goal_source']}"
-    return ViewPlan(ref.valid or reached is not None, reason, **base)
+    return ViewPlan(True, reason, **base)
