@@ -25,9 +25,9 @@ import numpy as np
 from obact_jax._io import atomic_write_bytes
 
 TEXTURE_SIZE = 256
-_VERSION = 3
+_VERSION = 3  # bump when the pattern changes (it seeds the pattern; cached files are keyed by content)
 GRID_SIZE = (3, 4)  # rows, columns of the face grid
-GRID_LAYOUT = ".U..LFRB.D.."  # MuJoCo's cross layout: up, left, front, right, back, down  # bump when the pattern changes (cached files are keyed by it)
+GRID_LAYOUT = ".U..LFRB.D.."  # MuJoCo's cross layout: up, left, front, right, back, down
 
 
 def cache_dir() -> str:
