@@ -281,8 +281,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
         roles = assign_roles(demo.rgb, demo.obj_mask, {a: exploration.images(a) for a in arms},
                              {a: exploration.masks(a) for a in arms})
     if force_actor is not None and roles.actor != force_actor:
-        roles = dataclasses.replace(roles, actor=force_actor, observer=roles.observer if roles.observer != force_actor
-                                    else roles.actor)
+        roles = dataclasses.replace(roles, actor=force_actor, observer=roles.actor)  # the two swap
     clock("roles", t0)
     observer, actor = roles.observer, roles.actor
     base = dict(observer=observer, actor=actor, exploration=exploration, roles=roles, timings=timings,

@@ -117,13 +117,6 @@ def true_camera_pose(calib: noise.Calibration, arm: str, q_true: np.ndarray) -> 
     return to_matrix(noise.true_camera_pose(calib, arm, jnp.asarray(q_true, jnp.float32)))
 
 
-def reported_ee_base(calib: noise.Calibration, arm: str, q_true: np.ndarray) -> np.ndarray:
-    """Believed end-effector pose in the arm's own base frame (4, 4): FK of the encoder readings."""
-    from obact_jax.sim.kinematics import fk_ee_base
-    reading = noise.measured_joints(calib, arm, jnp.asarray(q_true, jnp.float32))
-    return to_matrix(fk_ee_base(reading))
-
-
 def plan_moves(checker: motion.CollisionChecker, data: mujoco.MjData, goals: dict) -> dict:
     """Collision-checked joint paths for several arms moving together: {arm: MotionPlan}.
 

@@ -47,6 +47,7 @@ from obact_jax.sim.render import SceneRenderer
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, Trajectory, get_task
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import keyframes_feasible, solve_keyframes
+from obact_jax.evaluate.views import pose_error
 from obact_jax.vision import SiftMatcher
 
 DEMO_SEED = 1000  # the first seed tried for each task's one demonstration
@@ -201,18 +202,6 @@ def record_tt_demo(task: Task | str, calib: noise.Calibration, *, seed: int = DE
 
 
 # ------------------------------------------------------------------------------------------ errors
-def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    """Translation (m) and rotation (deg) between two (..., 4, 4) poses; the max over a batch."""
-    T_a, T_b = np.asarray(T_a, float).reshape(-1, 4, 4), np.asarray(T_b, float).reshape(-1, 4, 4)
-    dt = np.linalg.norm(T_a[:, :3, 3] - T_b[:, :3, 3], axis=-1)
-    R = np.einsum("nji,njk->nik", T_a[:, :3, :3], T_b[:, :3, :3])
-    # atan2(sin, cos) keeps precision near identity (arccos of the trace does not)
-    cos = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
-    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
-    sin = 0.5 * np.linalg.norm(w, axis=-1)
-    return float(dt.max()), float(np.degrees(np.arctan2(sin, cos)).max())
-
-
 def true_delta_cam(demo_cam_true: np.ndarray, demo_obj: np.ndarray, test_cam_true: np.ndarray,
                    test_obj: np.ndarray) -> np.ndarray:
     """Delta^C T_obj from simulator truth: T_Ct_obj(test) T_Cd_obj(demo)^-1, (4, 4)."""
