@@ -1,8 +1,9 @@
 """Occluders (tall boxes that hide the key part from chosen exploration views) and harmless distractors.
 
-Occluders stand between the key part and an exploration camera, on the table, clear of the task object's
-footprint, of the actor's reach corridor (the task's keep-out segments, e.g. object -> actor base) and of the demonstration view's line of
-sight, (both mirror demo views), so they make the static views worse without making the task physically impossible.
+Occluders stand between the key part and the exploration cameras most like the demonstration view, on the
+table, clear of the task object's footprint, of the actor's reach corridor (the task's keep-out segments, e.g.
+object -> actor base) and of the demonstration cameras' sight lines (both mirror demo views), so they make
+the static views worse without hiding the key part from v*_demo or making the task physically impossible.
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ from obact_jax.sim.tasks import _common as C
 OCC_HALF = (0.05, 0.012, 0.14)  # half sizes (m): 10 cm wide, 28 cm tall
 OCC_MASS = 0.4
 CORRIDOR_HALF_WIDTH = 0.10  # keep occluders this far from the object -> actor-base segment (m)
-DEMO_CLEARANCE_DEG = 40.0
-PARK_X, PARK_Y = (-0.78, 0.78), 0.12  # far table corners for occluders no view admits  # and this far (horizontal angle at the key part) from the demo camera
+DEMO_MARGIN = 0.01  # occluders keep this far (m) off the demo cameras' sight lines to the key part
+KEY_RADIUS = 0.02  # sight lines are checked to the key part's centre and to points this far around it (m)
+PARK_X, PARK_Y = (-0.78, 0.78), 0.12  # far table corners for occluders no view admits
 _DISTRACTOR_GEOMS = (
     aloha.GeomSpec("sphere", (0.022,), rgba=(0.2, 0.6, 0.9, 1.0), mass=0.05),
     aloha.GeomSpec("box", (0.02, 0.03, 0.02), rgba=(0.9, 0.8, 0.2, 1.0), mass=0.05),
@@ -53,28 +55,61 @@ def _angle_deg(u, v) -> float:
     return math.degrees(math.acos(np.clip(c, -1.0, 1.0)))
 
 
+def _segment_hits_box(a, b, T_world_box, half, margin: float) -> bool:
+    """Whether the 3-D segment a -> b passes within ``margin`` of the box (slab test on the inflated box)."""
+    R, t = T_world_box[:3, :3], T_world_box[:3, 3]
+    p, d = R.T @ (a - t), R.T @ (b - a)
+    h = np.asarray(half) + margin
+    lo, hi = 0.0, 1.0
+    for i in range(3):
+        if abs(d[i]) < 1e-12:
+            if abs(p[i]) > h[i]:
+                return False
+            continue
+        t0, t1 = sorted(((-h[i] - p[i]) / d[i], (h[i] - p[i]) / d[i]))
+        lo, hi = max(lo, t0), min(hi, t1)
+        if lo > hi:
+            return False
+    return True
+
+
+def _occluder_pose(c: np.ndarray, eye: np.ndarray) -> np.ndarray:
+    d = eye[:2] - c
+    yaw = math.atan2(d[1], d[0]) + math.pi / 2  # wide face (box x) across the line of sight
+    return C.pose(C.rot_z(yaw), (c[0], c[1], OCC_HALF[2]))
+
+
 def place_occluders(rng: np.random.Generator, T_world_obj: np.ndarray, footprint: float, key_c: np.ndarray,
                     keepout: list, demo_eyes: np.ndarray, views: np.ndarray, k: int):
     """Poses (k, 4, 4) of k occluders and the exploration view (k,) each hides.
 
-    For each candidate view (random order) the occluder goes on the horizontal line from the key part
-    towards the camera, at the nearest distance that clears the object footprint and still crosses the
-    line of sight below its top; views whose occluder would block the actor's corridor or the demo view
-    are skipped (the clearances are relaxed in steps when too few views remain).  An occluder no view
-    admits is parked on a far table corner, with view index -1.
+    The views most like the demonstration (smallest horizontal angle to a demo camera, as seen from the
+    key part) are blocked first: those are the views a static camera would use, so the occluders sit "in
+    front of the demonstration-like direction" while the demo views themselves stay clear.  For each
+    view in that order the occluder goes on the horizontal line from the key part towards the camera, at
+    the nearest distance that clears the object footprint, crosses the line of sight below its top, keeps
+    ``DEMO_MARGIN`` off every demo camera's sight lines to the key part, and stays clear of the actor's
+    corridor (relaxed in steps when too few views remain).  Ties are broken by ``rng``.  An occluder no
+    view admits is parked on a far table corner, with view index -1.
     """
     obj = T_world_obj[:2, 3]
-    demo_dirs = [e[:2] - key_c[:2] for e in np.reshape(demo_eyes, (-1, 3))]
+    eyes = np.reshape(demo_eyes, (-1, 3))
+    demo_dirs = [e[:2] - key_c[:2] for e in eyes]
     top = 2 * OCC_HALF[2] - 0.03
-    order = rng.permutation(len(views))
-    # Relax the corridor and demo-view clearances step by step when the strict ones leave too few views.
-    for corridor, clearance in ((CORRIDOR_HALF_WIDTH, DEMO_CLEARANCE_DEG), (0.08, 30.0), (0.07, 20.0), (0.07, 10.0)):
-        placed, chosen = [], []
+    angle = [min(_angle_deg(v[:2, 3] - key_c[:2], dd) for dd in demo_dirs) for v in views]
+    order = sorted(range(len(views)), key=lambda v: (angle[v], rng.uniform()))
+    # sight lines of the demo cameras to the key part's centre and to points around it
+    ring = [np.zeros(3)] + [np.array([dx, dy, 0.0]) for dx, dy in ((KEY_RADIUS, 0), (-KEY_RADIUS, 0),
+                                                                  (0, KEY_RADIUS), (0, -KEY_RADIUS))]
+    # Only the corridor is relaxed: keeping just the centre's sight line clear left v*_demo 36-54 % of the
+    # drawer handle (Open Drawer), so an occluder that cannot keep them all clear is parked instead.
+    for corridor in (CORRIDOR_HALF_WIDTH, 0.08, 0.07):
+        placed, chosen, poses = [], [], []
         for v in order:
             eye = views[v][:3, 3]
             d = eye[:2] - key_c[:2]
             D = float(np.linalg.norm(d))
-            if D < 0.1 or any(_angle_deg(d, dd) < clearance for dd in demo_dirs):
+            if D < 0.1:
                 continue
             d = d / D
             for s in np.arange(0.05, 0.26, 0.01):
@@ -86,18 +121,17 @@ def place_occluders(rng: np.random.Generator, T_world_obj: np.ndarray, footprint
                     continue
                 if any(_seg_dist(c, a, b) < corridor for a, b in keepout) or any(np.linalg.norm(c - p) < 0.12 for p in placed):
                     break
+                T = _occluder_pose(c, eye)
+                if any(_segment_hits_box(key_c + o, e, T, OCC_HALF, DEMO_MARGIN) for e in eyes for o in ring):
+                    continue  # farther out the box covers a smaller angle: it may clear the demo view there
                 placed.append(c)
                 chosen.append(int(v))
+                poses.append(T)
                 break
             if len(chosen) == k:
                 break
         if len(chosen) == k:
             break
-    poses = []
-    for c, v in zip(placed, chosen):
-        d = views[v][:2, 3] - c
-        yaw = math.atan2(d[1], d[0]) + math.pi / 2  # wide face (box x) across the line of sight
-        poses.append(C.pose(C.rot_z(yaw), (c[0], c[1], OCC_HALF[2])))
     for i in range(len(chosen), k):  # no admissible view left: park it on a far table corner
         poses.append(C.pose(None, (PARK_X[i % 2], PARK_Y, OCC_HALF[2])))
         chosen.append(-1)
