@@ -6,6 +6,7 @@
 
     phi = DescriptorPyramid()                                  # FeatureExtractor, pure JAX, differentiable
     sim = cosine_similarity(phi(img * mask[..., None]), phi(img_demo * mask_demo[..., None]), mask, mask_demo)
+    rel = relative_object_pose(key, m, depth_demo, depth_test, cam_demo, cam_test)  # p_test = rel.delta_T_cam_obj @ p_demo
 """
 
 from obact_jax.vision.features import (
@@ -37,6 +38,7 @@ from obact_jax.vision.matching import (
     match_scores,
     points_in_mask,
 )
+from obact_jax.vision.registration import RelativePose, lift_matches, relative_object_pose, sample_depth
 
 __all__ = [
     "Matcher", "Matches", "SiftMatcher", "SiftFeatures", "match_score", "match_scores", "points_in_mask",
@@ -44,4 +46,5 @@ __all__ = [
     "cosine_similarity", "cosine_similarity_map",
     "soft_iou", "mask_centroid", "Centroid", "shift_image", "recentre", "Recentred", "pool_mask",
     "mask_area_fraction", "disk_mask",
+    "RelativePose", "relative_object_pose", "lift_matches", "sample_depth",
 ]
