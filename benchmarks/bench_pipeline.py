@@ -28,6 +28,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from harness import RESULTS_DIR, Bench, Timing  # noqa: E402
 
+from obact_jax.active import robot  # noqa: E402
 from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, plan_view  # noqa: E402
 from obact_jax.demo import CAPTURE, record_demo_view  # noqa: E402
 from obact_jax.geometry import Camera  # noqa: E402
@@ -56,6 +57,19 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
     if plan.scores is not None:
         n = plan.candidates.count
         rec["candidate_renders_per_s"] = n / max(plan.scores.render_seconds, 1e-9)
+    T_obj = task.object_pose(ts, data)
+    if plan.scores is not None and plan.scores.valid:
+        T_cand = robot.to_matrix(plan.candidates.T_world_cam)[plan.scores.top_k(1)[0]]
+        rec["best_candidate_error_m"], rec["best_candidate_error_deg"] = demo_view_error(task, T_obj, T_cand)
+    if plan.T_world_cam_init is not None:
+        # believed robot frame vs the true object: includes the calibration error (about 1 cm)
+        rec["init_error_m"], rec["init_error_deg"] = demo_view_error(task, T_obj, plan.T_world_cam_init)
+        rec["init_source"] = plan.init_source
+    if plan.registration is not None:
+        rec["registration_inliers"] = plan.registration.num_inliers.tolist()
+        rec["registration_valid"] = plan.registration.valid.tolist()
+    if plan.T_world_cam_refined is not None:
+        rec["refined_error_m"], rec["refined_error_deg"] = demo_view_error(task, T_obj, plan.T_world_cam_refined)
     if plan.refine is not None:
         rec["refine_loss_init"] = float(plan.refine.initial_losses[plan.refine.start])
         rec["refine_loss_final"] = float(plan.refine.loss)
@@ -63,7 +77,7 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
     rec["vis_best_exploration"] = plan.exploration.views[best].key_visibility
     if plan.reached is not None:
         rec["vis_reached"] = plan.reached.key_visibility
-        dt, dr = demo_view_error(task, task.object_pose(ts, data), plan.reached.T_world_cam_true)
+        dt, dr = demo_view_error(task, T_obj, plan.reached.T_world_cam_true)
         rec["demo_view_error_m"], rec["demo_view_error_deg"] = dt, dr
     return rec
 
@@ -78,6 +92,7 @@ def main() -> None:
     ap.add_argument("--task", default="pick_mug")
     ap.add_argument("--seeds", type=int, default=5, help="occluded scenes")
     ap.add_argument("--no-occ-seeds", type=int, default=0, help="unoccluded scenes")
+    ap.add_argument("--first-seed", type=int, default=0, help="scene seeds are first-seed, first-seed + 1, ...")
     ap.add_argument("--fast", action="store_true", help="PipelineConfig.fast()")
     ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="pipeline")
@@ -90,12 +105,17 @@ def main() -> None:
             continue
         ts = task.build(TaskConfig(occluders=occ))
         renderer, checker = SceneRenderer(ts.scene), motion.CollisionChecker(ts.scene)
-        for seed in range(n):
+        for seed in range(args.first_seed, args.first_seed + n):
             rec = run_scene(task, ts, seed, occ, config, renderer, checker)
             scenes.append(rec)
             print(f"[{len(scenes)}/{args.seeds + args.no_occ_seeds}] {'occ' if occ else 'no occ'} seed {seed}: "
                   f"valid={rec['valid']} compute {rec['compute_s']:.1f} s, vis {rec['vis_best_exploration']:.2f} -> "
-                  f"{rec.get('vis_reached', float('nan')):.2f}", flush=True)
+                  f"{rec.get('vis_reached', float('nan')):.2f}; view error (cm/deg) candidate "
+                  f"{100 * rec.get('best_candidate_error_m', np.nan):.1f}/{rec.get('best_candidate_error_deg', np.nan):.0f}"
+                  f" init ({rec.get('init_source')}) {100 * rec.get('init_error_m', np.nan):.1f}/"
+                  f"{rec.get('init_error_deg', np.nan):.0f} refined {100 * rec.get('refined_error_m', np.nan):.1f}/"
+                  f"{rec.get('refined_error_deg', np.nan):.0f} reached {100 * rec.get('demo_view_error_m', np.nan):.1f}/"
+                  f"{rec.get('demo_view_error_deg', np.nan):.0f}", flush=True)
     bench = Bench(args.name, {"task": args.task, "fast": args.fast, "config": repr(config)}, args.out_dir)
     for stage in (*STAGES, "compute"):
         times = [r["compute_s"] if stage == "compute" else r["timings_s"].get(stage) for r in scenes]

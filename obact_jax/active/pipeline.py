@@ -1,11 +1,19 @@
 """The whole active-vision loop (§III-B and §III-C) on the simulated ALOHA: ``plan_view`` runs
 
     1 exploration (six views, both arms)          5 candidates (hemisphere, IK-feasible set V of eq. 1)
-    2 role assignment (observer / actor)          6 initialisation (render all, match-score, best k)
-    3 sparse-view 3DGS from the observer's views  7 refinement (eq. 7 on SE(3), k starts in parallel)
-    4 object centre (box of object Gaussians)     8 move the observer there and capture the real view
+    2 role assignment (observer / actor)          6 initialisation (render all, match-score, best k;
+    3 sparse-view 3DGS from the observer's views    then register the best to the demo, see below)
+    4 object centre (box of object Gaussians)     7 refinement (eq. 7 on SE(3), k starts in parallel)
+                                                  8 move the observer there and capture the real view
 
 and returns a ``ViewPlan`` holding every intermediate and each stage's wall time (the paper's Table III).
+
+Beyond the paper, stage 6 ends with a registration (``active.register``): the matches of the best
+candidates' renders with the demonstration, lifted by rendered and demo depth, give the rigid jump to
+the view that sees the object as the demonstration did.  The candidate grid is 30 deg / 12 deg / 10 cm
+coarse, and eq. 7 re-centres the object mask, so it cannot correct where the camera points: the best
+candidate looks at the object centre while v*_demo looks at the key part (13-21 deg apart on Pick Mug).
+A registered view replaces the best candidate only if it is feasible and match-scores at least as well.
 
 Image windows.  The D405-like wrist camera sees the whole workspace (87 deg); a task object covers about
 50 x 60 of 320 x 240 pixels.  Reconstruction, candidate renders and eq. 7 therefore work on fixed-size
@@ -35,6 +43,7 @@ from obact_jax.active import robot
 from obact_jax.active.candidates import CandidateConfig, Candidates, filter_feasible, hemisphere_candidates
 from obact_jax.active.explore import Exploration, explore
 from obact_jax.active.refine import RefineConfig, RefineResult, refine_views
+from obact_jax.active.register import Registration, register_to_demo
 from obact_jax.active.roles import RoleAssignment, assign_roles
 from obact_jax.active.score import CandidateScores, score_candidates
 from obact_jax.geometry import SE3, Camera
@@ -43,7 +52,7 @@ from obact_jax.sim.render import SceneRenderer, gripper_mask
 from obact_jax.sim.tasks.base import CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG, Task, TaskScene
 from obact_jax.splat import render
 from obact_jax.splat.fit import FitConfig, FitResult, fit_gaussians, heldout_psnr
-from obact_jax.vision import SiftMatcher
+from obact_jax.vision import SiftMatcher, match_scores
 
 STAGES = ("exploration", "roles", "reconstruction", "centre", "candidates", "initialisation", "refinement", "move")
 # The paper's Table III (RTX 4080, seconds): InstantSplat init 20 + 3DGS training 23, view init 3,
@@ -58,7 +67,9 @@ class PipelineConfig:
     window: (width, height) of the image windows (see the module docstring); fit / refine: the
     reconstruction and eq.-7 settings; candidates: the hemisphere grid; candidate_ik: IK used for the
     feasible set (believed calibration); top_k: refinement starts; max_features: SIFT keypoints per image
-    when scoring candidates; render_batch: candidate renders per jitted call.
+    when scoring candidates; render_batch: candidate renders per jitted call; register_top: how many of
+    the best candidates are registered to the demonstration (``active.register``, beyond the paper;
+    0 = off, the paper's initialisation).
     """
 
     window: tuple[int, int] = (112, 84)
@@ -78,13 +89,14 @@ class PipelineConfig:
     refine: RefineConfig = RefineConfig(steps=30, trans_scale=0.002, rot_scale=0.005, tile_capacity=1024)
     render_batch: int = 24
     tile_capacity: int = 1024
+    register_top: int = 3
 
     def __post_init__(self):
         w, h = self.window
         if not (isinstance(w, int) and isinstance(h, int) and w >= 16 and h >= 16):
             raise ValueError(f"window must be two ints >= 16, got {self.window}")
-        if self.top_k < 1 or self.render_batch < 1 or self.max_features < 8:
-            raise ValueError("top_k and render_batch must be >= 1 and max_features >= 8")
+        if self.top_k < 1 or self.render_batch < 1 or self.max_features < 8 or self.register_top < 0:
+            raise ValueError("top_k and render_batch must be >= 1, max_features >= 8 and register_top >= 0")
 
     @staticmethod
     def fast() -> "PipelineConfig":
@@ -105,7 +117,9 @@ class ViewPlan:
     valid / reason: whether a view was reached, else why not ('' when valid); observer / actor: arms;
     exploration, roles: stages 1-2; fit: FitResult (None if not reached); heldout_psnr: dB on the actor's
     exploration view nearest the observer's, inside the reconstructed region (alpha > 0.5; nan if none); centre: (3,) object centre; candidates,
-    scores: stages 5-6; refine: RefineResult; T_world_cam_init / _refined / _goal: the best candidate,
+    scores: stages 5-6; registration: the best candidates registered to the demo (None when off);
+    init_source: 'candidate<i>' or 'registered<i>' (the start of refinement); refine: RefineResult;
+    T_world_cam_init / _refined / _goal: the initialisation,
     the refined view, and the view finally driven to (a fallback when the refined one is unreachable);
     goal_source: 'refined', 'refined-start<k>', 'candidate<i>' or ''; moved: the observer was driven
     (``data`` advanced); reached: Observation there (None if not moved); work_camera: the centre
@@ -126,6 +140,8 @@ class ViewPlan:
     centre: np.ndarray | None = None
     candidates: Candidates | None = None
     scores: CandidateScores | None = None
+    registration: Registration | None = None
+    init_source: str = ""
     refine: RefineResult | None = None
     T_world_cam_init: np.ndarray | None = None
     T_world_cam_refined: np.ndarray | None = None
@@ -225,6 +241,17 @@ def _to_recon(fit: FitResult, T_robot_cam: np.ndarray) -> SE3:
 def _render_view(fit: FitResult, camera: Camera, T_robot_cam: np.ndarray, tile_capacity: int):
     out = render(fit.gaussians, camera, _to_recon(fit, T_robot_cam).inverse(), tile_capacity=tile_capacity)
     return np.clip(np.asarray(out.rgb), 0, 1), np.asarray(out.features[..., 0]) > 0.5
+
+
+def _object_window_camera(camera: Camera, T_world_cam: np.ndarray, point: np.ndarray, size) -> Camera:
+    """The ``size`` window of ``camera`` at ``T_world_cam`` centred on where ``point`` (3,) projects (clamped)."""
+    p = np.linalg.inv(T_world_cam) @ np.append(point, 1.0)
+    z = max(p[2], 1e-3)
+    u = float(camera.fx) * p[0] / z + float(camera.cx)
+    v = float(camera.fy) * p[1] / z + float(camera.cy)
+    x0 = int(np.clip(round(u - size[0] / 2.0), 0, camera.width - size[0]))
+    y0 = int(np.clip(round(v - size[1] / 2.0), 0, camera.height - size[1]))
+    return camera.crop(x0, y0, *size)
 
 
 def _feasible_fn(calib, arm, checker, data, config: PipelineConfig):
@@ -350,17 +377,53 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     scores = score_candidates(fit.gaussians, work, cands_recon, d_rgb, d_mask,
                               matcher=SiftMatcher(max_features=config.max_features), batch_size=config.render_batch,
                               tile_capacity=config.tile_capacity)
-    clock("initialisation", t0)
     base["scores"] = scores
     if not scores.valid:
+        clock("initialisation", t0)
         return ViewPlan(False, scores.reason, **base)
     top = scores.top_k(config.top_k)
-    T_init = robot.to_matrix(cands.T_world_cam)[top[0]]
-    base["T_world_cam_init"] = T_init
+    allc = robot.to_matrix(cands.T_world_cam)
+    starts_world = allc[top]
+    init_source = f"candidate{int(top[0])}"
+    if config.register_top > 0:
+        # jump from the best candidates to the view their matches with the demo imply; keep a jump only
+        # where it is feasible and scores at least as well as the best candidate (the paper's criterion)
+        say(f"registering the best {config.register_top} candidates to the demonstration")
+        top_r = scores.top_k(config.register_top)
+        dx0, dy0 = object_window(demo.obj_mask, config.window)
+        reg = register_to_demo(jax.random.fold_in(key, 1), fit.gaussians, work,
+                               robot.to_matrix(_to_recon(fit, allc[top_r])), d_rgb,
+                               _cut(demo.depth, dx0, dy0, config.window), d_mask,
+                               demo.camera.crop(dx0, dy0, *config.window),
+                               SiftMatcher(max_features=config.max_features), tile_capacity=config.tile_capacity)
+        base["registration"] = reg
+        ok = np.nonzero(reg.valid)[0]
+        if ok.size:
+            T_reg = fit.T_robot_recon.transform_pose(robot.to_se3(reg.T_recon_cam[ok]))
+            ok = ok[np.asarray(feasible(T_reg), bool)]
+        if ok.size:
+            # score each registered view on a window around its object, as the demo window is around the
+            # demo's: a registered view need not centre the object, and the centre window would cut it
+            imgs, masks = [], []
+            for i in ok:
+                T_w = robot.to_matrix(fit.T_robot_recon.transform_pose(robot.to_se3(reg.T_recon_cam[i])))
+                cam_i = _object_window_camera(demo.camera, T_w, centre, config.window)
+                rgb_i, mask_i = _render_view(fit, cam_i, T_w, config.tile_capacity)
+                imgs.append(rgb_i)
+                masks.append(mask_i)
+            s_reg = match_scores(SiftMatcher(max_features=config.max_features), d_rgb, d_mask > 0.5, imgs, masks)
+            j = int(np.argmax(s_reg))
+            if s_reg[j] >= scores.scores[top[0]]:
+                T_best = robot.to_matrix(fit.T_robot_recon.transform_pose(robot.to_se3(reg.T_recon_cam[ok[j]])))
+                starts_world = np.concatenate([T_best[None], starts_world[:-1]]) if len(top) > 1 else T_best[None]
+                init_source = f"registered{int(top_r[ok[j]])}"
+    clock("initialisation", t0)
+    T_init = starts_world[0]
+    base.update(T_world_cam_init=T_init, init_source=init_source)
     # 7. refinement (in the reconstruction frame; feasibility judged in the robot frame)
     say(f"refining the best {len(top)} views by gradient descent (eq. 7)")
     t0 = time.perf_counter()
-    starts = _to_recon(fit, robot.to_matrix(cands.T_world_cam)[top])
+    starts = _to_recon(fit, starts_world)
 
     def feasible_recon(T_recon: SE3):
         return feasible(fit.T_robot_recon.transform_pose(T_recon))
@@ -380,16 +443,23 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     for k in np.argsort(ref.final_losses):
         if int(k) != ref.start:
             goals.append((f"refined-start{int(k)}", fin[int(k)]))
-    allc = robot.to_matrix(cands.T_world_cam)
     goals += [(f"candidate{int(i)}", allc[int(i)]) for i in scores.top_k(8)]
     q_now = data.qpos[ts.scene.arm_qpos_adr[observer]].copy()
     reached = None
     for source, T_goal in goals:
-        q_cmd, ok, _, _ = robot.camera_ik(calib, observer, T_goal[None], seed=seed, q_init=q_now[None])
-        if not ok[0]:
-            continue
-        plan = robot.plan_moves(checker, data, {observer: robot.true_joints(calib, observer, q_cmd[0])})[observer]
-        if not plan.valid:
+        # the IK branch nearest the current joints first (short, usually free path), then the best of many
+        # seeds (another branch may have a free path when the near one has none)
+        plan = None
+        for local in (True, False):
+            q_cmd, ok, _, _ = robot.camera_ik(calib, observer, T_goal[None], seed=seed, q_init=q_now[None],
+                                              local=local)
+            if not ok[0]:
+                continue
+            p = robot.plan_moves(checker, data, {observer: robot.true_joints(calib, observer, q_cmd[0])})[observer]
+            if p.valid:
+                plan = p
+                break
+        if plan is None:
             continue
         robot.drive(task, ts, data, {observer: plan.path})
         reached = robot.capture(renderer, task, ts, data, calib, observer, demo.camera)
