@@ -121,7 +121,7 @@ class ViewPlan:
     init_source: 'candidate<i>' or 'registered<i>' (the start of refinement); refine: RefineResult;
     T_world_cam_init / _refined / _goal: the initialisation,
     the refined view, and the view finally driven to (a fallback when the refined one is unreachable);
-    goal_source: 'refined', 'refined-start<k>', 'candidate<i>' or ''; moved: the observer was driven
+    goal_source: 'refined', 'refined-start<k>', 'registered<i>', 'candidate<i>' or ''; moved: the observer was driven
     (``data`` advanced); reached: Observation there (None if not moved); work_camera: the centre
     window's camera; demo_window / demo_window_mask / grip_mask: eq. 7 inputs; renders: name -> (rgb,
     object mask) of the 3DGS at the initial and refined views; timings: stage -> wall seconds
@@ -435,7 +435,8 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     base.update(refine=ref, T_world_cam_refined=T_ref)
     base["renders"] = {"initial": _render_view(fit, work, T_init, config.tile_capacity),
                        "refined": _render_view(fit, work, T_ref, config.tile_capacity)}
-    # 8. move: the refined view, else the other refined starts, else the scored candidates in order
+    # 8. move: the refined view, else the other refined starts, else a registered start, else the scored
+    # candidates in order
     say("moving the observer")
     t0 = time.perf_counter()
     goals = [("refined", T_ref)] if ref.valid else []
@@ -443,6 +444,8 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     for k in np.argsort(ref.final_losses):
         if int(k) != ref.start:
             goals.append((f"refined-start{int(k)}", fin[int(k)]))
+    if init_source.startswith("registered"):
+        goals.append((init_source, T_init))
     goals += [(f"candidate{int(i)}", allc[int(i)]) for i in scores.top_k(8)]
     q_now = data.qpos[ts.scene.arm_qpos_adr[observer]].copy()
     reached = None
