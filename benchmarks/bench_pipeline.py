@@ -10,7 +10,9 @@ medians are over the rest.  Measured besides time, from the simulator's truth:
   exploration view (by match score, what the static baseline uses): rate of "reached > best";
 - unoccluded scenes: distance of the reached camera from v*_demo in the object frame (the nearer of
   the two mirror demo views): rate within 10 cm / 20 deg;
-- roles: whether the observer is the arm whose exploration cameras are nearer to v*_demo.
+- roles: whether the observer is the arm whose exploration cameras are nearer to v*_demo;
+- held-out PSNR at the actor's view nearest the observer: at its reported pose, and after test-time pose
+  alignment with the Gaussians frozen (``splat.fit.align_heldout_pose``; not part of the timed stages).
 Every scene's record is kept in the JSON (``scenes``).
 """
 
@@ -29,7 +31,7 @@ import numpy as np  # noqa: E402
 from harness import RESULTS_DIR, Bench, Timing  # noqa: E402
 
 from obact_jax.active import robot  # noqa: E402
-from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, plan_view  # noqa: E402
+from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, object_window, plan_view  # noqa: E402
 from obact_jax.demo import CAPTURE, record_demo_view  # noqa: E402
 from obact_jax.geometry import Camera  # noqa: E402
 from obact_jax.sim import motion, noise  # noqa: E402
@@ -37,6 +39,7 @@ from obact_jax.sim.render import SceneRenderer  # noqa: E402
 from obact_jax.sim.tasks import get_task  # noqa: E402
 from obact_jax.evaluate.views import demo_view_error, nearer_arm  # noqa: E402
 from obact_jax.sim.tasks.base import TaskConfig  # noqa: E402
+from obact_jax.splat.fit import align_heldout_pose, heldout_psnr, render_in_robot_frame  # noqa: E402
 
 
 def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, renderer, checker) -> dict:
@@ -57,6 +60,8 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
     if plan.scores is not None:
         n = plan.candidates.count
         rec["candidate_renders_per_s"] = n / max(plan.scores.render_seconds, 1e-9)
+    if plan.fit is not None and plan.heldout_view >= 0:
+        rec["heldout_psnr_aligned_db"] = aligned_heldout_psnr(plan, config)
     T_obj = task.object_pose(ts, data)
     if plan.scores is not None and plan.scores.valid:
         T_cand = robot.to_matrix(plan.candidates.T_world_cam)[plan.scores.top_k(1)[0]]
@@ -80,6 +85,22 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
         dt, dr = demo_view_error(task, T_obj, plan.reached.T_world_cam_true)
         rec["demo_view_error_m"], rec["demo_view_error_deg"] = dt, dr
     return rec
+
+
+def aligned_heldout_psnr(plan, config: PipelineConfig) -> float:
+    """PSNR (dB) at the plan's held-out view after test-time pose alignment (Gaussians frozen), inside the
+    region the scene covers at the aligned pose: the reconstruction's quality without the two arms'
+    calibration mismatch (the ~1 cm between the actor's reported pose and the observer's frame)."""
+    v = plan.exploration.views[plan.heldout_view]
+    x0, y0 = object_window(v.obj_mask, config.window)
+    cam = v.camera.crop(x0, y0, *config.window)
+    img = v.rgb[y0:y0 + config.window[1], x0:x0 + config.window[0]]
+    dep = v.depth[y0:y0 + config.window[1], x0:x0 + config.window[0]]
+    T, _ = align_heldout_pose(plan.fit, cam, img, dep, robot.to_se3(v.T_world_cam_reported),
+                              tile_capacity=config.tile_capacity)
+    covered = np.asarray(render_in_robot_frame(plan.fit, cam, T, tile_capacity=config.tile_capacity).alpha) > 0.5
+    return float(heldout_psnr(plan.fit, cam, img, T, mask=jax.numpy.asarray(covered),
+                              tile_capacity=config.tile_capacity))
 
 
 def _rate(xs) -> float | None:
@@ -143,6 +164,9 @@ def main() -> None:
         "refine_lowered_loss_rate": _rate(r["refine_loss_final"] <= r["refine_loss_init"] for r in scenes
                                           if "refine_loss_init" in r),
         "heldout_psnr_db_median": float(np.nanmedian([r["heldout_psnr_db"] for r in scenes])) if scenes else None,
+        "heldout_psnr_aligned_db_median": (float(np.nanmedian([r["heldout_psnr_aligned_db"] for r in scenes
+                                                               if "heldout_psnr_aligned_db" in r]))
+                                           if any("heldout_psnr_aligned_db" in r for r in scenes) else None),
         "candidate_renders_per_s_median": float(np.median([r["candidate_renders_per_s"] for r in scenes
                                                            if "candidate_renders_per_s" in r] or [np.nan])),
         "paper_over_ours": ratios,

@@ -67,3 +67,33 @@ def test_align_to_robot_recovers_a_similarity_and_flags_collinear(x64):
     line = SE3.from_translation(jnp.asarray([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]]))
     _, ok2 = align_to_robot(line, line)
     assert not bool(ok2)
+
+
+def test_align_heldout_pose_recovers_a_perturbed_view_with_the_scene_frozen():
+    from test_active_scene import CENTRE, TILE_CAPACITY, eye_at, make_scene
+
+    from obact_jax.splat.fit import FitResult, align_heldout_pose, heldout_psnr
+
+    g = make_scene()
+    cam = Camera.from_fovy(60.0, 64, 64)
+    T_true = look_at(eye_at(0.35, 40.0, 50.0), CENTRE)
+    out = render(g, cam, T_true.inverse(), tile_capacity=TILE_CAPACITY)
+    img = np.clip(np.asarray(out.rgb), 0, 1)
+    dep = np.where(np.asarray(out.alpha) > 0.5, np.asarray(out.depth), 0.0).astype(np.float32)
+    # a reconstruction frame that is not the robot frame, so both conversions are exercised (the scene's
+    # Gaussians are isotropic with view-independent colour, so moving the means moves the scene)
+    T_robot_recon = Sim3.from_scale_rotation_translation(jnp.float32(1.0), SO3.exp(jnp.array([0.0, 0.0, 0.3])),
+                                                         jnp.array([0.1, -0.2, 0.0]))
+    g_recon = g.replace(means=T_robot_recon.inverse().apply(g.means))
+    fit = FitResult(g_recon, T_true[None], T_true[None], T_robot_recon, jnp.zeros(1), jnp.int32(0), jnp.bool_(True))
+    T_noisy = T_true @ SE3.exp(jnp.array([0.008, -0.006, 0.004, 0.012, -0.01, 0.008]))
+    T_al, losses = align_heldout_pose(fit, cam, img, dep, T_noisy, steps=80, learning_rate=1e-3,
+                                      tile_capacity=TILE_CAPACITY)
+    err = lambda T: np.linalg.norm(np.asarray(T.translation() - T_true.translation()))  # noqa: E731
+    assert err(T_noisy) > 0.009 and err(T_al) < 0.003, (err(T_noisy), err(T_al))
+    assert float(losses[-1]) < 0.5 * float(losses[0])
+    p0 = float(heldout_psnr(fit, cam, img, T_noisy, tile_capacity=TILE_CAPACITY))
+    p1 = float(heldout_psnr(fit, cam, img, T_al, tile_capacity=TILE_CAPACITY))
+    assert p1 > p0 + 5.0 and np.isfinite(p1)
+    with pytest.raises(ValueError, match="depth"):
+        align_heldout_pose(fit, cam, img, dep[:10], T_noisy)

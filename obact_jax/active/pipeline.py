@@ -116,7 +116,9 @@ class ViewPlan:
 
     valid / reason: whether a view was reached, else why not ('' when valid); observer / actor: arms;
     exploration, roles: stages 1-2; fit: FitResult (None if not reached); heldout_psnr: dB on the actor's
-    exploration view nearest the observer's, inside the reconstructed region (alpha > 0.5; nan if none); centre: (3,) object centre; candidates,
+    exploration view nearest the observer's, inside the reconstructed region (alpha > 0.5; nan if none), at its
+    reported pose (``splat.fit.align_heldout_pose`` gives the pose-aligned one); heldout_view: that view's
+    index (-1 if none); centre: (3,) object centre; candidates,
     scores: stages 5-6; registration: the best candidates registered to the demo (None when off);
     init_source: 'candidate<i>' or 'registered<i>' (the start of refinement); refine: RefineResult;
     T_world_cam_init / _refined / _goal: the initialisation,
@@ -137,6 +139,7 @@ class ViewPlan:
     roles: RoleAssignment
     fit: FitResult | None = None
     heldout_psnr: float = float("nan")
+    heldout_view: int = -1
     centre: np.ndarray | None = None
     candidates: Candidates | None = None
     scores: CandidateScores | None = None
@@ -346,6 +349,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
             psnr = float(heldout_psnr(fit, cam, _cut(v.rgb, x0, y0, config.window),
                                       robot.to_se3(v.T_world_cam_reported), mask=jnp.asarray(covered),
                                       tile_capacity=config.tile_capacity))
+        base["heldout_view"] = int(near)
     base["heldout_psnr"] = psnr
     if not bool(fit.valid):
         return ViewPlan(False, "the reconstruction failed (non-finite loss or ill-posed alignment)", **base)

@@ -352,9 +352,57 @@ def render_in_robot_frame(result: FitResult, camera: Camera, T_robot_cam: SE3, *
     return render(result.gaussians, camera, T_recon_cam.inverse(), **render_kwargs)
 
 
+@partial(jax.jit, static_argnames=("steps", "tile_capacity"))
+def _align_view(g: Gaussians, camera: Camera, image, depth, T_recon_cam: SE3, background, steps: int, lr,
+                lambda_depth, tile_capacity: int):
+    opt = optim.adam(lr)
+
+    def loss_fn(delta):
+        out = render(g, camera, (T_recon_cam @ SE3.exp(delta)).inverse(), background=background,
+                     tile_capacity=tile_capacity)
+        drawn = out.alpha > 0.5
+        has_d = drawn & jnp.isfinite(depth) & (depth > 0)
+        return l1(out.rgb, image, drawn) + lambda_depth * l1(out.depth, jnp.where(has_d, depth, 0.0), has_d)
+
+    def step(carry, _):
+        d, st = carry
+        loss, grad = jax.value_and_grad(loss_fn)(d)
+        upd, st = opt.update(grad, st, d)
+        return (optim.apply_updates(d, upd), st), loss
+
+    d0 = jnp.zeros((6,), jnp.float32)
+    (d, _), losses = jax.lax.scan(step, (d0, opt.init(d0)), None, length=steps)
+    return T_recon_cam @ SE3.exp(d), losses
+
+
+def align_heldout_pose(result: FitResult, camera: Camera, image: Array, depth: Array, T_robot_cam: SE3, *,
+                       steps: int = 60, learning_rate: float = 5e-4, lambda_depth: float = 1.0,
+                       background=(0.0, 0.0, 0.0), tile_capacity: int = 256) -> tuple[SE3, Array]:
+    """Test-time pose alignment of a held-out view with the Gaussians frozen (the usual protocol of sparse-view
+    novel-view evaluation with noisy poses, e.g. InstantSplat's): Adam on the SE(3) tangent of the view,
+    masked L1 + depth L1 where the scene is drawn.
+
+    image: (H, W, 3); depth: (H, W) metres (0 = none); T_robot_cam: SE3 () the reported pose (robot frame).
+    Returns the aligned pose (robot frame) and the loss per step (steps,).  Every reported pose carries the
+    calibration error of its arm, so without this a held-out PSNR on textured surfaces mostly measures the
+    misregistration between the two arms, not the reconstruction.
+    """
+    img = _as_float_image(image)
+    check_shape("image", img, (camera.height, camera.width, 3))
+    dep = jnp.asarray(depth, jnp.float32)
+    check_shape("depth", dep, (camera.height, camera.width))
+    if steps < 1 or not learning_rate > 0:
+        raise ValueError(f"steps must be >= 1 and learning_rate > 0, got {steps}, {learning_rate}")
+    T_recon_cam = result.T_robot_recon.inverse().transform_pose(T_robot_cam)
+    T_al, losses = _align_view(result.gaussians, camera, img, dep, T_recon_cam, jnp.asarray(background, jnp.float32),
+                               int(steps), jnp.float32(learning_rate), jnp.float32(lambda_depth), int(tile_capacity))
+    return result.T_robot_recon.transform_pose(T_al), losses
+
+
 def heldout_psnr(result: FitResult, camera: Camera, image: Array, T_robot_cam: SE3, mask: Array | None = None,
                  background=(0.0, 0.0, 0.0), tile_capacity: int = 256):
-    """PSNR (dB) of the fitted scene rendered at a held-out view (robot frame) against its image (H, W, 3)."""
+    """PSNR (dB) of the fitted scene rendered at a held-out view (robot frame) against its image (H, W, 3).
+    For a pose-aligned PSNR pass the pose from ``align_heldout_pose``."""
     img = _as_float_image(image)
     check_shape("image", img, (camera.height, camera.width, 3))
     out = render_in_robot_frame(result, camera, T_robot_cam, background=jnp.asarray(background, jnp.float32),
