@@ -19,6 +19,7 @@ Every scene's record is kept in the JSON (``scenes``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -52,7 +53,7 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
     plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=checker, seed=seed)
     wall = time.perf_counter() - t0
     rec = {"seed": seed, "occluders": occluders, "valid": plan.valid, "reason": plan.reason,
-           "observer": plan.observer, "nearer_arm": nearer_arm(task, state), "timings_s": dict(plan.timings),
+           "observer": plan.observer, "nearer_arm": nearer_arm(task, state), "roles_method": plan.roles.method, "timings_s": dict(plan.timings),
            "compute_s": plan.compute_seconds, "wall_s": wall, "exploration_sim_s": plan.exploration_sim_s,
            "heldout_psnr_db": plan.heldout_psnr, "goal_source": plan.goal_source}
     if plan.candidates is not None:
@@ -115,10 +116,12 @@ def main() -> None:
     ap.add_argument("--no-occ-seeds", type=int, default=0, help="unoccluded scenes")
     ap.add_argument("--first-seed", type=int, default=0, help="scene seeds are first-seed, first-seed + 1, ...")
     ap.add_argument("--fast", action="store_true", help="PipelineConfig.fast()")
+    ap.add_argument("--roles", choices=("match", "location"), default="match", help="PipelineConfig.roles")
     ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="pipeline")
     args = ap.parse_args()
     config = PipelineConfig.fast() if args.fast else PipelineConfig()
+    config = dataclasses.replace(config, roles=args.roles)
     task = get_task(args.task)
     scenes = []
     for occ, n in ((True, args.seeds), (False, args.no_occ_seeds)):
@@ -137,7 +140,8 @@ def main() -> None:
                   f"{rec.get('init_error_deg', np.nan):.0f} refined {100 * rec.get('refined_error_m', np.nan):.1f}/"
                   f"{rec.get('refined_error_deg', np.nan):.0f} reached {100 * rec.get('demo_view_error_m', np.nan):.1f}/"
                   f"{rec.get('demo_view_error_deg', np.nan):.0f}", flush=True)
-    bench = Bench(args.name, {"task": args.task, "fast": args.fast, "config": repr(config)}, args.out_dir)
+    bench = Bench(args.name, {"task": args.task, "fast": args.fast, "roles": args.roles, "config": repr(config)},
+                  args.out_dir)
     for stage in (*STAGES, "compute"):
         times = [r["compute_s"] if stage == "compute" else r["timings_s"].get(stage) for r in scenes]
         times = [t for t in times if t is not None]

@@ -1,11 +1,14 @@
 """Role assignment: the arm whose exploration views are nearer the demonstration view becomes observer."""
 
+import jax
 import numpy as np
 import pytest
 from test_active_scene import CENTRE, TILE_CAPACITY, camera, eye_at, make_scene
 
-from obact_jax.active import assign_roles, render_candidates
-from obact_jax.geometry import SE3, look_at
+from obact_jax.active import RoleAssignment, assign_roles, locate_demo_view, reassign_by_location, render_candidates
+from obact_jax.geometry import look_at
+from obact_jax.splat import render
+from obact_jax.vision import SiftMatcher
 
 
 @pytest.fixture(scope="module")
@@ -54,3 +57,49 @@ def test_no_matches_is_invalid_and_bad_inputs_raise(scene):
         assign_roles(imgs[0], masks[0], {"a": imgs[1:3], "b": imgs[3:5]}, aggregate="mean")
     with pytest.raises(ValueError, match="arm_masks"):
         assign_roles(imgs[0], masks[0], {"a": imgs[1:3], "b": imgs[3:5]}, {"a": masks[1:3]})
+
+
+def _rgbd(g, cam, T):
+    out = render(g, cam, T.inverse(), tile_capacity=TILE_CAPACITY)
+    alpha = np.asarray(out.alpha)
+    return (np.clip(np.asarray(out.rgb), 0, 1), np.where(alpha > 0.5, np.asarray(out.depth), 0.0).astype(np.float32),
+            np.asarray(out.features[..., 0]) > 0.5)
+
+
+def test_located_demo_view_overrides_a_misleading_match_score():
+    """The demo camera is found from the best-registering exploration view (within 1.5 cm), and the
+    observer becomes the arm nearer to it even when the match score (here: a faked one) says otherwise."""
+    g, cam = make_scene(), camera(96)
+    T_demo = look_at(eye_at(0.36, 42.0, 70.0), CENTRE)
+    d_rgb, d_dep, d_mask = _rgbd(g, cam, T_demo)
+    arms = {"left": (40.0, 100.0, 160.0), "right": (220.0, 280.0, 340.0)}
+    views, eyes = [], {}
+    for arm, azs in arms.items():
+        eyes[arm] = np.stack([eye_at(0.35, 38.0, a) for a in azs])
+        for a in azs:
+            T = look_at(eye_at(0.35, 38.0, a), CENTRE)
+            views.append((*_rgbd(g, cam, T), cam, np.asarray(T.as_matrix(), np.float64)))
+    loc = locate_demo_view(jax.random.PRNGKey(0), d_rgb, d_dep, d_mask, cam, views, matcher=SiftMatcher())
+    assert loc.valid and loc.view in (0, 1) and loc.num_inliers >= 8
+    assert np.linalg.norm(loc.T_world_cam[:3, 3] - np.asarray(T_demo.translation())) < 0.015
+    wrong = RoleAssignment("right", "left", {"left": np.zeros(3), "right": np.ones(3)}, {"left": 0.0, "right": 3.0},
+                           True, "")
+    fixed = reassign_by_location(wrong, loc, eyes)
+    assert (fixed.observer, fixed.actor, fixed.method) == ("left", "right", "location")
+    assert fixed.view_scores is wrong.view_scores  # the static baseline still picks views by match score
+    # no registration (no object in the demo) leaves the match-score roles as they were
+    none = locate_demo_view(jax.random.PRNGKey(0), d_rgb, d_dep, np.zeros_like(d_mask), cam, views)
+    assert not none.valid and none.view == -1
+    assert reassign_by_location(wrong, none, eyes) is wrong
+    with pytest.raises(ValueError, match="arm_eyes"):
+        reassign_by_location(wrong, loc, {"left": eyes["left"]})
+
+
+
+def test_pipeline_roles_option_is_checked():
+    from obact_jax.active import PipelineConfig
+
+    assert PipelineConfig().roles == "match"  # the paper's criterion by default
+    assert PipelineConfig(roles="location").roles == "location"
+    with pytest.raises(ValueError, match="roles"):
+        PipelineConfig(roles="nearest")

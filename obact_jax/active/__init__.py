@@ -13,7 +13,7 @@ from obact_jax.active.pipeline import PipelineConfig, ViewPlan, plan_view
 from obact_jax.active.robot import Observation
 from obact_jax.active.candidates import CandidateConfig, Candidates, FeasibleFn, filter_feasible, hemisphere_candidates
 from obact_jax.active.refine import DemoTarget, LossTerms, RefineConfig, RefineResult, demo_target, refine_views, view_loss
-from obact_jax.active.roles import RoleAssignment, assign_roles
+from obact_jax.active.roles import DemoLocation, RoleAssignment, assign_roles, locate_demo_view, reassign_by_location
 from obact_jax.active.score import (
     INFEASIBLE_SCORE,
     CandidateRenders,
@@ -27,5 +27,5 @@ __all__ = [
     "CandidateConfig", "Candidates", "FeasibleFn", "hemisphere_candidates", "filter_feasible",
     "CandidateRenders", "CandidateScores", "render_candidates", "score_candidates", "INFEASIBLE_SCORE",
     "RefineConfig", "RefineResult", "LossTerms", "DemoTarget", "demo_target", "view_loss", "refine_views",
-    "RoleAssignment", "assign_roles",
+    "RoleAssignment", "assign_roles", "DemoLocation", "locate_demo_view", "reassign_by_location",
 ]

@@ -1,16 +1,25 @@
 """Role assignment (§III-B): the arm whose exploration views match the demonstration best becomes
 the observer, the other the actor.  The score per view is ``match_score`` (confidence-weighted
 matches on the object) against the demonstration image; an arm's aggregate is the sum over its
-views (or the max, which favours one very good view)."""
+views (or the max, which favours one very good view).
+
+Beyond the paper, ``locate_demo_view`` + ``reassign_by_location``: register the exploration RGB-D views to
+the RGB-D demonstration (matches lifted by depth, Procrustes-RANSAC) to estimate where v*_demo is in the
+test scene, and make the observer the arm whose exploration cameras are nearer to it.  Under occlusion the
+match score favours the arm whose views are *not* hidden, which is often the arm far from v*_demo; the
+located view does not depend on how many matches survive, only on one view registering well.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 from typing import Mapping, Sequence
 
+import jax
 import numpy as np
 
-from obact_jax.vision import Matcher, SiftMatcher, match_scores
+from obact_jax.geometry import Camera
+from obact_jax.vision import Matcher, SiftMatcher, match_scores, relative_object_pose
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,6 +34,7 @@ class RoleAssignment:
     aggregate: dict
     valid: bool
     reason: str
+    method: str = "match"  # "match" (the paper) or "location" (see reassign_by_location)
 
 
 def assign_roles(
@@ -67,3 +77,62 @@ def assign_roles(
     valid = max(agg.values()) > 0.0
     return RoleAssignment(observer=observer, actor=actor, view_scores=view_scores, aggregate=agg, valid=valid,
                           reason="" if valid else "no exploration view has a match on the object")
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoLocation:
+    """T_world_cam: (4, 4) estimated pose of the demonstration camera in the test scene (robot frame;
+    identity when not valid); view: index of the exploration view it came from (-1 if none);
+    num_inliers: that registration's inliers; valid: some view registered with >= min_inliers."""
+
+    T_world_cam: np.ndarray
+    view: int
+    num_inliers: int
+    valid: bool
+
+
+def locate_demo_view(key, demo_rgb, demo_depth, demo_mask, demo_camera: Camera, views: Sequence, *,
+                     matcher: Matcher | None = None, min_inliers: int = 8,
+                     inlier_threshold: float = 0.005) -> DemoLocation:
+    """Where the demonstration camera is in the test scene, from the best-registering exploration view.
+
+    demo_rgb: (H, W, 3); demo_depth: (H, W) metres; demo_mask: (H, W) bool; views: sequence of
+    (rgb (H', W', 3), depth (H', W'), mask (H', W') bool, camera, T_world_cam (4, 4) reported) tuples.
+    For each view, object matches lifted by both depths give Delta (demo-camera object points -> view
+    camera); the demo camera is then ``T_world_cam @ Delta``.  The registration with most inliers wins.
+    """
+    matcher = SiftMatcher() if matcher is None else matcher
+    demo_mask = np.asarray(demo_mask, bool)
+    best = DemoLocation(np.eye(4), -1, 0, False)
+    for i, (rgb, depth, mask, camera, T_world_cam) in enumerate(views):
+        mask = np.asarray(mask, bool)
+        if not mask.any() or not demo_mask.any():
+            continue
+        m = matcher(demo_rgb, rgb, demo_mask, mask)
+        rel = relative_object_pose(jax.random.fold_in(key, i), m, np.asarray(demo_depth, np.float32),
+                                   np.asarray(depth, np.float32), demo_camera, camera,
+                                   inlier_threshold=inlier_threshold, min_inliers=min_inliers)
+        n = int(rel.num_inliers)
+        if bool(rel.valid) and n > best.num_inliers:
+            T = np.asarray(T_world_cam, np.float64) @ np.asarray(rel.delta_T_cam_obj.as_matrix(), np.float64)
+            if np.isfinite(T).all():
+                best = DemoLocation(T, i, n, True)
+    return best
+
+
+def reassign_by_location(roles: RoleAssignment, location: DemoLocation, arm_eyes: Mapping[str, np.ndarray]
+                         ) -> RoleAssignment:
+    """The observer is the arm whose exploration camera centres (arm -> (V, 3)) are nearer, on average, to
+    the located demo camera; ``roles`` (the match-score assignment, whose view scores are kept) when the
+    location is not valid."""
+    if set(arm_eyes) != {roles.observer, roles.actor}:
+        raise ValueError(f"arm_eyes must name the arms {roles.observer!r} and {roles.actor!r}, got {list(arm_eyes)}")
+    if not location.valid:
+        return roles
+    eye = location.T_world_cam[:3, 3]
+    d = {a: float(np.mean(np.linalg.norm(np.reshape(np.asarray(e, float), (-1, 3)) - eye, axis=1)))
+         for a, e in arm_eyes.items()}
+    observer = min(d, key=d.get)
+    actor = roles.actor if observer == roles.observer else roles.observer
+    return dataclasses.replace(roles, observer=observer, actor=actor, method="location")
+
