@@ -92,14 +92,15 @@ class DemoLocation:
 
 
 def locate_demo_view(key, demo_rgb, demo_depth, demo_mask, demo_camera: Camera, views: Sequence, *,
-                     matcher: Matcher | None = None, min_inliers: int = 8,
+                     matcher: Matcher | None = None, min_inliers: int = 6,
                      inlier_threshold: float = 0.005) -> DemoLocation:
     """Where the demonstration camera is in the test scene, from the best-registering exploration view.
 
     demo_rgb: (H, W, 3); demo_depth: (H, W) metres; demo_mask: (H, W) bool; views: sequence of
     (rgb (H', W', 3), depth (H', W'), mask (H', W') bool, camera, T_world_cam (4, 4) reported) tuples.
     For each view, object matches lifted by both depths give Delta (demo-camera object points -> view
-    camera); the demo camera is then ``T_world_cam @ Delta``.  The registration with most inliers wins.
+    camera); the demo camera is then ``T_world_cam @ Delta``.  The registration with most inliers wins
+    (``min_inliers`` 6, as for trajectory transfer: at 8 one occluded Pick Mug scene registered in no view).
     """
     matcher = SiftMatcher() if matcher is None else matcher
     demo_mask = np.asarray(demo_mask, bool)
