@@ -21,7 +21,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from obact_jax.geometry import SE3, Camera
+from obact_jax.geometry import SE3, Camera, pose_error
 from obact_jax.splat import Gaussians, render
 from obact_jax.vision import Matcher, relative_object_pose
 
@@ -43,12 +43,6 @@ class Registration:
     rmse_m: np.ndarray
     jump_m: np.ndarray
     jump_deg: np.ndarray
-
-
-def _pose_distance(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    d = T_a[:3, :3].T @ T_b[:3, :3]
-    ang = np.degrees(np.arccos(np.clip((np.trace(d) - 1.0) / 2.0, -1.0, 1.0)))
-    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])), float(ang)
 
 
 def register_to_demo(key, gaussians: Gaussians, camera: Camera, T_recon_cand: np.ndarray, demo_rgb, demo_depth,
@@ -92,7 +86,7 @@ def register_to_demo(key, gaussians: Gaussians, camera: Camera, T_recon_cand: np
         if not bool(rel.valid):
             continue
         T_new = T_recon_cand[i] @ np.asarray(rel.delta_T_cam_obj.as_matrix(), np.float64)
-        jm, jd = _pose_distance(T_recon_cand[i], T_new)
+        jm, jd = pose_error(T_recon_cand[i], T_new)
         out["jm"][i], out["jd"][i], out["rmse"][i] = jm, jd, float(rel.rmse)
         if jm <= max_jump_m and jd <= max_jump_deg and np.isfinite(T_new).all():
             out["T"][i], out["valid"][i] = T_new, True

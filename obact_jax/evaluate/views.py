@@ -4,20 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from obact_jax.geometry.se3 import pose_error
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import Task, TaskState, exploration_poses
-
-
-def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    """Translation (m) and rotation (deg) between two (..., 4, 4) poses; the max over a batch."""
-    T_a, T_b = np.asarray(T_a, float).reshape(-1, 4, 4), np.asarray(T_b, float).reshape(-1, 4, 4)
-    dt = np.linalg.norm(T_a[:, :3, 3] - T_b[:, :3, 3], axis=-1)
-    R = np.einsum("nji,njk->nik", T_a[:, :3, :3], T_b[:, :3, :3])
-    # atan2(sin, cos) keeps precision near identity (arccos of the trace does not)
-    cos = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
-    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
-    sin = 0.5 * np.linalg.norm(w, axis=-1)
-    return float(dt.max()), float(np.degrees(np.arctan2(sin, cos)).max())
 
 
 def demo_view_error(task: Task, T_world_obj: np.ndarray, T_world_cam: np.ndarray) -> tuple[float, float]:

@@ -12,10 +12,11 @@ from obact_jax.geometry.camera import (
     project,
     unproject,
 )
-from obact_jax.geometry.se3 import SE3, SO3, Sim3, look_at, pose_distance, project_to_rotation, rotation_angle, skew
+from obact_jax.geometry.se3 import (SE3, SO3, Sim3, look_at, pose_distance, pose_error, project_to_rotation,
+                                    rotation_angle, skew)
 
 __all__ = [
-    "SO3", "SE3", "Sim3", "skew", "look_at", "pose_distance", "rotation_angle", "project_to_rotation",
+    "SO3", "SE3", "Sim3", "skew", "look_at", "pose_distance", "pose_error", "rotation_angle", "project_to_rotation",
     "Camera", "project", "unproject", "pixel_grid", "depth_to_points", "T_cv_gl", "T_CV_GL_MATRIX",
     "gl_pose_to_cv", "cv_pose_to_gl", "umeyama", "kabsch", "procrustes_ransac",
 ]
