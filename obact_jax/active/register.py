@@ -1,7 +1,7 @@
 """Registration of candidate renders to the demonstration: a metric jump towards v*_demo (beyond the paper).
 
 The candidate grid is coarse (30 deg of azimuth, 12 deg of elevation, 10 cm of radius), so the best-
-scoring candidate is typically 5-10 cm / 15-20 deg from v*_demo.  A 3DGS render carries depth as well
+scoring candidate was 4-8 cm / 6-21 deg from v*_demo on unoccluded Pick Mug.  A 3DGS render carries depth as well
 as colour, and the demonstration is an RGB-D capture, so the matches that scored a candidate also fix
 the rigid motion between the two views: lift them with each view's depth, Procrustes in RANSAC
 (``vision.relative_object_pose``) gives ``Delta`` with ``p_cand = Delta @ p_demo`` for object points,
@@ -10,8 +10,8 @@ and the camera that sees the object as the demonstration did is
     T_recon_view = T_recon_cand @ Delta.
 
 It is the same estimate trajectory transfer makes between the demo and the test image (§III-D),
-applied to a virtual view.  The caller keeps a registered view only where it is feasible and scores
-at least as well as the candidate it came from, so the step can only help the initialisation.
+applied to a virtual view.  ``plan_view`` keeps a registered view only where it is feasible and
+match-scores at least as well as the best candidate, so the step cannot lower the initial score.
 """
 
 from __future__ import annotations
