@@ -207,11 +207,12 @@ def _stack_cameras(cams: list[Camera]) -> Camera:
 
 
 def demo_window(demo: robot.Observation, size: tuple[int, int]):
-    """(rgb float32 (h, w, 3) in [0, 1], object mask (h, w) bool, window camera) of the window around the
-    demo's object (matching is translation-invariant and eq. 7 re-centres, so it need not be the centre one)."""
+    """(rgb float32 (h, w, 3) in [0, 1], depth (h, w) metres, object mask (h, w) bool, window camera) of the
+    window around the demo's object (matching is translation-invariant and eq. 7 re-centres, so it need not
+    be the centre one)."""
     x0, y0 = object_window(demo.obj_mask, size)
     rgb = _cut(demo.rgb, x0, y0, size).astype(np.float32) / 255.0
-    return rgb, _cut(demo.obj_mask, x0, y0, size), demo.camera.crop(x0, y0, *size)
+    return rgb, _cut(demo.depth, x0, y0, size), _cut(demo.obj_mask, x0, y0, size), demo.camera.crop(x0, y0, *size)
 
 
 # ---------------------------------------------------------------------------------------------- stages
@@ -385,7 +386,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     # 6. initialisation
     x0, y0 = centre_window(demo.camera, config.window)
     work = demo.camera.crop(x0, y0, *config.window)
-    d_rgb, d_mask, _ = demo_window(demo, config.window)
+    d_rgb, d_depth, d_mask, d_cam = demo_window(demo, config.window)
     grip = gripper_mask(renderer, observer, intrinsics=work)
     base.update(work_camera=work, demo_window=d_rgb, demo_window_mask=d_mask, grip_mask=grip)
     say(f"rendering and scoring {cands.num_feasible} feasible candidates")
@@ -407,32 +408,24 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
         # where it is feasible and scores at least as well as the best candidate (the paper's criterion)
         say(f"registering the best {config.register_top} candidates to the demonstration")
         top_r = scores.top_k(config.register_top)
-        dx0, dy0 = object_window(demo.obj_mask, config.window)
         reg = register_to_demo(jax.random.fold_in(key, 1), fit.gaussians, work,
-                               robot.to_matrix(_to_recon(fit, allc[top_r])), d_rgb,
-                               _cut(demo.depth, dx0, dy0, config.window), d_mask,
-                               demo.camera.crop(dx0, dy0, *config.window),
+                               robot.to_matrix(_to_recon(fit, allc[top_r])), d_rgb, d_depth, d_mask, d_cam,
                                SiftMatcher(max_features=config.max_features), tile_capacity=config.tile_capacity)
         base["registration"] = reg
+        T_reg = robot.to_matrix(fit.T_robot_recon.transform_pose(robot.to_se3(reg.T_recon_cam)))  # robot frame
         ok = np.nonzero(reg.valid)[0]
         if ok.size:
-            T_reg = fit.T_robot_recon.transform_pose(robot.to_se3(reg.T_recon_cam[ok]))
-            ok = ok[np.asarray(feasible(T_reg), bool)]
+            ok = ok[np.asarray(feasible(robot.to_se3(T_reg[ok])), bool)]
         if ok.size:
             # score each registered view on a window around its object, as the demo window is around the
             # demo's: a registered view need not centre the object, and the centre window would cut it
-            imgs, masks = [], []
-            for i in ok:
-                T_w = robot.to_matrix(fit.T_robot_recon.transform_pose(robot.to_se3(reg.T_recon_cam[i])))
-                cam_i = _object_window_camera(demo.camera, T_w, centre, config.window)
-                rgb_i, mask_i = _render_view(fit, cam_i, T_w, config.tile_capacity)
-                imgs.append(rgb_i)
-                masks.append(mask_i)
-            s_reg = match_scores(SiftMatcher(max_features=config.max_features), d_rgb, d_mask > 0.5, imgs, masks)
+            rend = [_render_view(fit, _object_window_camera(demo.camera, T_reg[i], centre, config.window), T_reg[i],
+                                 config.tile_capacity) for i in ok]
+            s_reg = match_scores(SiftMatcher(max_features=config.max_features), d_rgb, d_mask, [r[0] for r in rend],
+                                 [r[1] for r in rend])
             j = int(np.argmax(s_reg))
             if s_reg[j] >= scores.scores[top[0]]:
-                T_best = robot.to_matrix(fit.T_robot_recon.transform_pose(robot.to_se3(reg.T_recon_cam[ok[j]])))
-                starts_world = np.concatenate([T_best[None], starts_world[:-1]]) if len(top) > 1 else T_best[None]
+                starts_world = np.concatenate([T_reg[ok[j]][None], starts_world[:-1]])
                 init_source = f"registered{int(top_r[ok[j]])}"
     clock("initialisation", t0)
     T_init = starts_world[0]
