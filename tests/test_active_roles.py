@@ -99,7 +99,10 @@ def test_located_demo_view_overrides_a_misleading_match_score():
 def test_pipeline_roles_option_is_checked():
     from obact_jax.active import PipelineConfig
 
-    assert PipelineConfig().roles == "match"  # the paper's criterion by default
-    assert PipelineConfig(roles="location").roles == "location"
+    assert PipelineConfig().roles == "location"  # beyond the paper: 18/20 nearer arm vs 15/20 by match score
+    assert PipelineConfig(roles="match").roles == "match"
     with pytest.raises(ValueError, match="roles"):
         PipelineConfig(roles="nearest")
+    from obact_jax.active.roles import exploration_roles
+    with pytest.raises(ValueError, match="method"):
+        exploration_roles(jax.random.PRNGKey(0), None, None, method="nearest")

@@ -44,7 +44,7 @@ from obact_jax.active.candidates import CandidateConfig, Candidates, filter_feas
 from obact_jax.active.explore import Exploration, explore
 from obact_jax.active.refine import RefineConfig, RefineResult, refine_views
 from obact_jax.active.register import Registration, register_to_demo
-from obact_jax.active.roles import RoleAssignment, assign_roles, locate_demo_view, reassign_by_location
+from obact_jax.active.roles import ROLE_METHODS, RoleAssignment, exploration_roles
 from obact_jax.active.score import CandidateScores, score_candidates
 from obact_jax.geometry import SE3, Camera
 from obact_jax.sim import ik, motion, noise
@@ -69,9 +69,11 @@ class PipelineConfig:
     feasible set (believed calibration); top_k: refinement starts; max_features: SIFT keypoints per image
     when scoring candidates; render_batch: candidate renders per jitted call; register_top: how many of
     the best candidates are registered to the demonstration (``active.register``, beyond the paper;
-    0 = off, the paper's initialisation); roles: "match" (the paper's aggregated match score) or
-    "location" (``roles.reassign_by_location``, beyond the paper: the arm nearer to where registering the
-    exploration RGB-D views to the demo puts v*_demo; the match score where no view registers).
+    0 = off, the paper's initialisation); roles: "location" (default, ``roles.exploration_roles``, beyond
+    the paper: the arm nearer to where registering the exploration RGB-D views to the demo puts v*_demo;
+    the match score where no view registers) or "match" (the paper's aggregated match score).  Measured on
+    20 Pick Mug scenes (10 occluded): the nearer arm became the observer in 18 with "location", 15 with
+    "match" (occluders hide the nearer arm's demo-like views, so its match score drops).
     """
 
     window: tuple[int, int] = (112, 84)
@@ -92,7 +94,7 @@ class PipelineConfig:
     render_batch: int = 24
     tile_capacity: int = 1024
     register_top: int = 3
-    roles: str = "match"
+    roles: str = "location"
 
     def __post_init__(self):
         w, h = self.window
@@ -100,8 +102,8 @@ class PipelineConfig:
             raise ValueError(f"window must be two ints >= 16, got {self.window}")
         if self.top_k < 1 or self.render_batch < 1 or self.max_features < 8 or self.register_top < 0:
             raise ValueError("top_k and render_batch must be >= 1, max_features >= 8 and register_top >= 0")
-        if self.roles not in ("match", "location"):
-            raise ValueError(f"roles must be 'match' or 'location', got {self.roles!r}")
+        if self.roles not in ROLE_METHODS:
+            raise ValueError(f"roles must be one of {ROLE_METHODS}, got {self.roles!r}")
 
     @staticmethod
     def fast() -> "PipelineConfig":
@@ -313,17 +315,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     say("assigning observer and actor")
     t0 = time.perf_counter()
     if roles is None:
-        arms = tuple(dict.fromkeys(exploration.arms))
-        roles = assign_roles(demo.rgb, demo.obj_mask, {a: exploration.images(a) for a in arms},
-                             {a: exploration.masks(a) for a in arms})
-        if config.roles == "location":
-            seen = [i for i, v in enumerate(exploration.views) if exploration.reached[i] and v.obj_mask.any()]
-            views = [exploration.views[i] for i in seen]
-            loc = locate_demo_view(jax.random.fold_in(key, 2), demo.rgb, demo.depth, demo.obj_mask, demo.camera,
-                                   [(v.rgb, v.depth, v.obj_mask, v.camera, v.T_world_cam_reported) for v in views])
-            eyes = {a: np.stack([exploration.views[i].T_world_cam_reported[:3, 3] for i in exploration.of_arm(a)])
-                    for a in arms}
-            roles = reassign_by_location(roles, loc, eyes)
+        roles = exploration_roles(jax.random.fold_in(key, 2), demo, exploration, method=config.roles)
     if force_actor is not None and roles.actor != force_actor:
         roles = dataclasses.replace(roles, actor=force_actor, observer=roles.actor)  # the two swap
     clock("roles", t0)

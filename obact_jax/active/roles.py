@@ -137,3 +137,31 @@ def reassign_by_location(roles: RoleAssignment, location: DemoLocation, arm_eyes
     actor = roles.actor if observer == roles.observer else roles.observer
     return dataclasses.replace(roles, observer=observer, actor=actor, method="location")
 
+
+ROLE_METHODS = ("match", "location")
+
+
+def exploration_roles(key, demo, exploration, *, method: str = "location",
+                      matcher: Matcher | None = None) -> RoleAssignment:
+    """Stage 2 on a whole exploration: ``assign_roles`` (the paper's match score) and, for
+    ``method="location"``, ``locate_demo_view`` + ``reassign_by_location`` on top of it.
+
+    demo: an observation with rgb (H, W, 3), depth (H, W), obj_mask (H, W) and camera (the v*_demo capture);
+    exploration: an ``active.explore.Exploration`` (views with rgb, depth, obj_mask, camera,
+    T_world_cam_reported; ``reached`` per view; ``of_arm(arm)`` indices); key: jax PRNG key for RANSAC.
+    """
+    if method not in ROLE_METHODS:
+        raise ValueError(f"method must be one of {ROLE_METHODS}, got {method!r}")
+    arms = tuple(dict.fromkeys(exploration.arms))
+    roles = assign_roles(demo.rgb, demo.obj_mask, {a: exploration.images(a) for a in arms},
+                         {a: exploration.masks(a) for a in arms}, matcher=matcher)
+    if method == "match":
+        return roles
+    seen = [i for i, v in enumerate(exploration.views) if exploration.reached[i] and v.obj_mask.any()]
+    views = [(v.rgb, v.depth, v.obj_mask, v.camera, v.T_world_cam_reported)
+             for v in (exploration.views[i] for i in seen)]
+    loc = locate_demo_view(key, demo.rgb, demo.depth, demo.obj_mask, demo.camera, views, matcher=matcher)
+    eyes = {a: np.stack([exploration.views[i].T_world_cam_reported[:3, 3] for i in exploration.of_arm(a)])
+            for a in arms}
+    return reassign_by_location(roles, loc, eyes)
+

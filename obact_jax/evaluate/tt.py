@@ -38,7 +38,7 @@ import numpy as np
 
 from obact_jax.active import robot
 from obact_jax.active.explore import explore
-from obact_jax.active.roles import assign_roles
+from obact_jax.active.roles import exploration_roles
 from obact_jax.geometry import SE3, Camera
 from obact_jax.imitation.transfer import relative_object_pose, trajectory_to_camera, transfer_trajectory_ambidextrous
 from obact_jax.sim import aloha, motion, noise
@@ -255,7 +255,8 @@ def _move_static(task, ts, data, calib, expl, observer, actor, view: int, render
 
 def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None, occlusion: bool | None = None,
                camera: Camera = DEFAULT_CAMERA, demo: TTDemo | None = None, pipeline_config=None,
-               num_hypotheses: int = 256, matcher=None, reassign_actor: bool = False) -> dict:
+               num_hypotheses: int = 256, matcher=None, reassign_actor: bool = False,
+               roles_method: str = "location") -> dict:
     """One trajectory-transfer rollout for ``spec`` (a ``grid.EpisodeSpec``); returns JSON-able diagnostics.
 
     camera_mode: 'static' or 'av' (default ``spec.cell.camera``); occlusion: default ``spec.cell.occlusion``;
@@ -263,7 +264,8 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
     calib, camera=camera)``; pipeline_config: ``active.pipeline.PipelineConfig`` for 'av' (default its
     defaults); reassign_actor: when the transferred keyframes are out of the actor's reach (believed IK) but
     within the observer's, the observer drives home and executes instead (not in the paper, which always
-    executes on the actor; off by default). Keys of the result: success, progress, stable, failure, observer,
+    executes on the actor; off by default); roles_method: ``active.roles.exploration_roles``'s method for
+    both camera modes ("location", the default, or the paper's "match"). Keys of the result: success, progress, stable, failure, observer,
     actor, demo_observer, demo_actor, swapped, roles_valid, view_scores, static_view, test_view (which view was
     used), observer_moved, actor_home, av_valid, av_reason, av_fallback, av_timings, key_visibility (at the test
     view), view_err_m / _deg (test camera vs demo camera in the object frame, truth), object_pixels,
@@ -307,8 +309,8 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
     expl = explore(task, ts, data, calib, camera, renderer=renderer, checker=checker, seed=spec.seed)
     clock("explore", t0)
     t0 = time.perf_counter()
-    roles = assign_roles(demo.obs.rgb, demo.obs.obj_mask, {a: expl.images(a) for a in aloha.ARMS},
-                         {a: expl.masks(a) for a in aloha.ARMS}, matcher=matcher)
+    roles = exploration_roles(jax.random.fold_in(jax.random.PRNGKey(spec.seed), 2), demo.obs, expl,
+                              method=roles_method, matcher=matcher)
     if task.welded and roles.actor != state.actor:  # the tool is already in this arm's gripper
         roles = dataclasses.replace(roles, actor=state.actor, observer=_other(state.actor))
     clock("roles", t0)
@@ -319,6 +321,7 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
     dyaw = (yaw(state.T_world_obj) - yaw(demo.T_world_obj) + 180.0) % 360.0 - 180.0
     rec.update(task_actor=state.actor, yaw_rel_deg=float(dyaw))
     rec.update(observer=observer, actor=actor, swapped=observer != demo.observer, roles_valid=bool(roles.valid),
+               roles_method=roles_method, roles_by=roles.method,
                view_scores={a: [float(x) for x in roles.view_scores[a]] for a in aloha.ARMS},
                exploration_reached=[bool(x) for x in expl.reached],
                exploration_visibility=[float(v.key_visibility) for v in expl.views], static_view=int(static_view))
@@ -433,7 +436,7 @@ def run_eval(args: argparse.Namespace) -> int:
     One calibration per run, seeded from ``--seed``, shared by every demo and test episode (one robot).
     Optional attributes read from ``args`` when present: ``perfect_calibration`` (bool),
     ``pipeline_config`` (an ``active.pipeline.PipelineConfig`` for the AV cells), ``reassign_actor``
-    (bool, see ``tt_episode``).
+    (bool, see ``tt_episode``), ``roles`` ("location" or "match", see ``tt_episode``'s roles_method).
     """
     from obact_jax.evaluate.grid import eval_main
 
@@ -443,9 +446,11 @@ def run_eval(args: argparse.Namespace) -> int:
     calib = run_calibration(args.seed, bool(getattr(args, "perfect_calibration", False)))
     pipeline_config = getattr(args, "pipeline_config", None)
     reassign = bool(getattr(args, "reassign_actor", False))
+    roles_method = str(getattr(args, "roles", "location"))
 
     def episode_fn(spec):
-        return tt_episode(spec, calib=calib, pipeline_config=pipeline_config, reassign_actor=reassign)
+        return tt_episode(spec, calib=calib, pipeline_config=pipeline_config, reassign_actor=reassign,
+                          roles_method=roles_method)
 
     return eval_main(args, episode_fn)
 
