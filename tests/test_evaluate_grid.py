@@ -86,6 +86,8 @@ def test_resume_after_interruption_matches_uninterrupted_run(tmp_path):
     with pytest.raises(Boom):
         run_grid(flaky, CELLS, 5, 3, store, progress=False)
     assert len(store.records()) == 13  # every finished episode is on disk
+    # episode-major: episode 0 of all 8 cells ran before any cell's episode 1
+    assert sorted(r["episode"] for r in store.records()) == [0] * 8 + [1] * 5
 
     resumed_calls = []
 
@@ -121,6 +123,23 @@ def test_batched_matches_single_and_respects_cells(tmp_path):
     assert len(batches) == 8 * 3  # 5 episodes a cell -> 2 + 2 + 1
 
 
+def test_shards_cover_the_grid_once_and_merge_to_the_unsharded_store(tmp_path):
+    full = run_grid(fake_episode, CELLS, 5, 2, EpisodeStore(tmp_path / "full.jsonl"), progress=False)
+    parts = [run_grid(fake_episode, CELLS, 5, 2, EpisodeStore(tmp_path / f"s{i}.jsonl"), progress=False,
+                      shard=(i, 3)) for i in range(3)]
+    keys = [{(r["camera"], r["occlusion"], r["task"], r["episode"]) for r in p} for p in parts]
+    assert sum(map(len, keys)) == 40 and len(set().union(*keys)) == 40  # disjoint, complete
+    assert max(map(len, keys)) - min(map(len, keys)) <= 1
+    merged = tmp_path / "merged.jsonl"
+    merged.write_text("".join((tmp_path / f"s{i}.jsonl").read_text() for i in range(3)))
+    calls = []
+    again = run_grid(lambda s: calls.append(s) or fake_episode(s), CELLS, 5, 2, EpisodeStore(merged),
+                     progress=False)
+    assert calls == [] and _strip(again) == _strip(full)  # nothing left to run; same records
+    with pytest.raises(ValueError, match="shard"):
+        run_grid(fake_episode, CELLS, 5, 2, EpisodeStore(tmp_path / "x.jsonl"), progress=False, shard=(3, 3))
+
+
 def test_bad_episode_results_rejected(tmp_path):
     with pytest.raises(ValueError, match="success"):
         run_grid(lambda s: {"ok": True}, CELLS[:1], 1, 0, EpisodeStore(tmp_path / "e.jsonl"), progress=False)
@@ -141,7 +160,10 @@ def test_eval_arguments():
     assert a.method == ["tt"] and a.camera == ["static", "av"] and a.occlusion == ["off", "on"]
     assert a.tasks == list(paper.TASKS) and a.episodes == 100 and a.seed == 0 and a.out == "DIR"
     assert _parse(["--tasks", "pick_mug,insert_coin"]).tasks == ["pick_mug", "insert_coin"]
-    for bad in (["--camera", "static,moving"], ["--tasks", "pick_mugg"], ["--occlusion", "off,off"]):
+    assert a.roles == "location" and a.shard == (0, 1)
+    assert _parse(["--shard", "3/16", "--roles", "match"]).shard == (3, 16)
+    for bad in (["--camera", "static,moving"], ["--tasks", "pick_mugg"], ["--occlusion", "off,off"],
+                ["--shard", "16/16"], ["--shard", "a/2"], ["--roles", "nearest"]):
         with pytest.raises(SystemExit):
             _parse(bad)
 

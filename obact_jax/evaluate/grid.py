@@ -126,8 +126,12 @@ def _make_record(spec: EpisodeSpec, result: Mapping, wall_s: float) -> dict:
 def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequence[Cell], episodes: int,
              seed: int, store: EpisodeStore | str | os.PathLike, progress: bool = True, *,
              batch_episode_fn: Callable[[list[EpisodeSpec]], Sequence[Mapping]] | None = None,
-             batch_size: int = 16, paired: bool = True) -> list[dict]:
+             batch_size: int = 16, paired: bool = True, shard: tuple[int, int] = (0, 1)) -> list[dict]:
     """Run every (cell, episode) not yet in ``store``, appending each record as it finishes.
+
+    ``shard=(i, n)``: run only the grid's episodes i, i+n, i+2n, ... (in run order), so n processes with their
+    own stores share a grid; their episodes.jsonl files concatenated make one store (duplicates are dropped
+    on read).
 
     ``batch_episode_fn`` is used when given (``episode_fn`` may then be None), else ``episode_fn``.  Episodes whose
     key is in ``store.completed_keys()`` are skipped, so calling again after an interruption (an exception,
@@ -142,6 +146,9 @@ def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequenc
         raise ValueError("episode_fn or batch_episode_fn must be given")
     if isinstance(batch_size, bool) or int(batch_size) != batch_size or batch_size < 1:
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+    i_shard, n_shard = shard
+    if not (isinstance(i_shard, int) and isinstance(n_shard, int) and 0 <= i_shard < n_shard):
+        raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {shard!r}")
     if not isinstance(store, EpisodeStore):
         store = EpisodeStore(store)
     specs = episode_specs(cells, episodes, seed, paired)
@@ -155,10 +162,17 @@ def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequenc
         raise ValueError(f"{store.path} holds {len(clash)} episode(s) of this grid with other seeds (e.g. "
                          f"{clash[0].key()}: stored {done[clash[0].key()]}, now {clash[0].seed}); it was written "
                          "with another seed or pairing: use another output folder")
-    todo = [s for s in specs if s.key() not in done]
+    if batch_episode_fn is None:
+        # Episode-major (episode 0 of every cell, then episode 1, ...): a run stopped early, or one shard of
+        # a time-limited parallel run, leaves the cells balanced.  Batched runs go cell by cell.
+        run = sorted(specs, key=lambda s: s.episode)  # stable: cells keep the grid order
+    else:
+        run = specs
+    todo = [s for s in run[i_shard::n_shard] if s.key() not in done]
 
     from tqdm.auto import tqdm
-    bar = tqdm(total=len(specs), initial=len(specs) - len(todo), disable=not progress, desc="obact eval",
+    mine = len(run[i_shard::n_shard])
+    bar = tqdm(total=mine, initial=mine - len(todo), disable=not progress, desc="obact eval",
                unit="ep", dynamic_ncols=True)
     try:
         if batch_episode_fn is None:
@@ -224,7 +238,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
     --method tt[,bc]  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
     --seed 0  --out DIR  --batch-size 16  --unpaired  --no-progress  --no-paper  --perfect-calibration
-    --reassign-actor."""
+    --reassign-actor  --roles location|match  --shard I/N."""
     parser.add_argument("--method", type=_csv(_paper.METHODS), default=["tt"], help="comma list of tt, bc")
     parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
                         help="comma list of static, av")
@@ -245,7 +259,24 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--reassign-actor", action="store_true",
                         help="let the observer execute when only it can reach the transferred trajectory "
                              "(not in the paper)")
+    parser.add_argument("--roles", choices=("location", "match"), default="location",
+                        help="observer choice: 'location' (default; the arm nearer to where registration puts the "
+                             "demo view, beyond the paper) or 'match' (the paper's aggregated match score)")
+    parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
+                        help="run only episodes I, I+N, ... of the grid (parallel processes, one --out each; "
+                             "concatenate their episodes.jsonl into one folder and rerun without --shard to "
+                             "write the merged table)")
     return parser
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard must be I/N with integers, got {text!r}") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"--shard I/N needs 0 <= I < N, got {text!r}")
+    return i, n
 
 
 OUTPUT_FILES = {"episodes": "episodes.jsonl", "table": "table.md", "chart": "success.png",
@@ -269,7 +300,8 @@ def eval_main(args: argparse.Namespace, episode_fn: Callable[[EpisodeSpec], Mapp
     os.makedirs(out, exist_ok=True)
     store = EpisodeStore(os.path.join(out, OUTPUT_FILES["episodes"]))
     recs = run_grid(episode_fn, cells, args.episodes, args.seed, store, progress=not args.no_progress,
-                    batch_episode_fn=batch_episode_fn, batch_size=args.batch_size, paired=not args.unpaired)
+                    batch_episode_fn=batch_episode_fn, batch_size=args.batch_size, paired=not args.unpaired,
+                    shard=tuple(getattr(args, "shard", (0, 1))))
     text = write_outputs(out, recs, methods=args.method, cameras=args.camera, tasks=args.tasks,
                          paper=None if args.no_paper else _paper.PAPER_TABLE_I)
     print(text)
