@@ -138,6 +138,11 @@ def test_shards_cover_the_grid_once_and_merge_to_the_unsharded_store(tmp_path):
     assert calls == [] and _strip(again) == _strip(full)  # nothing left to run; same records
     with pytest.raises(ValueError, match="shard"):
         run_grid(fake_episode, CELLS, 5, 2, EpisodeStore(tmp_path / "x.jsonl"), progress=False, shard=(3, 3))
+    # an episode range: the same seeds as in the full grid, only episodes 3 and 4
+    tail = run_grid(fake_episode, CELLS, 5, 2, EpisodeStore(tmp_path / "t.jsonl"), progress=False, first_episode=3)
+    assert _strip(tail) == _strip([r for r in full if r["episode"] >= 3])
+    with pytest.raises(ValueError, match="first_episode"):
+        run_grid(fake_episode, CELLS, 5, 2, EpisodeStore(tmp_path / "y.jsonl"), progress=False, first_episode=5)
 
 
 def test_bad_episode_results_rejected(tmp_path):
@@ -179,6 +184,20 @@ def test_eval_main_tiny_grid_writes_all_outputs(tmp_path, capsys):
     assert sum(c["episodes"] for c in summary["cells"]) == 12
     assert "| TT AV |" in open(out / "table.md").read()
     assert "TT AV" in capsys.readouterr().out
+
+
+def test_report_writes_tables_from_a_partial_store_without_running(tmp_path):
+    out = tmp_path / "eval"
+    args = _parse(["--tasks", "pick_mug", "--episodes", "4", "--first-episode", "2", "--out", str(out),
+                   "--no-progress", "--camera", "av"])
+    eval_main(args, fake_episode)
+    rep = _parse(["--tasks", "pick_mug", "--episodes", "4", "--out", str(out), "--no-progress", "--report"])
+    assert eval_main(rep, lambda s: pytest.fail("--report ran an episode")) == 0
+    summary = json.load(open(out / "summary.json"))
+    assert sum(c["episodes"] for c in summary["cells"]) == 2 * 2  # 2 occlusion cells x episodes 2, 3
+    other = _parse(["--tasks", "pick_mug", "--episodes", "4", "--out", str(out), "--report", "--seed", "9"])
+    with pytest.raises(ValueError, match="no episode"):
+        eval_main(other, fake_episode)
 
 
 def test_resume_refuses_a_store_from_another_seed(tmp_path):

@@ -126,12 +126,14 @@ def _make_record(spec: EpisodeSpec, result: Mapping, wall_s: float) -> dict:
 def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequence[Cell], episodes: int,
              seed: int, store: EpisodeStore | str | os.PathLike, progress: bool = True, *,
              batch_episode_fn: Callable[[list[EpisodeSpec]], Sequence[Mapping]] | None = None,
-             batch_size: int = 16, paired: bool = True, shard: tuple[int, int] = (0, 1)) -> list[dict]:
+             batch_size: int = 16, paired: bool = True, shard: tuple[int, int] = (0, 1),
+             first_episode: int = 0) -> list[dict]:
     """Run every (cell, episode) not yet in ``store``, appending each record as it finishes.
 
     ``shard=(i, n)``: run only the grid's episodes i, i+n, i+2n, ... (in run order), so n processes with their
     own stores share a grid; their episodes.jsonl files concatenated make one store (duplicates are dropped
-    on read).
+    on read).  ``first_episode``: run episodes first_episode .. episodes-1 only (their seeds are unchanged), so
+    separate machines can take separate episode ranges of one grid.
 
     ``batch_episode_fn`` is used when given (``episode_fn`` may then be None), else ``episode_fn``.  Episodes whose
     key is in ``store.completed_keys()`` are skipped, so calling again after an interruption (an exception,
@@ -151,7 +153,9 @@ def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequenc
         raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {shard!r}")
     if not isinstance(store, EpisodeStore):
         store = EpisodeStore(store)
-    specs = episode_specs(cells, episodes, seed, paired)
+    if isinstance(first_episode, bool) or int(first_episode) != first_episode or not 0 <= first_episode < episodes:
+        raise ValueError(f"first_episode must be an int in [0, episodes={episodes}), got {first_episode!r}")
+    specs = [s for s in episode_specs(cells, episodes, seed, paired) if s.episode >= first_episode]
     if len({s.key() for s in specs}) != len(specs):
         raise ValueError("cells has duplicates")
     done = {record_key(r): r["seed"] for r in store.records()}
@@ -238,7 +242,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
     --method tt[,bc]  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
     --seed 0  --out DIR  --batch-size 16  --unpaired  --no-progress  --no-paper  --perfect-calibration
-    --reassign-actor  --roles location|match  --shard I/N."""
+    --reassign-actor  --roles location|match  --first-episode F  --shard I/N  --report."""
     parser.add_argument("--method", type=_csv(_paper.METHODS), default=["tt"], help="comma list of tt, bc")
     parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
                         help="comma list of static, av")
@@ -262,6 +266,11 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--roles", choices=("location", "match"), default="location",
                         help="observer choice: 'location' (default; the arm nearer to where registration puts the "
                              "demo view, beyond the paper) or 'match' (the paper's aggregated match score)")
+    parser.add_argument("--first-episode", type=int, default=0,
+                        help="run episodes FIRST..EPISODES-1 of every cell only (seeds unchanged; for splitting a "
+                             "grid between machines)")
+    parser.add_argument("--report", action="store_true",
+                        help="run nothing: write the table, chart and summary from the episodes already in --out")
     parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
                         help="run only episodes I, I+N, ... of the grid (parallel processes, one --out each; "
                              "concatenate their episodes.jsonl into one folder and rerun without --shard to "
@@ -299,9 +308,19 @@ def eval_main(args: argparse.Namespace, episode_fn: Callable[[EpisodeSpec], Mapp
     out = args.out
     os.makedirs(out, exist_ok=True)
     store = EpisodeStore(os.path.join(out, OUTPUT_FILES["episodes"]))
-    recs = run_grid(episode_fn, cells, args.episodes, args.seed, store, progress=not args.no_progress,
-                    batch_episode_fn=batch_episode_fn, batch_size=args.batch_size, paired=not args.unpaired,
-                    shard=tuple(getattr(args, "shard", (0, 1))))
+    if getattr(args, "report", False):
+        # tables from what the store holds (e.g. merged shards or episode ranges), nothing run
+        order = {s.key(): (i, s.seed) for i, s in enumerate(episode_specs(cells, args.episodes, args.seed,
+                                                                         not args.unpaired))}
+        recs = sorted((r for r in store.records() if order.get(record_key(r), (0, None))[1] == r["seed"]),
+                      key=lambda r: order[record_key(r)][0])
+        if not recs:
+            raise ValueError(f"--report: {store.path} holds no episode of this grid")
+    else:
+        recs = run_grid(episode_fn, cells, args.episodes, args.seed, store, progress=not args.no_progress,
+                        batch_episode_fn=batch_episode_fn, batch_size=args.batch_size, paired=not args.unpaired,
+                        shard=tuple(getattr(args, "shard", (0, 1))),
+                        first_episode=int(getattr(args, "first_episode", 0)))
     text = write_outputs(out, recs, methods=args.method, cameras=args.camera, tasks=args.tasks,
                          paper=None if args.no_paper else _paper.PAPER_TABLE_I)
     print(text)
