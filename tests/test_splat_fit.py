@@ -40,6 +40,38 @@ def test_init_from_rgbd_reproduces_the_views(views):
     assert int(jnp.sum(g1.opacities > 0.01)) == valid_pixels
 
 
+def test_surfel_init_lies_in_the_surface_and_closes_a_grazing_view_seen_face_on():
+    # a textured floor (z = 0) seen at 15 deg elevation; the novel view looks straight down on it
+    rng = np.random.default_rng(1)
+    n = 6000
+    p = np.c_[rng.uniform(-0.4, 0.4, (n, 2)), np.zeros(n)].astype(np.float32)
+    c = np.stack([0.5 + 0.4 * np.sin(p[:, 0] * 25), 0.5 + 0.4 * np.cos(p[:, 1] * 20), 0.4 * np.ones(n)], -1)
+    floor = Gaussians.from_points(jnp.asarray(p), jnp.asarray(c.astype(np.float32)), scales=0.012, opacity=0.95)
+    cam = Camera.d405(64, 48)
+    e = np.radians(15.0)
+    T_train = SE3(look_at(jnp.array([0.0, -0.35 * np.cos(e), 0.35 * np.sin(e)], jnp.float32), jnp.zeros(3)).wxyz_xyz[None])
+    T_top = look_at(jnp.array([0.0, -0.02, 0.3], jnp.float32), jnp.zeros(3))
+    train = render(floor, cam, T_train.inverse(), tile_capacity=4096)
+    truth = render(floor, cam, T_top.inverse(), tile_capacity=4096)
+    res = {}
+    for surfels in (False, True):
+        g = init_from_rgbd(jax.random.key(0), train.rgb, train.depth, T_train, cam, num_gaussians=1500,
+                           surfels=surfels)
+        top = render(g, cam, T_top.inverse(), tile_capacity=4096)
+        seen = np.asarray(truth.alpha) > 0.9
+        res[surfels] = (float(np.asarray(top.alpha)[seen].mean()), g)
+    # discs: the thin axis (local z) along the floor's normal for nearly every visible Gaussian
+    g = res[True][1]
+    R = SO3(g.quats / jnp.linalg.norm(g.quats, axis=-1, keepdims=True)).as_matrix()
+    nz = np.abs(np.asarray(R[:, 2, 2]))
+    vis = np.asarray(g.opacities) > 0.01
+    assert np.mean(nz[vis] > 0.95) > 0.9
+    sc = np.exp(np.asarray(g.log_scales))[vis]
+    assert np.all(sc[:, 0] == sc[:, 1]) and np.mean(sc[:, 2] < 0.5 * sc[:, 0]) > 0.9  # border pixels: spheres
+    # seen face-on, the grazing view's isotropic footprints leave gaps the widened discs close
+    assert res[True][0] > res[False][0] + 0.1, (res[True][0], res[False][0])
+
+
 def test_fit_lowers_the_loss_and_aligns_to_the_robot_frame(views):
     cam, T, imgs, deps = views
     init = render(init_from_rgbd(jax.random.key(0), imgs, deps, T, cam, num_gaussians=1200), cam, T[1].inverse(),

@@ -75,6 +75,7 @@ class FitConfig:
     lambda_depth: float = 0.5
     init_opacity: float = 0.7
     scale_factor: float = 1.0  # initial sigma = scale_factor * pixel footprint at the sampling rate
+    surfels: bool = True  # initial Gaussians as discs in the depth map's tangent planes (init_from_rgbd)
     tile_capacity: int = 256
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
@@ -146,6 +147,7 @@ def init_from_rgbd(
     num_gaussians: int = 8000,
     init_opacity: float = 0.7,
     scale_factor: float = 1.0,
+    surfels: bool = True,
 ) -> Gaussians:
     """Gaussians from subsampled depth pixels of V RGB-D views.
 
@@ -154,6 +156,13 @@ def init_from_rgbd(
     object mask), copied to ``features``.  Exactly ``num_gaussians`` Gaussians are returned; when fewer
     valid pixels exist the surplus ones are placed at a valid point with opacity ~0 (logit -12), so the
     shape is fixed and they draw nothing.
+
+    surfels: flat discs in the surface's tangent plane (normal from the depth map's neighbours), widened by
+    1 / cos(angle between ray and normal), at most 4x, so a surface seen at a grazing angle stays closed
+    when seen face-on from a novel view; thickness along the normal 0.3 x the footprint.  Pixels without a
+    usable normal (an image border, a depth edge) keep the isotropic footprint, as with ``surfels=False``.
+    On Pick Mug the isotropic footprint left holes in the held-out views on the mug body and the table
+    behind it.
     """
     _check_views(images, depths, T_world_cam, camera, labels)
     imgs = _as_float_image(images)
@@ -177,10 +186,22 @@ def init_from_rgbd(
     stride = jnp.sqrt(jnp.maximum(num_valid / num_gaussians, 1.0))
     f = jnp.broadcast_to((0.5 * (cams.fx + cams.fy))[:, None, None], (v, h, w)).reshape(-1)[idx]
     sigma = scale_factor * jnp.where(chosen_valid, z, 1.0) / f * stride
-    log_scales = jnp.broadcast_to(jnp.log(jnp.maximum(sigma, 1e-5))[:, None], (num_gaussians, 3))
+    scales = jnp.broadcast_to(sigma[:, None], (num_gaussians, 3))
+    quats = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32), (num_gaussians, 4))
+    if surfels:
+        n_cam, n_ok = jax.vmap(_depth_normals)(pts_cam, valid)  # (V, H, W, 3), (V, H, W)
+        n_world = (T_world_cam.rotation().as_matrix()[:, None, None] @ n_cam[..., None])[..., 0]
+        n = n_world.reshape(-1, 3)[idx]
+        ray = pts_world.reshape(-1, 3)[idx] - jnp.repeat(T_world_cam.translation(), h * w, axis=0)[idx]
+        cos = jnp.abs(jnp.sum(n * ray, -1)) / jnp.maximum(jnp.linalg.norm(ray, axis=-1), 1e-9)
+        ok = n_ok.reshape(-1)[idx] & chosen_valid
+        widen = 1.0 / jnp.clip(cos, 0.25, 1.0)
+        scales = jnp.where(ok[:, None], sigma[:, None] * jnp.stack([widen, widen, jnp.full_like(widen, 0.3)], -1),
+                           scales)
+        quats = jnp.where(ok[:, None], _quat_z_to(n), quats)
+    log_scales = jnp.log(jnp.maximum(scales, 1e-5))
     logit = math.log(init_opacity / (1 - init_opacity))
     opacity_logits = jnp.where(chosen_valid, logit, -12.0)
-    quats = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32), (num_gaussians, 4))
     feats = (
         jnp.zeros((num_gaussians, 0), jnp.float32)
         if labels is None
@@ -194,6 +215,36 @@ def init_from_rgbd(
         sh=rgb_to_sh0(colors)[:, None, :].astype(jnp.float32),
         features=feats,
     )
+
+
+def _depth_normals(pts: Array, valid: Array, max_ratio: float = 3.0, max_jump: float = 0.3):
+    """Unit surface normals (H, W, 3) of a lifted depth map (H, W, 3) by central differences, and where
+    they are usable (H, W): the four neighbours valid, each no farther than ``max_jump`` x depth, and the
+    two steps along each image axis within a factor ``max_ratio`` of each other (a smooth surface, even at
+    a grazing angle; a depth edge makes one step much longer).  Oriented towards the camera; (0, 0, -1)
+    where not usable."""
+    pad = lambda a: jnp.pad(a, ((1, 1), (1, 1)) + ((0, 0),) * (a.ndim - 2))  # noqa: E731
+    p, v = pad(pts), pad(valid)
+    right, left, down, up = p[1:-1, 2:], p[1:-1, :-2], p[2:, 1:-1], p[:-2, 1:-1]
+    ok = valid & v[1:-1, 2:] & v[1:-1, :-2] & v[2:, 1:-1] & v[:-2, 1:-1]
+    lim = max_jump * jnp.maximum(pts[..., 2], 1e-6)
+    for a, b in ((right, left), (down, up)):
+        da, db = jnp.linalg.norm(a - pts, axis=-1), jnp.linalg.norm(b - pts, axis=-1)
+        ok = ok & (da < lim) & (db < lim) & (da < max_ratio * db) & (db < max_ratio * da)
+    c = jnp.cross(right - left, down - up)
+    norm = jnp.linalg.norm(c, axis=-1)
+    ok = ok & (norm > 1e-12)
+    c = c / jnp.where(ok, norm, 1.0)[..., None]
+    c = jnp.where((jnp.sum(c * pts, -1) > 0)[..., None], -c, c)  # face the camera
+    return jnp.where(ok[..., None], c, jnp.array([0.0, 0.0, -1.0])), ok
+
+
+def _quat_z_to(n: Array) -> Array:
+    """wxyz quaternions (N, 4) rotating +z onto the unit vectors n (N, 3) (a disc's normal: its sign is
+    free, so n is flipped to n_z >= 0, which keeps the half-angle formula away from its singularity)."""
+    n = jnp.where((n[:, 2] < 0)[:, None], -n, n)
+    q = jnp.stack([1.0 + n[:, 2], -n[:, 1], n[:, 0], jnp.zeros_like(n[:, 0])], -1)
+    return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def _sample_view_points(key, image, depth, camera: Camera, num: int):
@@ -331,7 +382,8 @@ def fit_gaussians(
         T_start, _ = _register(k_reg, imgs, depths, T_world_cam, camera, config.icp_points, config.icp_iterations,
                                config.icp_max_distance, config.icp_color_weight)
     g0 = init_from_rgbd(k_init, imgs, depths, T_start, camera, labels, num_gaussians=config.num_gaussians,
-                        init_opacity=config.init_opacity, scale_factor=config.scale_factor)
+                        init_opacity=config.init_opacity, scale_factor=config.scale_factor,
+                        surfels=config.surfels)
     g, T_refined, losses, overflow = _fit(g0, imgs, depths, T_start, _view_cameras(camera, imgs.shape[0]), config)
     if not config.refine_poses:
         # the poses were not moved: the reconstruction frame is the robot frame, exactly (any V)
