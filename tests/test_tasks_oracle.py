@@ -135,3 +135,38 @@ def test_occluders_hide_the_key_part_from_two_exploration_views(name):
         for v in st.occluded_views[st.occluded_views >= 0]:
             assert vis[v] < 0.3
             assert vis0[v] >= vis[v]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_occluders_keep_clear_of_the_exploration_cameras(name):
+    from obact_jax.sim.tasks.base import exploration_poses
+    from obact_jax.sim.tasks.occluders import EYE_CLEARANCE
+
+    eyes = exploration_poses()[0][:, :2, 3]
+    task = get_task(name)
+    cfg = TaskConfig(occluders=True)
+    for seed in range(6):
+        st = task.randomise(seed, cfg)
+        for T, v in zip(st.occluder_poses, st.occluded_views):
+            if v >= 0:
+                assert np.linalg.norm(eyes - T[:2, 3], axis=1).min() >= EYE_CLEARANCE - 1e-9
+
+
+@pytest.mark.parametrize("name", ["pick_mug", "retrieve_pack"])
+def test_occluded_scenes_keep_every_exploration_view_reachable(name):
+    # Occluders must hide views, not remove them: before EYE_CLEARANCE a quarter to a third of these tasks'
+    # exploration views were unreachable (the box stood where the gripper goes).
+    from obact_jax.active.explore import explore
+    from obact_jax.geometry import Camera
+    from obact_jax.sim import noise
+
+    task = get_task(name)
+    cfg = TaskConfig(occluders=True)
+    ts = task.build(cfg)
+    reached = []
+    for seed in range(3):
+        st = task.randomise(seed, cfg)
+        d = task.reset(ts, st)
+        ex = explore(task, ts, d, noise.perfect_calibration(), Camera.d405(64, 48), seed=seed)
+        reached += list(ex.reached)
+    assert np.mean(reached) >= 17 / 18, reached

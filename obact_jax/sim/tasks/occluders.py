@@ -20,6 +20,10 @@ OCC_MASS = 0.4
 CORRIDOR_HALF_WIDTH = 0.10  # keep occluders this far from the object -> actor-base segment (m)
 DEMO_MARGIN = 0.01  # occluders keep this far (m) off the demo cameras' sight lines to the key part
 KEY_RADIUS = 0.02  # sight lines are checked to the key part's centre and to points this far around it (m)
+# Occluder centres keep this far (horizontally) from every exploration camera, so the wrist, fingers and the
+# arm's approach stay clear: without it, 25-35 % of Pick Mug / Retrieve Pack exploration views became
+# unreachable (the box stood where the gripper goes) instead of showing the occluder.
+EYE_CLEARANCE = 0.15
 PARK_X, PARK_Y = (-0.78, 0.78), 0.12  # far table corners for occluders no view admits
 _DISTRACTOR_GEOMS = (
     aloha.GeomSpec("sphere", (0.022,), rgba=(0.2, 0.6, 0.9, 1.0), mass=0.05),
@@ -121,6 +125,8 @@ def place_occluders(rng: np.random.Generator, T_world_obj: np.ndarray, footprint
                     continue
                 if any(_seg_dist(c, a, b) < corridor for a, b in keepout) or any(np.linalg.norm(c - p) < 0.12 for p in placed):
                     break
+                if min(np.linalg.norm(c - w[:2, 3]) for w in views) < EYE_CLEARANCE:
+                    continue
                 T = _occluder_pose(c, eye)
                 if any(_segment_hits_box(key_c + o, e, T, OCC_HALF, DEMO_MARGIN) for e in eyes for o in ring):
                     continue  # farther out the box covers a smaller angle: it may clear the demo view there
