@@ -11,6 +11,8 @@ medians are over the rest.  Measured besides time, from the simulator's truth:
 - unoccluded scenes: distance of the reached camera from v*_demo in the object frame (the nearer of
   the two mirror demo views): rate within 10 cm / 20 deg;
 - roles: whether the observer is the arm whose exploration cameras are nearer to v*_demo;
+- scenes are seeds whose v*_demo the observer can reach (the demonstration is captured there); the
+  seeds passed over are listed (``skipped_seeds_demo_unreachable``);
 - held-out PSNR at the actor's view nearest the observer: at its reported pose, and after test-time pose
   alignment with the Gaussians frozen (``splat.fit.align_heldout_pose``; not part of the timed stages).
 Every scene's record is kept in the JSON (``scenes``).
@@ -88,6 +90,19 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
     return rec
 
 
+def demo_reachable_seeds(task, config: TaskConfig, n: int, first: int, skipped: list):
+    """The first n seeds from ``first`` on whose v*_demo the observer can reach (``TaskState.demo_reachable``);
+    the others are appended to ``skipped`` as (occluders, seed): no capture at v*_demo exists there."""
+    seed = first
+    while n > 0:
+        if task.randomise(seed, config).demo_reachable:
+            n -= 1
+            yield seed
+        else:
+            skipped.append((bool(config.occluders), seed))
+        seed += 1
+
+
 def aligned_heldout_psnr(plan, config: PipelineConfig) -> float:
     """PSNR (dB) at the plan's held-out view after test-time pose alignment (Gaussians frozen), inside the
     region the scene covers at the aligned pose: the reconstruction's quality without the two arms'
@@ -116,20 +131,20 @@ def main() -> None:
     ap.add_argument("--no-occ-seeds", type=int, default=0, help="unoccluded scenes")
     ap.add_argument("--first-seed", type=int, default=0, help="scene seeds are first-seed, first-seed + 1, ...")
     ap.add_argument("--fast", action="store_true", help="PipelineConfig.fast()")
-    ap.add_argument("--roles", choices=("match", "location"), default="match", help="PipelineConfig.roles")
+    ap.add_argument("--roles", choices=("match", "location"), default="location", help="PipelineConfig.roles")
     ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="pipeline")
     args = ap.parse_args()
     config = PipelineConfig.fast() if args.fast else PipelineConfig()
     config = dataclasses.replace(config, roles=args.roles)
     task = get_task(args.task)
-    scenes = []
+    scenes, skipped = [], []
     for occ, n in ((True, args.seeds), (False, args.no_occ_seeds)):
         if n <= 0:
             continue
         ts = task.build(TaskConfig(occluders=occ))
         renderer, checker = SceneRenderer(ts.scene), motion.CollisionChecker(ts.scene)
-        for seed in range(args.first_seed, args.first_seed + n):
+        for seed in demo_reachable_seeds(task, ts.config, n, args.first_seed, skipped):
             rec = run_scene(task, ts, seed, occ, config, renderer, checker)
             scenes.append(rec)
             print(f"[{len(scenes)}/{args.seeds + args.no_occ_seeds}] {'occ' if occ else 'no occ'} seed {seed}: "
@@ -158,7 +173,7 @@ def main() -> None:
     occ = [r for r in scenes if r["occluders"] and "vis_reached" in r]
     free = [r for r in scenes if not r["occluders"] and "demo_view_error_m" in r]
     summary = {
-        "scenes": len(scenes), "valid_rate": _rate(r["valid"] for r in scenes),
+        "scenes": len(scenes), "skipped_seeds_demo_unreachable": skipped, "valid_rate": _rate(r["valid"] for r in scenes),
         "roles_nearer_arm_rate": _rate(r["observer"] == r["nearer_arm"] for r in scenes),
         "occ_visibility_gain_rate": _rate(r["vis_reached"] > r["vis_best_exploration"] for r in occ),
         "occ_vis_best_exploration_mean": _rate(r["vis_best_exploration"] for r in occ),

@@ -33,10 +33,15 @@ CAPTURE = (320, 240)
 
 
 def record_demo_view(task, ts, state, calib, renderer, camera: Camera) -> robot.Observation:
-    """The demonstration image: the observer's wrist camera at v*_demo (believed IK) in the reset scene."""
+    """The demonstration image: the observer's wrist camera at v*_demo (believed IK) in the reset scene.
+    Raises ValueError when the observer cannot reach v*_demo in this scene (the image would be from
+    elsewhere and every error measured against v*_demo meaningless)."""
     data = task.reset(ts, state)
     T_world_cam = state.T_world_obj @ task.demo_view(state.demo_mirror)
-    q_cmd, _, _, _ = robot.camera_ik(calib, state.observer, T_world_cam[None])
+    q_cmd, ok, pos_err, rot_err = robot.camera_ik(calib, state.observer, T_world_cam[None])
+    if not bool(np.asarray(ok).ravel()[0]):
+        raise ValueError(f"state (seed {state.seed}): the observer ({state.observer}) cannot reach v*_demo in this "
+                         f"scene (IK off by {100 * float(np.asarray(pos_err).ravel()[0]):.1f} cm); use another seed")
     task.place_arm(ts, data, state.observer, robot.true_joints(calib, state.observer, q_cmd[0]))
     return robot.capture(renderer, task, ts, data, calib, state.observer, camera)
 

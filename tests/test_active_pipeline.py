@@ -138,7 +138,9 @@ def _run_scenes(occluders: bool, n: int):
     ts = task.build(TaskConfig(occluders=occluders))
     renderer, checker = SceneRenderer(ts.scene), motion.CollisionChecker(ts.scene)
     out = []
-    for seed in range(n):
+    seeds = [s for s in range(3 * n) if task.randomise(s, ts.config).demo_reachable][:n]  # a real demo capture
+    assert len(seeds) == n
+    for seed in seeds:
         state = task.randomise(seed, ts.config)
         calib = noise.sample_calibration(jax.random.PRNGKey(seed))
         demo = record_demo_view(task, ts, state, calib, renderer, CAM)
@@ -172,3 +174,25 @@ def test_acceptance_unoccluded_reached_view_near_the_demo_view():
     res = _run_scenes(False, 20)
     ok = np.mean([r["err"][0] <= 0.10 and r["err"][1] <= 20.0 for r in res])
     assert ok >= 0.8, f"within 10 cm / 20 deg in {ok:.0%}: {[tuple(np.round(r['err'], 3)) for r in res]}"
+
+
+def test_demo_view_is_recorded_only_where_the_observer_reaches_it():
+    from obact_jax.demo import record_demo_view
+    from obact_jax.evaluate.views import demo_view_error
+    from obact_jax.sim import noise
+    from obact_jax.sim.render import SceneRenderer
+    from obact_jax.sim.tasks import TaskConfig, get_task
+
+    task = get_task("pick_mug")
+    ts = task.build(TaskConfig())
+    renderer = SceneRenderer(ts.scene)
+    states = [task.randomise(s, ts.config) for s in range(12)]
+    flags = [st.demo_reachable for st in states]
+    assert any(flags) and not all(flags)  # Pick Mug's full-circle yaw puts v*_demo out of reach in some scenes
+    calib = noise.perfect_calibration()
+    ok = states[flags.index(True)]
+    demo = record_demo_view(task, ts, ok, calib, renderer, Camera.d405(64, 48))
+    err = demo_view_error(task, ok.T_world_obj, demo.T_world_cam_true)
+    assert err[0] < 0.01 and err[1] < 2.0  # the capture is at v*_demo
+    with pytest.raises(ValueError, match="cannot reach v\\*_demo"):
+        record_demo_view(task, ts, states[flags.index(False)], calib, renderer, Camera.d405(64, 48))

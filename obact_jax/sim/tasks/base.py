@@ -100,7 +100,9 @@ class TaskConfig:
 @dataclasses.dataclass(frozen=True, eq=False)
 class TaskState:
     """A seeded reset: T_world_obj (4, 4), yaw (rad), actor/observer arm names, occluder poses (k, 4, 4)
-    and the exploration view each hides (k,), distractor poses (m, 4, 4), demo_mirror."""
+    and the exploration view each hides (k,), distractor poses (m, 4, 4), demo_mirror, and whether the
+    observer's wrist camera can reach that v*_demo (nominal kinematics): where it cannot, no real capture at
+    v*_demo exists in this scene (``record_demo_view`` refuses it)."""
 
     seed: int
     T_world_obj: np.ndarray
@@ -111,6 +113,7 @@ class TaskState:
     occluded_views: np.ndarray
     distractor_poses: np.ndarray
     demo_mirror: bool = False  # which of the two mirror demo views the observer takes
+    demo_reachable: bool = True
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -377,7 +380,7 @@ class Task(abc.ABC):
         yaw = self.nominal_yaw + math.radians(rng.uniform(-config.max_yaw_deg, config.max_yaw_deg))
         yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
         T = C.pose(C.rot_z(yaw), (x, y, 0.0))
-        actor, mirror = self.assign_roles(T, config.actor)
+        actor, mirror, demo_ok = self._split_roles(T, config.actor)
         observer = [a for a in aloha.ARMS if a != actor][0]
         key_c = T[:3, :3] @ self.key_centre_obj() + T[:3, 3]
         demo_eyes = np.stack([(T @ self.demo_view(m))[:3, 3] for m in (False, True)])
@@ -388,7 +391,7 @@ class Task(abc.ABC):
             poses, views = np.zeros((0, 4, 4)), np.zeros(0, np.int64)
         dposes = (occ.place_distractors(rng, T, self.footprint_radius, actor, poses, 2) if config.distractors
                   else np.zeros((0, 4, 4)))
-        return TaskState(seed_int, T, yaw, actor, observer, poses, views, dposes, mirror)
+        return TaskState(seed_int, T, yaw, actor, observer, poses, views, dposes, mirror, demo_ok)
 
     def assign_roles(self, T_world_obj: np.ndarray, actor: str | None) -> tuple[str, bool]:
         """(actor, demo mirror flag).
@@ -398,6 +401,11 @@ class Task(abc.ABC):
         with its wrist camera; among qualifying splits the one with the cheaper plan is kept.  ``actor``
         forces the actor.  When nothing qualifies the cheapest plan wins (and recording will refuse).
         """
+        actor, mirror, _ = self._split_roles(T_world_obj, actor)
+        return actor, mirror
+
+    def _split_roles(self, T_world_obj: np.ndarray, actor: str | None) -> tuple[str, bool, bool]:
+        """``assign_roles`` plus whether the observer reaches the chosen demo view."""
         other = lambda a: [b for b in aloha.ARMS if b != a][0]  # noqa: E731
         cands = [actor] if actor is not None else list(aloha.ARMS)
         cost = {a: self.plan_cost(a, T_world_obj) for a in cands}
@@ -409,8 +417,8 @@ class Task(abc.ABC):
             # Feasible plans first; among infeasible ones the least infeasible; then a reachable demo view.
             score = (cost[a] >= 100.0, cost[a] if cost[a] >= 100.0 else 0.0, not ok.any(), cost[a])
             if best is None or score < best[0]:
-                best = (score, a, mirror)
-        return best[1], best[2]
+                best = (score, a, mirror, bool(ok[int(mirror)]))
+        return best[1], best[2], best[3]
 
     def keepout(self, T_world_obj: np.ndarray, actor: str) -> list:
         """Segments [(a (2,), b (2,)), ...] on the table that occluders keep clear of: the actor's reach."""
