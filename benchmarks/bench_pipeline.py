@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -31,7 +32,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from harness import RESULTS_DIR, Bench, Timing  # noqa: E402
+from harness import RESULTS_DIR, Bench, Timing, write_json  # noqa: E402
 
 from obact_jax.active import robot  # noqa: E402
 from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, object_window, plan_view  # noqa: E402
@@ -124,46 +125,18 @@ def _rate(xs) -> float | None:
     return float(np.mean(xs)) if xs else None
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--task", default="pick_mug")
-    ap.add_argument("--seeds", type=int, default=5, help="occluded scenes")
-    ap.add_argument("--no-occ-seeds", type=int, default=0, help="unoccluded scenes")
-    ap.add_argument("--first-seed", type=int, default=0, help="scene seeds are first-seed, first-seed + 1, ...")
-    ap.add_argument("--fast", action="store_true", help="PipelineConfig.fast()")
-    ap.add_argument("--roles", choices=("match", "location"), default="location", help="PipelineConfig.roles")
-    ap.add_argument("--out-dir", default=RESULTS_DIR)
-    ap.add_argument("--name", default="pipeline")
-    args = ap.parse_args()
-    config = PipelineConfig.fast() if args.fast else PipelineConfig()
-    config = dataclasses.replace(config, roles=args.roles)
-    task = get_task(args.task)
-    scenes, skipped = [], []
-    for occ, n in ((True, args.seeds), (False, args.no_occ_seeds)):
-        if n <= 0:
-            continue
-        ts = task.build(TaskConfig(occluders=occ))
-        renderer, checker = SceneRenderer(ts.scene), motion.CollisionChecker(ts.scene)
-        for seed in demo_reachable_seeds(task, ts.config, n, args.first_seed, skipped):
-            rec = run_scene(task, ts, seed, occ, config, renderer, checker)
-            scenes.append(rec)
-            print(f"[{len(scenes)}/{args.seeds + args.no_occ_seeds}] {'occ' if occ else 'no occ'} seed {seed}: "
-                  f"valid={rec['valid']} compute {rec['compute_s']:.1f} s, vis {rec['vis_best_exploration']:.2f} -> "
-                  f"{rec.get('vis_reached', float('nan')):.2f}; view error (cm/deg) candidate "
-                  f"{100 * rec.get('best_candidate_error_m', np.nan):.1f}/{rec.get('best_candidate_error_deg', np.nan):.0f}"
-                  f" init ({rec.get('init_source')}) {100 * rec.get('init_error_m', np.nan):.1f}/"
-                  f"{rec.get('init_error_deg', np.nan):.0f} refined {100 * rec.get('refined_error_m', np.nan):.1f}/"
-                  f"{rec.get('refined_error_deg', np.nan):.0f} reached {100 * rec.get('demo_view_error_m', np.nan):.1f}/"
-                  f"{rec.get('demo_view_error_deg', np.nan):.0f}", flush=True)
-    bench = Bench(args.name, {"task": args.task, "fast": args.fast, "roles": args.roles, "config": repr(config)},
-                  args.out_dir)
+def summarise(scenes: list, skipped: list, name: str, meta: dict, out_dir: str) -> tuple[Bench, dict]:
+    """The Bench (stage timings) and summary rates of the scenes so far."""
+    bench = Bench(name, meta, out_dir)
     for stage in (*STAGES, "compute"):
-        times = [r["compute_s"] if stage == "compute" else r["timings_s"].get(stage) for r in scenes]
-        times = [t for t in times if t is not None]
-        if not times:
+        # a process's first scene carries its JIT compiles: reported apart, medians over the others
+        times = [(r.get("first_in_process", i == 0),
+                  r["compute_s"] if stage == "compute" else r["timings_s"].get(stage)) for i, r in enumerate(scenes)]
+        first = [t for f, t in times if f and t is not None]
+        rest = [t for f, t in times if not f and t is not None] or first
+        if not rest:
             continue
-        rest = times[1:] or times
-        bench.add(stage, Timing(times[0], float(np.median(rest)), float(np.min(rest)), float(np.max(rest)),
+        bench.add(stage, Timing(max(first or rest), float(np.median(rest)), float(np.min(rest)), float(np.max(rest)),
                                 len(rest), rest))
     ratios = {}
     for stage, paper in PAPER_TABLE_III.items():
@@ -173,7 +146,8 @@ def main() -> None:
     occ = [r for r in scenes if r["occluders"] and "vis_reached" in r]
     free = [r for r in scenes if not r["occluders"] and "demo_view_error_m" in r]
     summary = {
-        "scenes": len(scenes), "skipped_seeds_demo_unreachable": skipped, "valid_rate": _rate(r["valid"] for r in scenes),
+        "scenes": len(scenes), "skipped_seeds_demo_unreachable": skipped,
+        "valid_rate": _rate(r["valid"] for r in scenes),
         "roles_nearer_arm_rate": _rate(r["observer"] == r["nearer_arm"] for r in scenes),
         "occ_visibility_gain_rate": _rate(r["vis_reached"] > r["vis_best_exploration"] for r in occ),
         "occ_vis_best_exploration_mean": _rate(r["vis_best_exploration"] for r in occ),
@@ -190,6 +164,57 @@ def main() -> None:
                                                            if "candidate_renders_per_s" in r] or [np.nan])),
         "paper_over_ours": ratios,
     }
+    return bench, summary
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--task", default="pick_mug")
+    ap.add_argument("--seeds", type=int, default=5, help="occluded scenes")
+    ap.add_argument("--no-occ-seeds", type=int, default=0, help="unoccluded scenes")
+    ap.add_argument("--first-seed", type=int, default=0, help="scene seeds are first-seed, first-seed + 1, ...")
+    ap.add_argument("--fast", action="store_true", help="PipelineConfig.fast()")
+    ap.add_argument("--roles", choices=("match", "location"), default="location", help="PipelineConfig.roles")
+    ap.add_argument("--out-dir", default=RESULTS_DIR)
+    ap.add_argument("--name", default="pipeline")
+    ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                    help="run nothing: combine the scenes of these records (e.g. parallel runs) into --name")
+    args = ap.parse_args()
+    os.makedirs(args.out_dir, exist_ok=True)
+    config = PipelineConfig.fast() if args.fast else PipelineConfig()
+    config = dataclasses.replace(config, roles=args.roles)
+    task = get_task(args.task)
+    scenes, skipped = [], []
+    meta = {"task": args.task, "fast": args.fast, "roles": args.roles, "config": repr(config)}
+    if args.merge:
+        parts = [json.load(open(p)) for p in args.merge]
+        meta = {**parts[0]["config"], "merged_from": [os.path.basename(p) for p in args.merge]}
+        for part in parts:
+            scenes += part["scenes"]
+            skipped += [tuple(x) for x in part["summary"].get("skipped_seeds_demo_unreachable", [])]
+    for occ, n in ((True, args.seeds), (False, args.no_occ_seeds)) if not args.merge else ():
+        if n <= 0:
+            continue
+        ts = task.build(TaskConfig(occluders=occ))
+        renderer, checker = SceneRenderer(ts.scene), motion.CollisionChecker(ts.scene)
+        for seed in demo_reachable_seeds(task, ts.config, n, args.first_seed, skipped):
+            rec = run_scene(task, ts, seed, occ, config, renderer, checker)
+            rec["first_in_process"] = not scenes
+            scenes.append(rec)
+            # the scenes so far, atomically: an interrupted run keeps them
+            partial, summary = summarise(scenes, skipped, args.name, meta, args.out_dir)
+            write_json(os.path.join(args.out_dir, f"{args.name}.json"),
+                       {"benchmark": args.name, "partial": True, "config": meta, "rows": partial.rows,
+                        "summary": summary, "scenes": scenes})
+            print(f"[{len(scenes)}/{args.seeds + args.no_occ_seeds}] {'occ' if occ else 'no occ'} seed {seed}: "
+                  f"valid={rec['valid']} compute {rec['compute_s']:.1f} s, vis {rec['vis_best_exploration']:.2f} -> "
+                  f"{rec.get('vis_reached', float('nan')):.2f}; view error (cm/deg) candidate "
+                  f"{100 * rec.get('best_candidate_error_m', np.nan):.1f}/{rec.get('best_candidate_error_deg', np.nan):.0f}"
+                  f" init ({rec.get('init_source')}) {100 * rec.get('init_error_m', np.nan):.1f}/"
+                  f"{rec.get('init_error_deg', np.nan):.0f} refined {100 * rec.get('refined_error_m', np.nan):.1f}/"
+                  f"{rec.get('refined_error_deg', np.nan):.0f} reached {100 * rec.get('demo_view_error_m', np.nan):.1f}/"
+                  f"{rec.get('demo_view_error_deg', np.nan):.0f}", flush=True)
+    bench, summary = summarise(scenes, skipped, args.name, meta, args.out_dir)
     bench.finish({"summary": summary, "scenes": scenes})
     print("\nstage            first (s)  median (s)  paper Table III (s)")
     for row in bench.rows:
