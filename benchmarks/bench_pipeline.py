@@ -6,8 +6,9 @@ paper's Table III, candidate renders per second, and the loop's acceptance rates
 Per scene: a demonstration view is recorded (observer at v*_demo), the scene is reset and stages 1-8 run.
 The first scene of a process includes the JIT compiles: it is reported apart (``compile_s``), the
 medians are over the rest.  Measured besides time, from the simulator's truth:
-- occluded scenes: key-part visibility (segmentation) at the reached view vs at the observer's best
-  exploration view (by match score, what the static baseline uses): rate of "reached > best";
+- occluded scenes: key-part visibility (segmentation: the fraction not hidden) at the reached view vs at
+  the observer's best exploration view (by match score, what the static baseline uses): rate of
+  "reached > best"; and the same by visible key-part pixels (how much of the part the image shows);
 - unoccluded scenes: distance of the reached camera from v*_demo in the object frame (the nearer of
   the two mirror demo views): rate within 10 cm / 20 deg;
 - roles: whether the observer is the arm whose exploration cameras are nearer to v*_demo;
@@ -84,8 +85,10 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
         rec["refine_loss_final"] = float(plan.refine.loss)
     best = plan.best_exploration_view()
     rec["vis_best_exploration"] = plan.exploration.views[best].key_visibility
+    rec["key_pixels_best_exploration"] = plan.exploration.views[best].key_pixels
     if plan.reached is not None:
         rec["vis_reached"] = plan.reached.key_visibility
+        rec["key_pixels_reached"] = plan.reached.key_pixels
         dt, dr = demo_view_error(task, T_obj, plan.reached.T_world_cam_true)
         rec["demo_view_error_m"], rec["demo_view_error_deg"] = dt, dr
     return rec
@@ -150,6 +153,10 @@ def summarise(scenes: list, skipped: list, name: str, meta: dict, out_dir: str) 
         "valid_rate": _rate(r["valid"] for r in scenes),
         "roles_nearer_arm_rate": _rate(r["observer"] == r["nearer_arm"] for r in scenes),
         "occ_visibility_gain_rate": _rate(r["vis_reached"] > r["vis_best_exploration"] for r in occ),
+        # the same comparison by the amount of key part shown (visible key pixels, 128 x 96) instead of the
+        # fraction not hidden: a closer, more frontal view shows more of the part even when neither is hidden
+        "occ_key_pixels_gain_rate": _rate(r["key_pixels_reached"] > r["key_pixels_best_exploration"] for r in occ
+                                          if "key_pixels_reached" in r),
         "occ_vis_best_exploration_mean": _rate(r["vis_best_exploration"] for r in occ),
         "occ_vis_reached_mean": _rate(r["vis_reached"] for r in occ),
         "no_occ_within_10cm_20deg_rate": _rate(r["demo_view_error_m"] <= 0.10 and r["demo_view_error_deg"] <= 20

@@ -126,6 +126,8 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
     vis_best = plan.exploration.views[best].key_visibility
     vis_max = max(plan.exploration.views[i].key_visibility for i in plan.exploration.of_arm(plan.observer))
     vis_reached = plan.reached.key_visibility if plan.reached is not None else float("nan")
+    px_best = plan.exploration.views[best].key_pixels
+    px_reached = plan.reached.key_pixels if plan.reached is not None else None
     summary = {
         "task": task_name, "seed": seed, "occluders": occluders, "valid": plan.valid, "reason": plan.reason,
         "observer": plan.observer, "actor": plan.actor, "task_observer": state.observer,
@@ -135,8 +137,8 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
         "refine_initial_losses": None if plan.refine is None else plan.refine.initial_losses.tolist(),
         "refine_final_losses": None if plan.refine is None else plan.refine.final_losses.tolist(),
         "goal_source": plan.goal_source, "key_visibility": {
-            "best_exploration_view": {"index": best, "visibility": vis_best},
-            "max_over_observer_views": vis_max, "reached_view": vis_reached},
+            "best_exploration_view": {"index": best, "visibility": vis_best, "key_pixels": px_best},
+            "max_over_observer_views": vis_max, "reached_view": vis_reached, "reached_key_pixels": px_reached},
         "pictures": pictures, "wall_s": time.perf_counter() - t_start,
     }
     atomic_write_bytes(os.path.join(out, "summary.json"),
@@ -147,6 +149,7 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
     fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:.0f} %"  # noqa: E731
     print(f"observer: {plan.observer}, actor: {plan.actor}; plan {'valid' if plan.valid else 'INVALID: ' + plan.reason}")
     print(f"key-part visibility: best exploration view (#{best}, by match score) {fmt(vis_best)}, "
-          f"reached view {fmt(vis_reached)} (best of the observer's three: {fmt(vis_max)})")
+          f"reached view {fmt(vis_reached)} (best of the observer's three: {fmt(vis_max)}); visible key-part pixels "
+          f"(128 x 96) {px_best} -> {px_reached}")
     print(f"held-out PSNR {plan.heldout_psnr:.1f} dB; outputs in {os.path.abspath(out)}")
     return summary

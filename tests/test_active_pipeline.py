@@ -123,7 +123,7 @@ def test_plan_view_end_to_end_on_pick_mug(mug):
     assert plan.refine.loss <= plan.refine.initial_losses[plan.refine.start] + 1e-6
     assert np.isfinite(plan.heldout_psnr) and plan.heldout_psnr > 10.0
     assert np.all(np.isfinite(plan.T_world_cam_goal))
-    assert plan.reached.key_visibility > 0.3
+    assert plan.reached.key_visibility > 0.3 and plan.reached.key_pixels > 0
     assert set(plan.timings) >= {"exploration", "roles", "reconstruction", "initialisation", "refinement", "move"}
 
 
@@ -194,5 +194,7 @@ def test_demo_view_is_recorded_only_where_the_observer_reaches_it():
     demo = record_demo_view(task, ts, ok, calib, renderer, Camera.d405(64, 48))
     err = demo_view_error(task, ok.T_world_obj, demo.T_world_cam_true)
     assert err[0] < 0.01 and err[1] < 2.0  # the capture is at v*_demo
+    # the handle is in view: visible key pixels agree with the fraction (x the part's pixels rendered alone)
+    assert demo.key_visibility > 0.8 and 0 < demo.key_pixels < 128 * 96
     with pytest.raises(ValueError, match="cannot reach v\\*_demo"):
         record_demo_view(task, ts, states[flags.index(False)], calib, renderer, Camera.d405(64, 48))

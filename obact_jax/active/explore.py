@@ -53,7 +53,7 @@ def _empty(arm: str, camera: Camera, T_target: np.ndarray) -> robot.Observation:
     h, w = camera.height, camera.width
     return robot.Observation(arm, np.zeros((h, w, 3), np.uint8), np.zeros((h, w), np.float32),
                              np.zeros((h, w), np.int32), np.zeros((h, w), bool), camera, T_target.copy(),
-                             T_target.copy(), np.zeros(6), 0.0)
+                             T_target.copy(), np.zeros(6), 0.0, 0)
 
 
 def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibration, camera: Camera, *,

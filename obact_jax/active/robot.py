@@ -31,7 +31,8 @@ class Observation:
     seg: (H, W) int32 scene label ids; obj_mask: (H, W) bool task-object pixels; camera: intrinsics;
     T_world_cam_reported / T_world_cam_true: (4, 4) OpenCV pose the robot reports / really has;
     q_true: (6,) the arm's real joints; arm: which wrist camera; key_visibility: fraction (0..1) of
-    the task's key part visible (segmentation, 128 x 96)."""
+    the task's key part visible (segmentation, 128 x 96); key_pixels: how many key-part pixels are visible
+    (128 x 96; -1 if not measured)."""
 
     arm: str
     rgb: np.ndarray
@@ -43,6 +44,7 @@ class Observation:
     T_world_cam_true: np.ndarray
     q_true: np.ndarray
     key_visibility: float
+    key_pixels: int = -1
 
 
 def to_se3(T: np.ndarray) -> SE3:
@@ -170,9 +172,10 @@ def capture(renderer: SceneRenderer, task: Task, ts: TaskScene, data: mujoco.MjD
     res = renderer.render(data, f"{arm}/wrist", intrinsics=camera)
     q_true = data.qpos[ts.scene.arm_qpos_adr[arm]].copy()
     obj = np.isin(res.seg, object_label_ids(task, ts))
+    frac, pixels = task.wrist_key_view(ts, data, arm)
     return Observation(
         arm=arm, rgb=res.rgb, depth=res.depth, seg=res.seg, obj_mask=obj, camera=camera,
         T_world_cam_reported=reported_camera_pose(calib, arm, q_true),
         T_world_cam_true=to_matrix(renderer.camera_pose(data, f"{arm}/wrist")), q_true=q_true,
-        key_visibility=float(task.wrist_visibility(ts, data, arm)),
+        key_visibility=float(frac), key_pixels=int(pixels),
     )

@@ -529,8 +529,15 @@ class Task(abc.ABC):
     def wrist_visibility(self, ts: TaskScene, data: mujoco.MjData, arm: str, width: int = 128,
                          height: int = 96) -> float:
         """Fraction (0..1) of the key part's pixels visible in ``arm``'s wrist camera (see key_visibility)."""
-        frac, _ = C.key_visibility(ts.model, data, ts.scene.camera_id[f"{arm}/wrist"], ts.key_geom_ids, width, height)
-        return frac
+        return self.wrist_key_view(ts, data, arm, width, height)[0]
+
+    def wrist_key_view(self, ts: TaskScene, data: mujoco.MjData, arm: str, width: int = 128,
+                       height: int = 96) -> tuple[float, int]:
+        """(fraction visible, visible key-part pixels at width x height) in ``arm``'s wrist camera: the
+        fraction says how little is hidden, the pixel count how much of the key part the image shows."""
+        frac, alone = C.key_visibility(ts.model, data, ts.scene.camera_id[f"{arm}/wrist"], ts.key_geom_ids, width,
+                                       height)
+        return frac, int(round(frac * alone))
 
     def exploration_visibility(self, ts: TaskScene, data: mujoco.MjData, width: int = 128,
                                height: int = 96) -> np.ndarray:
