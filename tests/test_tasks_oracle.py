@@ -118,23 +118,23 @@ def test_demo_view_sees_the_key_part(name):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_occluders_hide_the_key_part_from_two_exploration_views(name):
+def test_placed_occluders_hide_the_key_part_from_their_views(name):
+    # Every placed occluder hides the key part from its exploration view, and it is the occluder that does
+    # (without it that view sees more).  An occluder no admissible spot has is parked (view -1): most of
+    # Open Drawer's, whose demo sight lines to the handle leave little room, about a third elsewhere.
     task = get_task(name)
     cfg = TaskConfig(occluders=True)
-    ts = task.build(cfg)
-    for seed in range(1):
+    ts, ts0 = task.build(cfg), task.build(TaskConfig())
+    placed = 0
+    for seed in range(4):
         st = task.randomise(seed, cfg)
-        d = task.reset(ts, st)
-        vis = task.exploration_visibility(ts, d)
-        assert (vis < 0.3).sum() >= 2, f"{name} seed {seed}: {np.round(vis, 2)}"
-        # The occluders are what hides the views they were placed for (not only self-occlusion): without
-        # them those views see more of the key part.
-        ts0 = task.build(TaskConfig())
-        d0 = task.reset(ts0, task.randomise(seed, TaskConfig()))
-        vis0 = task.exploration_visibility(ts0, d0)
+        vis = task.exploration_visibility(ts, task.reset(ts, st))
+        vis0 = task.exploration_visibility(ts0, task.reset(ts0, task.randomise(seed, TaskConfig())))
         for v in st.occluded_views[st.occluded_views >= 0]:
-            assert vis[v] < 0.3
+            assert vis[v] < 0.3, f"{name} seed {seed} view {v}: {np.round(vis, 2)}"
             assert vis0[v] >= vis[v]
+            placed += 1
+    assert placed >= (1 if name == "open_drawer" else 4), f"{name}: {placed} of 8 occluders placed"
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -170,3 +170,29 @@ def test_occluded_scenes_keep_every_exploration_view_reachable(name):
         ex = explore(task, ts, d, noise.perfect_calibration(), Camera.d405(64, 48), seed=seed)
         reached += list(ex.reached)
     assert np.mean(reached) >= 17 / 18, reached
+
+
+@pytest.mark.parametrize("name", ["insert_coin", "pick_mug"])
+def test_the_observer_at_the_demo_view_does_not_touch_an_occluder(name):
+    # the occluders hide the demonstration-like exploration views, but v*_demo itself must stay reachable
+    from obact_jax.active import robot
+    from obact_jax.sim import motion, noise
+
+    task = get_task(name)
+    cfg = TaskConfig(occluders=True)
+    ts = task.build(cfg)
+    checker = motion.CollisionChecker(ts.scene)
+    checked = 0
+    for seed in range(8):
+        st = task.randomise(seed, cfg)
+        if not st.demo_reachable:
+            continue
+        d = task.reset(ts, st)
+        q, ok, _, _ = robot.camera_ik(noise.perfect_calibration(), st.observer,
+                                      (st.T_world_obj @ task.demo_view(st.demo_mirror))[None])
+        qpos = d.qpos.copy()
+        qpos[ts.scene.arm_qpos_adr[st.observer]] = q[0]
+        touching = [(a, b) for a, b, _ in checker.contacts(qpos) if "occluder" in a + b]
+        assert not touching, f"{name} seed {seed}: {touching}"
+        checked += 1
+    assert checked >= 4

@@ -24,6 +24,13 @@ KEY_RADIUS = 0.02  # sight lines are checked to the key part's centre and to poi
 # arm's approach stay clear: without it, 25-35 % of Pick Mug / Retrieve Pack exploration views became
 # unreachable (the box stood where the gripper goes) instead of showing the occluder.
 EYE_CLEARANCE = 0.15
+# ... and clear of the gripper of a wrist camera at v*_demo: a segment from the demo eye GRIPPER_REACH along its
+# line of sight, inflated by GRIPPER_MARGIN (the fingers sit ahead of and below the camera).  Without it the
+# occluder kept v*_demo's view clear but stood where its gripper goes: the observer at v*_demo touched an
+# occluder in 12 of 15 occluded Insert Coin scenes (2/20 Hammer Nail, 1/10 Pick Mug), and on Pick Mug 3 of 10
+# refined views 1-3 cm from v*_demo were unreachable, so the observer fell back to a candidate 15-18 cm away.
+# 0.16 / 0.04 is the smallest setting tried that clears every demo pose (seeds 0-19).
+GRIPPER_REACH, GRIPPER_MARGIN = 0.16, 0.04
 PARK_X, PARK_Y = (-0.78, 0.78), 0.12  # far table corners for occluders no view admits
 _DISTRACTOR_GEOMS = (
     aloha.GeomSpec("sphere", (0.022,), rgba=(0.2, 0.6, 0.9, 1.0), mass=0.05),
@@ -92,7 +99,8 @@ def place_occluders(rng: np.random.Generator, T_world_obj: np.ndarray, footprint
     front of the demonstration-like direction" while the demo views themselves stay clear.  For each
     view in that order the occluder goes on the horizontal line from the key part towards the camera, at
     the nearest distance that clears the object footprint, crosses the line of sight below its top, keeps
-    ``DEMO_MARGIN`` off every demo camera's sight lines to the key part, and stays clear of the actor's
+    ``DEMO_MARGIN`` off every demo camera's sight lines to the key part and ``GRIPPER_MARGIN`` off the gripper of
+    a wrist camera there, ``EYE_CLEARANCE`` from every exploration camera, and stays clear of the actor's
     corridor (relaxed in steps when too few views remain).  Ties are broken by ``rng``.  An occluder no
     view admits is parked on a far table corner, with view index -1.
     """
@@ -130,6 +138,9 @@ def place_occluders(rng: np.random.Generator, T_world_obj: np.ndarray, footprint
                 T = _occluder_pose(c, eye)
                 if any(_segment_hits_box(key_c + o, e, T, OCC_HALF, DEMO_MARGIN) for e in eyes for o in ring):
                     continue  # farther out the box covers a smaller angle: it may clear the demo view there
+                if any(_segment_hits_box(e, e + GRIPPER_REACH * (key_c - e) / np.linalg.norm(key_c - e), T, OCC_HALF,
+                                         GRIPPER_MARGIN) for e in eyes):
+                    continue
                 placed.append(c)
                 chosen.append(int(v))
                 poses.append(T)
