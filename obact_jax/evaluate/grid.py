@@ -273,8 +273,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
                         help="run nothing: write the table, chart and summary from the episodes already in --out")
     parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
                         help="run only episodes I, I+N, ... of the grid (parallel processes, one --out each; "
-                             "concatenate their episodes.jsonl into one folder and rerun without --shard to "
-                             "write the merged table)")
+                             "concatenate their episodes.jsonl into one folder and write the merged table "
+                             "with --report)")
     return parser
 
 

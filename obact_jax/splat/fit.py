@@ -161,8 +161,8 @@ def init_from_rgbd(
     1 / cos(angle between ray and normal), at most 4x, so a surface seen at a grazing angle stays closed
     when seen face-on from a novel view; thickness along the normal 0.3 x the footprint.  Pixels without a
     usable normal (an image border, a depth edge) keep the isotropic footprint, as with ``surfels=False``.
-    On Pick Mug the isotropic footprint left holes in the held-out views on the mug body and the table
-    behind it.
+    Measured on Pick Mug (seed 0, held-out actor views, reported poses): 19.7 -> 20.7 dB on one view, no
+    change on the two others, whose error is surface no training view saw.
     """
     _check_views(images, depths, T_world_cam, camera, labels)
     imgs = _as_float_image(images)
