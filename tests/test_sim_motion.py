@@ -37,7 +37,7 @@ def test_line_through_table_between_free_ends_is_rejected_and_rerouted(scene):
     b = np.array([0.43, 0.45, 0.06, 0.0, 1.29, 0.0])
     q = scene.home_qpos()
     q[scene.arm_qpos_adr["left"]] = a
-    direct_only = motion.CollisionChecker(scene, config=motion.MotionConfig(via_home=False))
+    direct_only = motion.CollisionChecker(scene, config=motion.MotionConfig(via_home=False, via_lift=0.0))
     qb = q.copy()
     qb[scene.arm_qpos_adr["left"]] = b
     assert not direct_only.in_collision(q) and not direct_only.in_collision(qb)
@@ -46,6 +46,26 @@ def test_line_through_table_between_free_ends_is_rejected_and_rerouted(scene):
     rerouted = motion.plan_path(motion.CollisionChecker(scene), q, "left", b)
     assert rerouted.valid
     assert np.min(np.abs(rerouted.path - aloha.HOME_JOINTS).max(axis=1)) < 1e-9  # passes through home
+
+
+def test_lift_route_rises_crosses_and_comes_down(scene):
+    """Without the home via point, the same dip into the table is avoided by rising first."""
+    a = np.array([-0.73, 0.45, 0.43, 0.0, -0.67, 0.0])
+    b = np.array([0.43, 0.45, 0.06, 0.0, 1.29, 0.0])
+    q = scene.home_qpos()
+    q[scene.arm_qpos_adr["left"]] = a
+    cfg = motion.MotionConfig(via_home=False, via_lift=0.35)
+    checker = motion.CollisionChecker(scene, config=cfg)
+    plan = motion.plan_path(checker, q, "left", b)
+    assert plan.valid and plan.collision_index > 0  # the straight line was blocked
+    for w in (a - [0, 0.35, 0, 0, 0, 0], b - [0, 0.35, 0, 0, 0, 0]):  # the two raised waypoints
+        assert np.min(np.abs(plan.path - w).max(axis=1)) < 1e-9
+    np.testing.assert_allclose(plan.path[[0, -1]], [a, b])
+    assert all(np.max(np.abs(np.diff(plan.path, axis=0)), axis=1) <= cfg.max_joint_step + 1e-12)
+    for qa in plan.path:  # collision-free all the way
+        qq = q.copy()
+        qq[scene.arm_qpos_adr["left"]] = qa
+        assert not checker.in_collision(qq)
 
 
 def test_free_path_is_valid_and_executes(scene):

@@ -25,12 +25,16 @@ from obact_jax.sim.aloha import AlohaScene
 @dataclasses.dataclass(frozen=True)
 class MotionConfig:
     """max_joint_step: rad between collision checks.  penetration_tol: m of overlap tolerated.
-    max_joint_speed: rad/s when a path is executed.  via_home: try the home pose as a via point."""
+    max_joint_speed: rad/s when a path is executed.  via_home: try the home pose as a via point.
+    via_lift: when that fails too, rise first (the shoulder turned back by this many rad), cross over, and
+    come down to the goal (0 = off): an arm starting right beside an obstacle, e.g. an occluder next to an
+    exploration pose, sweeps its gripper through it on both the straight and the via-home line."""
 
     max_joint_step: float = 0.02
     penetration_tol: float = 1e-4
     max_joint_speed: float = 1.0
     via_home: bool = True
+    via_lift: float = 0.35
 
     def __post_init__(self):
         if not (self.max_joint_step > 0 and self.max_joint_speed > 0 and self.penetration_tol >= 0):
@@ -150,6 +154,13 @@ def plan_path(checker: CollisionChecker, qpos_start: np.ndarray, arm: str, q_goa
     if config.via_home:
         via = np.concatenate([interpolate(q0, aloha.HOME_JOINTS, config.max_joint_step),
                               interpolate(aloha.HOME_JOINTS, q_goal, config.max_joint_step)[1:]])
+        if _first_collision(checker, qpos_start, adr, via)[0] < 0:
+            return MotionPlan(arm, via, True, idx, pairs)
+    if config.via_lift > 0:
+        lift = lambda q: np.clip(q - np.array([0.0, config.via_lift, 0, 0, 0, 0]), lim[:, 0], lim[:, 1])  # noqa: E731
+        pts = [q0, lift(q0), lift(q_goal), q_goal]
+        via = np.concatenate([interpolate(a, b, config.max_joint_step)[1 if i else 0:]
+                              for i, (a, b) in enumerate(zip(pts[:-1], pts[1:]))])
         if _first_collision(checker, qpos_start, adr, via)[0] < 0:
             return MotionPlan(arm, via, True, idx, pairs)
     return MotionPlan(arm, direct, False, idx, pairs)
