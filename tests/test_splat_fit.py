@@ -11,13 +11,18 @@ from obact_jax.splat.fit import FitConfig, align_to_robot, fit_gaussians, init_f
 from obact_jax.splat.losses import psnr
 
 
+def textured_floor(seed: int, n: int, half: float, freq: tuple[float, float], blue: float, scale: float):
+    """n Gaussians on the plane z = 0 within +-half (m), coloured by sin / cos stripes of the given frequencies."""
+    rng = np.random.default_rng(seed)
+    p = np.c_[rng.uniform(-half, half, (n, 2)), np.zeros(n)].astype(np.float32)
+    c = np.stack([0.5 + 0.4 * np.sin(p[:, 0] * freq[0]), 0.5 + 0.4 * np.cos(p[:, 1] * freq[1]),
+                  blue * np.ones(n)], -1)
+    return Gaussians.from_points(jnp.asarray(p), jnp.asarray(c.astype(np.float32)), scales=scale, opacity=0.95)
+
+
 @pytest.fixture(scope="module")
 def views():
-    rng = np.random.default_rng(0)
-    n = 1500
-    p = np.c_[rng.uniform(-0.15, 0.15, (n, 2)), np.zeros(n)].astype(np.float32)
-    c = np.stack([0.5 + 0.4 * np.sin(p[:, 0] * 40), 0.5 + 0.4 * np.cos(p[:, 1] * 30), 0.3 * np.ones(n)], -1)
-    g = Gaussians.from_points(jnp.asarray(p), jnp.asarray(c.astype(np.float32)), scales=0.008, opacity=0.95)
+    g = textured_floor(0, 1500, 0.15, (40.0, 30.0), 0.3, 0.008)
     cam = Camera.d405(48, 36)
     eyes = [(0.3 * np.cos(a), 0.3 * np.sin(a), 0.3) for a in np.radians([0, 60, 120])]
     T = SE3(jnp.stack([look_at(jnp.array(e, jnp.float32), jnp.zeros(3)).wxyz_xyz for e in eyes]))
@@ -42,11 +47,7 @@ def test_init_from_rgbd_reproduces_the_views(views):
 
 def test_surfel_init_lies_in_the_surface_and_closes_a_grazing_view_seen_face_on():
     # a textured floor (z = 0) seen at 15 deg elevation; the novel view looks straight down on it
-    rng = np.random.default_rng(1)
-    n = 6000
-    p = np.c_[rng.uniform(-0.4, 0.4, (n, 2)), np.zeros(n)].astype(np.float32)
-    c = np.stack([0.5 + 0.4 * np.sin(p[:, 0] * 25), 0.5 + 0.4 * np.cos(p[:, 1] * 20), 0.4 * np.ones(n)], -1)
-    floor = Gaussians.from_points(jnp.asarray(p), jnp.asarray(c.astype(np.float32)), scales=0.012, opacity=0.95)
+    floor = textured_floor(1, 6000, 0.4, (25.0, 20.0), 0.4, 0.012)
     cam = Camera.d405(64, 48)
     e = np.radians(15.0)
     T_train = SE3(look_at(jnp.array([0.0, -0.35 * np.cos(e), 0.35 * np.sin(e)], jnp.float32), jnp.zeros(3)).wxyz_xyz[None])
