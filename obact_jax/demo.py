@@ -38,7 +38,7 @@ def record_demo_view(task, ts, state, calib, renderer, camera: Camera) -> robot.
     elsewhere and every error measured against v*_demo meaningless)."""
     data = task.reset(ts, state)
     T_world_cam = state.T_world_obj @ task.demo_view(state.demo_mirror)
-    q_cmd, ok, pos_err, rot_err = robot.camera_ik(calib, state.observer, T_world_cam[None])
+    q_cmd, ok, pos_err, _ = robot.camera_ik(calib, state.observer, T_world_cam[None])
     if not bool(np.asarray(ok).ravel()[0]):
         raise ValueError(f"state (seed {state.seed}): the observer ({state.observer}) cannot reach v*_demo in this "
                          f"scene (IK off by {100 * float(np.asarray(pos_err).ravel()[0]):.1f} cm); use another seed")
