@@ -158,6 +158,28 @@ def depth_to_points(depth: Array, camera: Camera, mask: Array | None = None):
     return pts, valid
 
 
+def depth_normals(pts: Array, valid: Array, max_ratio: float = 3.0, max_jump: float = 0.3):
+    """Unit surface normals (H, W, 3) of a lifted depth map (H, W, 3 camera-frame points, ``depth_to_points``)
+    by central differences, and where they are usable (H, W) bool: the four neighbours valid, each no farther than ``max_jump`` x depth, and the
+    two steps along each image axis within a factor ``max_ratio`` of each other (a smooth surface, even at
+    a grazing angle; a depth edge makes one step much longer).  Oriented towards the camera; (0, 0, -1)
+    where not usable."""
+    pad = lambda a: jnp.pad(a, ((1, 1), (1, 1)) + ((0, 0),) * (a.ndim - 2))  # noqa: E731
+    p, v = pad(pts), pad(valid)
+    right, left, down, up = p[1:-1, 2:], p[1:-1, :-2], p[2:, 1:-1], p[:-2, 1:-1]
+    ok = valid & v[1:-1, 2:] & v[1:-1, :-2] & v[2:, 1:-1] & v[:-2, 1:-1]
+    lim = max_jump * jnp.maximum(pts[..., 2], 1e-6)
+    for a, b in ((right, left), (down, up)):
+        da, db = jnp.linalg.norm(a - pts, axis=-1), jnp.linalg.norm(b - pts, axis=-1)
+        ok = ok & (da < lim) & (db < lim) & (da < max_ratio * db) & (db < max_ratio * da)
+    c = jnp.cross(right - left, down - up)
+    norm = jnp.linalg.norm(c, axis=-1)
+    ok = ok & (norm > 1e-12)
+    c = c / jnp.where(ok, norm, 1.0)[..., None]
+    c = jnp.where((jnp.sum(c * pts, -1) > 0)[..., None], -c, c)  # face the camera
+    return jnp.where(ok[..., None], c, jnp.array([0.0, 0.0, -1.0])), ok
+
+
 # OpenCV camera (x right, y down, z forward) vs OpenGL / MuJoCo camera (x right, y up,
 # z backward): a rotation of pi about x.  T_cv_gl maps OpenGL-frame points to OpenCV-frame.
 T_CV_GL_MATRIX = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -1,31 +1,26 @@
-"""Sparse-view (3-view) Gaussian Splatting from RGB-D, with joint camera-pose refinement.
+"""Sparse-view (3-view) Gaussian Splatting from RGB-D, with optional joint camera-pose refinement.
 
 The paper (section III-B) reconstructs the scene from the observer's three exploration images
 with InstantSplat: MASt3R gives a dense geometric initialisation and the camera poses, and
 Gaussians and poses are then optimised jointly.  No learned geometry model is available here,
-so the RGB-D depth stands in for MASt3R's point maps (DESIGN.md section 2), and the joint
-optimisation keeps InstantSplat's idea:
+so the RGB-D depth stands in for MASt3R's point maps (DESIGN.md section 2):
 
-0. ``register_views``: colour-aware trimmed ICP of each view's lifted depth onto the views before it
-   (view 0 is the anchor) corrects the reported poses, so the views agree geometrically before any
-   Gaussian is placed.  Without it each view's Gaussians explain that view's image perfectly whatever
-   its pose error, and the photometric loss has little left to correct the pose with.
-1. ``init_from_rgbd``: lift a fixed number of depth pixels of all views into world points
-   (through the *reported* camera poses), colour from the image, object label channels from the
-   segmentation, isotropic scale from the pixel footprint at the subsampling rate.
-2. ``fit_gaussians``: Adam on every Gaussian parameter and one SE(3) correction per view
-   (``T_world_cam_v = T_reported_v @ exp(delta_v)``; view 0 is the gauge anchor) with the 3DGS loss
-   ``(1 - l) L1 + l D-SSIM`` plus a depth L1, for a fixed number of steps; the Gaussian count is
-   fixed (no densification: static shapes under jit).
-3. ``align_to_robot``: Umeyama (Sim3) between the refined and the reported camera centres
-   maps the reconstruction frame to the robot frame (the paper's "Frame Alignment").
+0. (before this module) ``geometry.register_views``: projective point-to-plane ICP makes the views'
+   depth agree, correcting the reported relative poses (measured 4-12 mm / 0.4-1.5 deg off on Pick Mug)
+   to a fraction of a millimetre.  The active pipeline runs it on the full frames.
+1. ``init_from_rgbd``: lift a fixed number of depth pixels of all views into world points, colour from
+   the image, object label channels from the segmentation, disc-shaped Gaussians (surfels) sized by the
+   pixel footprint at the subsampling rate.
+2. ``fit_gaussians``: Adam on every Gaussian parameter, with the 3DGS loss ``(1 - l) L1 + l D-SSIM`` plus
+   a depth L1, for a fixed number of steps; the Gaussian count is fixed (no densification: static shapes
+   under jit).  ``FitConfig.refine_poses`` adds InstantSplat's one SE(3) correction per view
+   (``T_world_cam_v = T_v @ exp(delta_v)``, view 0 the gauge anchor) to the optimisation.  It is off:
+   after the ICP it moved the poses *away* from the truth (0.2 -> 2.7-17 mm on Pick Mug, 30 steps).
+3. ``align_to_robot``: where the poses were corrected, rigid Umeyama between the corrected and the
+   reported camera centres maps the reconstruction frame to the robot frame (the paper's "Frame
+   Alignment"; metric depth fixes the scale).
 
 Everything after the boundary checks is one jitted ``lax.scan``.
-
-Status: steps 1 and 3 and the Gaussian optimisation are tested; the pose refinement of steps 0 and 2
-(``FitConfig.refine_poses``) is implemented but NOT yet validated, so it is off by default: the
-reconstruction then trusts the reported poses, which the alignment maps to the robot frame exactly.
-Issue 6's acceptance (held-out PSNR >= 20 dB on Pick Mug, refined poses closer to the truth) is open.
 """
 
 from __future__ import annotations
@@ -40,8 +35,7 @@ import jax.numpy as jnp
 from obact_jax import optim
 from obact_jax._validate import check_finite, check_shape
 from obact_jax.geometry.align import _umeyama_core
-from obact_jax.geometry.camera import Camera, depth_to_points
-from obact_jax.geometry.icp import _icp_impl
+from obact_jax.geometry.camera import Camera, depth_normals, depth_to_points
 from obact_jax.geometry.se3 import SE3, Sim3
 from obact_jax.splat.gaussians import Gaussians, rgb_to_sh0
 from obact_jax.splat.losses import l1, psnr, ssim
@@ -63,14 +57,8 @@ class FitConfig:
     lr_sh: float = 2.5e-3 / 0.28  # 3DGS's colour rate, in SH0 units
     lr_features: float = 1e-2
     lr_pose: float = 2e-4  # tangent units (m, rad) per step
-    # Experimental, off by default: on the test scenes so far (synthetic 48-160 px views, and Pick Mug at
-    # 160x120 with 1 cm / 2 deg noise) ICP + joint refinement did not bring the poses closer to the truth
-    # and moved exact poses by 2-5 cm. See the module docstring.
+    # Off: the photometric pose correction moved ICP-registered poses away from the truth (module docstring).
     refine_poses: bool = False
-    icp_points: int = 2000  # points per view for the ICP pre-registration; 0 disables it
-    icp_iterations: int = 30
-    icp_max_distance: float = 0.03
-    icp_color_weight: float = 0.05  # metres per unit of colour in the neighbour search
     lambda_dssim: float = 0.2
     lambda_depth: float = 0.5
     init_opacity: float = 0.7
@@ -189,7 +177,7 @@ def init_from_rgbd(
     scales = jnp.broadcast_to(sigma[:, None], (num_gaussians, 3))
     quats = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32), (num_gaussians, 4))
     if surfels:
-        n_cam, n_ok = jax.vmap(_depth_normals)(pts_cam, valid)  # (V, H, W, 3), (V, H, W)
+        n_cam, n_ok = jax.vmap(depth_normals)(pts_cam, valid)  # (V, H, W, 3), (V, H, W)
         n_world = (T_world_cam.rotation().as_matrix()[:, None, None] @ n_cam[..., None])[..., 0]
         n = n_world.reshape(-1, 3)[idx]
         ray = pts_world.reshape(-1, 3)[idx] - jnp.repeat(T_world_cam.translation(), h * w, axis=0)[idx]
@@ -217,78 +205,12 @@ def init_from_rgbd(
     )
 
 
-def _depth_normals(pts: Array, valid: Array, max_ratio: float = 3.0, max_jump: float = 0.3):
-    """Unit surface normals (H, W, 3) of a lifted depth map (H, W, 3) by central differences, and where
-    they are usable (H, W): the four neighbours valid, each no farther than ``max_jump`` x depth, and the
-    two steps along each image axis within a factor ``max_ratio`` of each other (a smooth surface, even at
-    a grazing angle; a depth edge makes one step much longer).  Oriented towards the camera; (0, 0, -1)
-    where not usable."""
-    pad = lambda a: jnp.pad(a, ((1, 1), (1, 1)) + ((0, 0),) * (a.ndim - 2))  # noqa: E731
-    p, v = pad(pts), pad(valid)
-    right, left, down, up = p[1:-1, 2:], p[1:-1, :-2], p[2:, 1:-1], p[:-2, 1:-1]
-    ok = valid & v[1:-1, 2:] & v[1:-1, :-2] & v[2:, 1:-1] & v[:-2, 1:-1]
-    lim = max_jump * jnp.maximum(pts[..., 2], 1e-6)
-    for a, b in ((right, left), (down, up)):
-        da, db = jnp.linalg.norm(a - pts, axis=-1), jnp.linalg.norm(b - pts, axis=-1)
-        ok = ok & (da < lim) & (db < lim) & (da < max_ratio * db) & (db < max_ratio * da)
-    c = jnp.cross(right - left, down - up)
-    norm = jnp.linalg.norm(c, axis=-1)
-    ok = ok & (norm > 1e-12)
-    c = c / jnp.where(ok, norm, 1.0)[..., None]
-    c = jnp.where((jnp.sum(c * pts, -1) > 0)[..., None], -c, c)  # face the camera
-    return jnp.where(ok[..., None], c, jnp.array([0.0, 0.0, -1.0])), ok
-
-
 def _quat_z_to(n: Array) -> Array:
     """wxyz quaternions (N, 4) rotating +z onto the unit vectors n (N, 3) (a disc's normal: its sign is
     free, so n is flipped to n_z >= 0, which keeps the half-angle formula away from its singularity)."""
     n = jnp.where((n[:, 2] < 0)[:, None], -n, n)
     q = jnp.stack([1.0 + n[:, 2], -n[:, 1], n[:, 0], jnp.zeros_like(n[:, 0])], -1)
     return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def _sample_view_points(key, image, depth, camera: Camera, num: int):
-    """num lifted points of one view in its camera frame: (num, 3), colours (num, 3), valid (num,)."""
-    pts, valid = depth_to_points(depth, camera)
-    flat = valid.reshape(-1)
-    num = min(num, flat.shape[0])  # small images: use every pixel
-    _, idx = jax.lax.top_k(jnp.where(flat, jax.random.gumbel(key, flat.shape), -jnp.inf), num)
-    return pts.reshape(-1, 3)[idx], image.reshape(-1, 3)[idx], flat[idx]
-
-
-@partial(jax.jit, static_argnames=("num", "iterations", "max_distance", "color_weight"))
-def _register(key, images, depths, T_reported: SE3, camera: Camera, num, iterations, max_distance, color_weight):
-    v = images.shape[0]
-    keys = jax.random.split(key, v)
-    pts, cols, ok = jax.vmap(lambda k, im, d: _sample_view_points(k, im, d, camera, num))(keys, images, depths)
-    corrections = [SE3.identity((), jnp.float32)]
-    world = [T_reported[0] @ pts[0]]
-    fracs = [jnp.ones((), jnp.float32)]
-    for i in range(1, v):
-        dst = jnp.concatenate(world, 0)
-        dst_ok = jnp.concatenate([ok[j] for j in range(i)], 0)
-        dst_col = jnp.concatenate([cols[j] for j in range(i)], 0)
-        src = T_reported[i] @ pts[i]
-        res = _icp_impl(src, dst, SE3.identity((), jnp.float32), ok[i], dst_ok, cols[i], dst_col, color_weight,
-                        max_distance, iterations, 0.1)
-        corrections.append(res.T_dst_src)
-        world.append(res.T_dst_src @ src)
-        fracs.append(res.inlier_fraction)
-    C = SE3(jnp.stack([c.wxyz_xyz for c in corrections]))
-    return C @ T_reported, jnp.stack(fracs)
-
-
-def register_views(key: Array, images: Array, depths: Array, T_world_cam: SE3, camera: Camera, *,
-                   num_points: int = 2000, iterations: int = 30, max_distance: float = 0.03,
-                   color_weight: float = 0.05):
-    """Correct reported poses by colour-aware ICP of each view onto the views before it (view 0 fixed).
-
-    images: (V, H, W, 3); depths: (V, H, W); T_world_cam: SE3 (V,). Returns (T_world_cam_registered
-    SE3 (V,), overlap (V,) float: fraction of each view's points with a partner; 1 for view 0).
-    """
-    _check_views(images, depths, T_world_cam, camera, None)
-    return _register(key, _as_float_image(images), jnp.asarray(depths, jnp.float32), T_world_cam, camera,
-                     int(num_points), int(iterations), float(max_distance), float(color_weight))
 
 
 def _view_loss(g: Gaussians, camera: Camera, T_world_cam: SE3, image, depth, config: FitConfig):
@@ -338,15 +260,16 @@ def _fit(g0: Gaussians, images, depths, T_reported: SE3, camera: Camera, config:
     return p["g"], T_refined, losses, last_overflow
 
 
-def align_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3) -> tuple[Sim3, Array]:
-    """Sim3 taking reconstruction-frame points to the robot frame, from camera centres (Umeyama).
+def align_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3, *, with_scale: bool = True) -> tuple[Sim3, Array]:
+    """Sim3 taking reconstruction-frame points to the robot frame, from camera centres (Umeyama; scale 1
+    unless ``with_scale``).
 
     T_world_cam_recon, T_world_cam_reported: SE3 (V,), V >= 3.  Returns (T_robot_recon, valid) where
     valid is False when the centres are (nearly) collinear and the similarity is not determined.
     """
     src = T_world_cam_recon.translation()
     dst = T_world_cam_reported.translation()
-    sim = _umeyama_core(src, dst, jnp.ones(src.shape[:1], src.dtype), True)
+    sim = _umeyama_core(src, dst, jnp.ones(src.shape[:1], src.dtype), with_scale)
     c = src - jnp.mean(src, axis=0)
     sv = jnp.linalg.svd(c, compute_uv=False)
     well_posed = (src.shape[0] >= 3) & (sv[1] > 1e-3 * jnp.maximum(sv[0], 1e-12))
@@ -361,41 +284,48 @@ def fit_gaussians(
     camera: Camera,
     labels: Array | None = None,
     config: FitConfig = FitConfig(),
+    *,
+    T_world_cam_reported: SE3 | None = None,
 ) -> FitResult:
-    """Reconstruct a scene from V (typically 3) RGB-D views with reported poses.
+    """Reconstruct a scene from V (typically 3) RGB-D views.
 
-    images: (V, H, W, 3) uint8 or float; depths: (V, H, W) metres; T_world_cam: SE3 (V,) reported
-    (noisy) OpenCV camera poses in the robot frame; camera: one Camera for every view, or a batch with
-    (V,) leaves (e.g. a crop window per view, ``Camera.crop``); labels: optional (V, H, W, C) channels.
-    Returns a :class:`FitResult`; ``valid`` is False if the loss became non-finite or, with pose
-    refinement, the camera centres cannot fix a similarity (V < 3 or collinear); ``T_robot_recon`` is
-    then identity.  Without pose refinement the reconstruction frame is the robot frame (identity).
+    images: (V, H, W, 3) uint8 or float; depths: (V, H, W) metres; T_world_cam: SE3 (V,) OpenCV camera
+    poses in the robot frame to place the Gaussians with: the reported (noisy) ones, or ones corrected
+    before, e.g. by ``geometry.register_views``; then pass the reported ones as ``T_world_cam_reported``.
+    camera: one Camera for every view, or a batch with (V,) leaves (e.g. a crop window per view,
+    ``Camera.crop``); labels: optional (V, H, W, C) channels.
+
+    When the poses differ from the reported ones (corrected before, or ``config.refine_poses``), the
+    reconstruction frame is aligned to the reported camera centres (the paper's "Frame Alignment"),
+    rigidly: metric depth fixes the scale.  Otherwise the reconstruction frame is the robot frame.
+    Returns a :class:`FitResult`; ``valid`` is False if the loss became non-finite or an alignment is
+    needed and the centres cannot fix it (V < 3 or collinear); ``T_robot_recon`` is then identity.
     """
     _check_views(images, depths, T_world_cam, camera, labels)
+    v = images.shape[0]
+    if T_world_cam_reported is not None:
+        if not isinstance(T_world_cam_reported, SE3):
+            raise ValueError(f"T_world_cam_reported must be an SE3 batch of shape ({v},)")
+        check_shape("T_world_cam_reported.wxyz_xyz", T_world_cam_reported.wxyz_xyz, (v, 7))
+        check_finite("T_world_cam_reported", T_world_cam_reported.wxyz_xyz)
     imgs = _as_float_image(images)
     depths = jnp.asarray(depths, jnp.float32)
-    k_reg, k_init = jax.random.split(key)
-    T_start = T_world_cam
-    if config.icp_points > 0 and config.refine_poses and imgs.shape[0] > 1:
-        if jnp.asarray(camera.fx).ndim != 0:
-            raise ValueError("FitConfig.refine_poses with ICP needs one shared camera, not per-view cameras")
-        T_start, _ = _register(k_reg, imgs, depths, T_world_cam, camera, config.icp_points, config.icp_iterations,
-                               config.icp_max_distance, config.icp_color_weight)
-    g0 = init_from_rgbd(k_init, imgs, depths, T_start, camera, labels, num_gaussians=config.num_gaussians,
+    g0 = init_from_rgbd(key, imgs, depths, T_world_cam, camera, labels, num_gaussians=config.num_gaussians,
                         init_opacity=config.init_opacity, scale_factor=config.scale_factor,
                         surfels=config.surfels)
-    g, T_refined, losses, overflow = _fit(g0, imgs, depths, T_start, _view_cameras(camera, imgs.shape[0]), config)
-    if not config.refine_poses:
+    g, T_refined, losses, overflow = _fit(g0, imgs, depths, T_world_cam, _view_cameras(camera, v), config)
+    reported = T_world_cam if T_world_cam_reported is None else T_world_cam_reported
+    if not (config.refine_poses or T_world_cam_reported is not None):
         # the poses were not moved: the reconstruction frame is the robot frame, exactly (any V)
         sim, well_posed = Sim3.identity(), jnp.asarray(True)
-    elif imgs.shape[0] >= 3:
-        sim, well_posed = align_to_robot(T_refined, T_world_cam)
+    elif v >= 3:
+        sim, well_posed = align_to_robot(T_refined, reported, with_scale=False)
     else:
         sim, well_posed = Sim3.identity(), jnp.asarray(False)
     finite = jnp.all(jnp.isfinite(losses)) & jnp.all(jnp.isfinite(g.means))
     ok = finite & well_posed
     sim = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), sim, Sim3.identity())
-    return FitResult(g, T_refined, T_world_cam, sim, losses, jnp.asarray(overflow, jnp.int32), ok)
+    return FitResult(g, T_refined, reported, sim, losses, jnp.asarray(overflow, jnp.int32), ok)
 
 
 def render_in_robot_frame(result: FitResult, camera: Camera, T_robot_cam: SE3, **render_kwargs):
