@@ -15,7 +15,9 @@ medians are over the rest.  Measured besides time, from the simulator's truth:
 - scenes are seeds whose v*_demo the observer can reach (the demonstration is captured there); the
   seeds passed over are listed (``skipped_seeds_demo_unreachable``);
 - held-out PSNR at the actor's view nearest the observer: at its reported pose, and after test-time pose
-  alignment with the Gaussians frozen (``splat.fit.align_heldout_pose``; not part of the timed stages).
+  alignment with the Gaussians frozen (``splat.fit.align_heldout_pose``; not part of the timed stages);
+- the observer views' poses relative to the first, reported vs as fitted (``PipelineConfig.register_views``):
+  rate of scenes where every fitted view is nearer the truth, and the median errors.
 Every scene's record is kept in the JSON (``scenes``).
 """
 
@@ -42,7 +44,7 @@ from obact_jax.geometry import Camera  # noqa: E402
 from obact_jax.sim import motion, noise  # noqa: E402
 from obact_jax.sim.render import SceneRenderer  # noqa: E402
 from obact_jax.sim.tasks import get_task  # noqa: E402
-from obact_jax.evaluate.views import demo_view_error, nearer_arm  # noqa: E402
+from obact_jax.evaluate.views import demo_view_error, nearer_arm, relative_pose_errors  # noqa: E402
 from obact_jax.sim.tasks.base import TaskConfig  # noqa: E402
 from obact_jax.splat.fit import align_heldout_pose, heldout_psnr, render_in_robot_frame  # noqa: E402
 
@@ -67,6 +69,15 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
         rec["candidate_renders_per_s"] = n / max(plan.scores.render_seconds, 1e-9)
     if plan.fit is not None and plan.heldout_view >= 0:
         rec["heldout_psnr_aligned_db"] = aligned_heldout_psnr(plan, config)
+    if plan.fit is not None and len(set(plan.fit_views)) >= 2:
+        # observer views relative to the first (the gauge-free error a registration among them can fix)
+        first = [plan.fit_views.index(i) for i in dict.fromkeys(plan.fit_views)]  # distinct views
+        views = [plan.exploration.views[plan.fit_views[k]] for k in first]
+        T_true = np.stack([v.T_world_cam_true for v in views])
+        rep = relative_pose_errors(np.stack([v.T_world_cam_reported for v in views]), T_true)
+        fitted = relative_pose_errors(robot.to_matrix(plan.fit.T_world_cam)[first], T_true)
+        rec["fit_views_relative_error_reported"] = rep.tolist()
+        rec["fit_views_relative_error_fitted"] = fitted.tolist()
     T_obj = task.object_pose(ts, data)
     if plan.scores is not None and plan.scores.valid:
         T_cand = robot.to_matrix(plan.candidates.T_world_cam)[plan.scores.top_k(1)[0]]
@@ -161,6 +172,13 @@ def summarise(scenes: list, skipped: list, name: str, meta: dict, out_dir: str) 
         "occ_vis_reached_mean": _rate(r["vis_reached"] for r in occ),
         "no_occ_within_10cm_20deg_rate": _rate(r["demo_view_error_m"] <= 0.10 and r["demo_view_error_deg"] <= 20
                                                for r in free),
+        "fit_poses_closer_rate": _rate(np.all(np.array(r["fit_views_relative_error_fitted"])[:, 0]
+                                              < np.array(r["fit_views_relative_error_reported"])[:, 0])
+                                       for r in scenes if "fit_views_relative_error_fitted" in r),
+        "fit_views_relative_error_mm_median": {
+            k: (float(1000 * np.median([e[0] for r in scenes for e in r.get(f"fit_views_relative_error_{k}", [])]))
+                if any(f"fit_views_relative_error_{k}" in r for r in scenes) else None)
+            for k in ("reported", "fitted")},
         "refine_lowered_loss_rate": _rate(r["refine_loss_final"] <= r["refine_loss_init"] for r in scenes
                                           if "refine_loss_init" in r),
         "heldout_psnr_db_median": float(np.nanmedian([r["heldout_psnr_db"] for r in scenes])) if scenes else None,

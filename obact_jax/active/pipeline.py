@@ -24,8 +24,9 @@ object centre), which also keeps the lower image where the gripper appears, so e
 The demonstration image is used through a window of the same size around its object.
 
 Frames.  Everything is in the robot (world) frame as the robot believes it (reported poses with
-calibration noise).  With ``FitConfig.refine_poses`` off (the default, see ``splat.fit``) the
-reconstruction frame is the robot frame; otherwise the fit's Umeyama similarity maps between them.
+calibration noise).  The reconstruction uses the observer poses corrected by ICP (``reconstruct``), and
+the fit's rigid Umeyama alignment of those to the reported poses (``FitResult.T_robot_recon``) maps
+between the reconstruction frame and the robot frame.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from obact_jax.active.refine import RefineConfig, RefineResult, refine_views
 from obact_jax.active.register import Registration, register_to_demo
 from obact_jax.active.roles import ROLE_METHODS, RoleAssignment, exploration_roles
 from obact_jax.active.score import CandidateScores, score_candidates
-from obact_jax.geometry import SE3, Camera
+from obact_jax.geometry import SE3, Camera, register_views
 from obact_jax.sim import ik, motion, noise
 from obact_jax.sim.render import SceneRenderer, gripper_mask
 from obact_jax.sim.tasks.base import CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG, Task, TaskScene
@@ -74,6 +75,7 @@ class PipelineConfig:
     the match score where no view registers) or "match" (the paper's aggregated match score).  Measured on
     20 Pick Mug scenes (10 occluded): the nearer arm became the observer in 18 with "location", 15 with
     "match" (occluders hide the nearer arm's demo-like views, so its match score drops).
+    register_views: correct the observer views' relative poses by ICP before the fit (``reconstruct``).
     """
 
     window: tuple[int, int] = (112, 84)
@@ -95,6 +97,7 @@ class PipelineConfig:
     tile_capacity: int = 1024
     register_top: int = 3
     roles: str = "location"
+    register_views: bool = True
 
     def __post_init__(self):
         w, h = self.window
@@ -122,7 +125,8 @@ class ViewPlan:
     """Everything ``plan_view`` computed (host arrays; poses (4, 4) robot frame, OpenCV cameras).
 
     valid / reason: whether a view was reached, else why not ('' when valid); observer / actor: arms;
-    exploration, roles: stages 1-2; fit: FitResult (None if not reached); heldout_psnr: dB on the actor's
+    exploration, roles: stages 1-2; fit: FitResult (None if not reached); fit_views: the exploration
+    indices of its views, in order (a repeated one stands in for a missing view); heldout_psnr: dB on the actor's
     exploration view nearest the observer's, inside the reconstructed region (alpha > 0.5; nan if none), at its
     reported pose (``splat.fit.align_heldout_pose`` gives the pose-aligned one); heldout_view: that view's
     index (-1 if none); centre: (3,) object centre; candidates,
@@ -145,6 +149,7 @@ class ViewPlan:
     exploration: Exploration
     roles: RoleAssignment
     fit: FitResult | None = None
+    fit_views: tuple = ()
     heldout_psnr: float = float("nan")
     heldout_view: int = -1
     centre: np.ndarray | None = None
@@ -220,7 +225,10 @@ def demo_window(demo: robot.Observation, size: tuple[int, int]):
 # ---------------------------------------------------------------------------------------------- stages
 def reconstruct(key, views: list, config: PipelineConfig) -> FitResult:
     """Stage 3: the sparse-view fit on object windows of ``views`` (robot.Observations, V >= 1);
-    the object label (channel 0) comes from the segmentation."""
+    the object label (channel 0) comes from the segmentation.  With ``config.register_views`` the poses
+    are first made consistent by ICP of the full frames (``geometry.register_views``; view 0 keeps its
+    reported pose) and, with three distinct views, the fit is aligned back to the reported camera centres
+    (``FitResult.T_robot_recon``)."""
     imgs, deps, labs, cams = [], [], [], []
     for v in views:
         x0, y0 = object_window(v.obj_mask, config.window)
@@ -229,7 +237,14 @@ def reconstruct(key, views: list, config: PipelineConfig) -> FitResult:
         labs.append(_cut(v.obj_mask, x0, y0, config.window).astype(np.float32)[..., None])
         cams.append(v.camera.crop(x0, y0, *config.window))
     T = robot.to_se3(np.stack([v.T_world_cam_reported for v in views]))
-    return fit_gaussians(key, np.stack(imgs), np.stack(deps), T, _stack_cameras(cams), np.stack(labs), config.fit)
+    distinct = len({id(v) for v in views})  # a repeated view stands in for a missing one
+    if not config.register_views or distinct < 2:
+        return fit_gaussians(key, np.stack(imgs), np.stack(deps), T, _stack_cameras(cams), np.stack(labs), config.fit)
+    # full frames: an object window alone (table and object) registers less reliably
+    reg = register_views(key, np.stack([v.depth for v in views]), T, _stack_cameras([v.camera for v in views]))
+    # two camera centres fix no rigid alignment: the frame then stays anchored at view 0's reported pose
+    return fit_gaussians(key, np.stack(imgs), np.stack(deps), reg.T_world_cam, _stack_cameras(cams), np.stack(labs),
+                         config.fit, T_world_cam_reported=T if distinct >= 3 else None)
 
 
 def object_centre(fit: FitResult, min_opacity: float = 0.3):
@@ -332,11 +347,11 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     # (counted twice; the paper's setting always has three)
     best_first = sorted(idx, key=lambda i: -float(np.asarray(roles.view_scores[observer])[
         exploration.of_arm(observer).index(i)]))
-    views = [exploration.views[i] for i in idx] + [exploration.views[best_first[0]]] * (3 - len(idx))
-    fit = reconstruct(key, views[:max(3, len(idx))], config)
+    fit_views = tuple(idx + [best_first[0]] * (3 - len(idx)))
+    fit = reconstruct(key, [exploration.views[i] for i in fit_views], config)
     jax.block_until_ready(fit.losses)
     clock("reconstruction", t0)
-    base["fit"] = fit
+    base.update(fit=fit, fit_views=fit_views)
     psnr = float("nan")
     held = [i for i in exploration.of_arm(actor) if exploration.reached[i] and exploration.views[i].obj_mask.any()]
     if held:

@@ -25,3 +25,12 @@ def nearer_arm(task: Task, state: TaskState) -> str:
     d = {a: float(np.mean([np.linalg.norm(poses[i][:3, 3] - eye) for i in range(6) if arms[i] == a]))
          for a in dict.fromkeys(arms)}
     return min(d, key=d.get)
+
+
+def relative_pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
+    """(V - 1, 2) metres and degrees between estimated and true poses of views 1.. relative to view 0
+    (T_est, T_true: (V, 4, 4)).  Gauge-free: a common offset of all views (e.g. an arm's base error, which
+    no registration among the views can observe) does not count."""
+    T_est, T_true = np.asarray(T_est, float), np.asarray(T_true, float)
+    return np.array([pose_error(C.inv(T_est[0]) @ T_est[i], C.inv(T_true[0]) @ T_true[i])
+                     for i in range(1, len(T_est))]).reshape(-1, 2)
