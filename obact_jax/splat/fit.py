@@ -15,7 +15,8 @@ so the RGB-D depth stands in for MASt3R's point maps (DESIGN.md section 2):
    a depth L1, for a fixed number of steps; the Gaussian count is fixed (no densification: static shapes
    under jit).  ``FitConfig.refine_poses`` adds InstantSplat's one SE(3) correction per view
    (``T_world_cam_v = T_v @ exp(delta_v)``, view 0 the gauge anchor) to the optimisation.  It is off:
-   after the ICP it moved the poses *away* from the truth (0.2 -> 2.7-17 mm on Pick Mug, 30 steps).
+   it moves registered poses *away* from the truth (Pick Mug seed 0: from 0.2 mm to 2.7 mm relative
+   error in 30 steps; the photometric loss of three 60-deg-apart views does not pin a pose that finely).
 3. ``align_to_robot``: where the poses were corrected, rigid Umeyama between the corrected and the
    reported camera centres maps the reconstruction frame to the robot frame (the paper's "Frame
    Alignment"; metric depth fixes the scale).
