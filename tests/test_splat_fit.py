@@ -102,6 +102,21 @@ def test_align_to_robot_recovers_a_similarity_and_flags_collinear(x64):
     assert not bool(ok2)
 
 
+def test_align_scene_to_robot_recovers_a_rigid_offset_and_flags_missing_depth():
+    from obact_jax.splat.fit import align_scene_to_robot
+    rng = np.random.default_rng(4)
+    cam = Camera.d405(64, 48)
+    G = SE3.exp(jnp.asarray(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.03, 3)], jnp.float32))
+    reported = SE3.exp(jnp.asarray(rng.normal(0, 0.3, (3, 6)), jnp.float32))
+    recon = G.inverse() @ reported  # the same cameras, expressed in a frame offset by G
+    depths = jnp.asarray(rng.uniform(0.3, 0.6, (3, 48, 64)), jnp.float32)
+    est, ok = align_scene_to_robot(recon, reported, depths, cam)
+    assert bool(ok)
+    np.testing.assert_allclose(np.asarray(est.as_matrix()), np.asarray(G.as_matrix()), atol=2e-4)
+    _, ok0 = align_scene_to_robot(recon, reported, jnp.zeros_like(depths), cam)
+    assert not bool(ok0)
+
+
 def test_align_heldout_pose_recovers_a_perturbed_view_with_the_scene_frozen():
     from test_active_scene import CENTRE, TILE_CAPACITY, eye_at, make_scene
 

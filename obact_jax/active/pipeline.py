@@ -25,8 +25,8 @@ The demonstration image is used through a window of the same size around its obj
 
 Frames.  Everything is in the robot (world) frame as the robot believes it (reported poses with
 calibration noise).  The reconstruction uses the observer poses corrected by ICP (``reconstruct``), and
-the fit's rigid Umeyama alignment of those to the reported poses (``FitResult.T_robot_recon``) maps
-between the reconstruction frame and the robot frame.
+the fit's rigid alignment to the reported poses (``FitResult.T_robot_recon``, ``splat.fit.
+align_scene_to_robot``) maps between the reconstruction frame and the robot frame.
 """
 
 from __future__ import annotations
@@ -226,9 +226,8 @@ def demo_window(demo: robot.Observation, size: tuple[int, int]):
 def reconstruct(key, views: list, config: PipelineConfig) -> FitResult:
     """Stage 3: the sparse-view fit on object windows of ``views`` (robot.Observations, V >= 1);
     the object label (channel 0) comes from the segmentation.  With ``config.register_views`` the poses
-    are first made consistent by ICP of the full frames (``geometry.register_views``; view 0 keeps its
-    reported pose) and, with three distinct views, the fit is aligned back to the reported camera centres
-    (``FitResult.T_robot_recon``)."""
+    are first made consistent by ICP of the full frames (``geometry.register_views``) and the fit is
+    aligned back to where the reported poses put the observed surface (``FitResult.T_robot_recon``)."""
     imgs, deps, labs, cams = [], [], [], []
     for v in views:
         x0, y0 = object_window(v.obj_mask, config.window)
@@ -242,9 +241,8 @@ def reconstruct(key, views: list, config: PipelineConfig) -> FitResult:
         return fit_gaussians(key, np.stack(imgs), np.stack(deps), T, _stack_cameras(cams), np.stack(labs), config.fit)
     # full frames: an object window alone (table and object) registers less reliably
     reg = register_views(key, np.stack([v.depth for v in views]), T, _stack_cameras([v.camera for v in views]))
-    # two camera centres fix no rigid alignment: the frame then stays anchored at view 0's reported pose
     return fit_gaussians(key, np.stack(imgs), np.stack(deps), reg.T_world_cam, _stack_cameras(cams), np.stack(labs),
-                         config.fit, T_world_cam_reported=T if distinct >= 3 else None)
+                         config.fit, T_world_cam_reported=T)
 
 
 def object_centre(fit: FitResult, min_opacity: float = 0.3):

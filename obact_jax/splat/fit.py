@@ -17,9 +17,10 @@ so the RGB-D depth stands in for MASt3R's point maps (DESIGN.md section 2):
    (``T_world_cam_v = T_v @ exp(delta_v)``, view 0 the gauge anchor) to the optimisation.  It is off:
    it moves registered poses *away* from the truth (Pick Mug seed 0: from 0.2 mm to 2.7 mm relative
    error in 30 steps; the photometric loss of three 60-deg-apart views does not pin a pose that finely).
-3. ``align_to_robot``: where the poses were corrected, rigid Umeyama between the corrected and the
-   reported camera centres maps the reconstruction frame to the robot frame (the paper's "Frame
-   Alignment"; metric depth fixes the scale).
+3. ``align_scene_to_robot``: where the poses were corrected, a rigid Umeyama fit of the observed
+   surface as placed by the corrected and by the reported poses maps the reconstruction frame to the
+   robot frame (the paper's "Frame Alignment"; metric depth fixes the scale).  ``align_to_robot`` (camera
+   centres, Sim3) is the classic variant; the centres pin the rotation too loosely here.
 
 Everything after the boundary checks is one jitted ``lax.scan``.
 """
@@ -261,20 +262,43 @@ def _fit(g0: Gaussians, images, depths, T_reported: SE3, camera: Camera, config:
     return p["g"], T_refined, losses, last_overflow
 
 
-def align_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3, *, with_scale: bool = True) -> tuple[Sim3, Array]:
-    """Sim3 taking reconstruction-frame points to the robot frame, from camera centres (Umeyama; scale 1
-    unless ``with_scale``).
+def align_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3) -> tuple[Sim3, Array]:
+    """Sim3 taking reconstruction-frame points to the robot frame, from camera centres (Umeyama).
 
     T_world_cam_recon, T_world_cam_reported: SE3 (V,), V >= 3.  Returns (T_robot_recon, valid) where
     valid is False when the centres are (nearly) collinear and the similarity is not determined.
     """
     src = T_world_cam_recon.translation()
     dst = T_world_cam_reported.translation()
-    sim = _umeyama_core(src, dst, jnp.ones(src.shape[:1], src.dtype), with_scale)
+    sim = _umeyama_core(src, dst, jnp.ones(src.shape[:1], src.dtype), True)
     c = src - jnp.mean(src, axis=0)
     sv = jnp.linalg.svd(c, compute_uv=False)
     well_posed = (src.shape[0] >= 3) & (sv[1] > 1e-3 * jnp.maximum(sv[0], 1e-12))
     return sim, well_posed
+
+
+def align_scene_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3, depths: Array, camera: Camera,
+                         stride: int = 8) -> tuple[Sim3, Array]:
+    """Rigid transform taking reconstruction-frame points to the robot frame such that the surface each view
+    sees lands, in the least-squares sense, where that view's reported pose puts it (Umeyama on the depth
+    pixels, every ``stride``-th row and column, lifted through both poses).
+
+    T_world_cam_recon, T_world_cam_reported: SE3 (V,); depths: (V, H, W) metres; camera: one Camera or (V,).
+    Returns (T_robot_recon Sim3 with scale 1, valid).  Unlike aligning the camera centres, a rotation error
+    of the fit is weighed where the scene is: three centres 20-30 cm apart with reported errors of ~1 cm fix
+    the rotation to ~2 deg, which moves an object 40 cm in front of the cameras by over a centimetre.
+    """
+    v = depths.shape[0]
+    cams = _view_cameras(camera, v)
+    pts, valid = jax.vmap(depth_to_points)(jnp.asarray(depths, jnp.float32), cams)
+    pts, valid = pts[:, ::stride, ::stride].reshape(v, -1, 3), valid[:, ::stride, ::stride].reshape(v, -1)
+    src = (T_world_cam_recon[:, None] @ pts).reshape(-1, 3)
+    dst = (T_world_cam_reported[:, None] @ pts).reshape(-1, 3)
+    w = valid.reshape(-1).astype(jnp.float32)
+    sim = _umeyama_core(src, dst, w, False)
+    c = jnp.where(w[:, None] > 0, src - jnp.sum(w[:, None] * src, 0) / jnp.maximum(jnp.sum(w), 1.0), 0.0)
+    sv = jnp.linalg.svd(c, compute_uv=False)
+    return sim, (jnp.sum(w) >= 3) & (sv[1] > 1e-3 * jnp.maximum(sv[0], 1e-12))
 
 
 def fit_gaussians(
@@ -297,10 +321,11 @@ def fit_gaussians(
     ``Camera.crop``); labels: optional (V, H, W, C) channels.
 
     When the poses differ from the reported ones (corrected before, or ``config.refine_poses``), the
-    reconstruction frame is aligned to the reported camera centres (the paper's "Frame Alignment"),
-    rigidly: metric depth fixes the scale.  Otherwise the reconstruction frame is the robot frame.
-    Returns a :class:`FitResult`; ``valid`` is False if the loss became non-finite or an alignment is
-    needed and the centres cannot fix it (V < 3 or collinear); ``T_robot_recon`` is then identity.
+    reconstruction frame is aligned to the reported poses (the paper's "Frame Alignment"), rigidly (metric
+    depth fixes the scale) and by the observed surface (``align_scene_to_robot``).  Otherwise the
+    reconstruction frame is the robot frame.  Returns a :class:`FitResult`; ``valid`` is False if the loss
+    became non-finite or an alignment is needed and the depth cannot fix it (no or degenerate depth);
+    ``T_robot_recon`` is then identity.
     """
     _check_views(images, depths, T_world_cam, camera, labels)
     v = images.shape[0]
@@ -319,10 +344,8 @@ def fit_gaussians(
     if not (config.refine_poses or T_world_cam_reported is not None):
         # the poses were not moved: the reconstruction frame is the robot frame, exactly (any V)
         sim, well_posed = Sim3.identity(), jnp.asarray(True)
-    elif v >= 3:
-        sim, well_posed = align_to_robot(T_refined, reported, with_scale=False)
     else:
-        sim, well_posed = Sim3.identity(), jnp.asarray(False)
+        sim, well_posed = align_scene_to_robot(T_refined, reported, depths, camera)
     finite = jnp.all(jnp.isfinite(losses)) & jnp.all(jnp.isfinite(g.means))
     ok = finite & well_posed
     sim = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), sim, Sim3.identity())
