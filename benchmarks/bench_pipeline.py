@@ -44,7 +44,7 @@ from obact_jax.geometry import Camera  # noqa: E402
 from obact_jax.sim import motion, noise  # noqa: E402
 from obact_jax.sim.render import SceneRenderer  # noqa: E402
 from obact_jax.sim.tasks import get_task  # noqa: E402
-from obact_jax.evaluate.views import demo_view_error, nearer_arm, relative_pose_errors  # noqa: E402
+from obact_jax.evaluate.views import demo_view_error, fit_pose_errors, nearer_arm  # noqa: E402
 from obact_jax.sim.tasks.base import TaskConfig  # noqa: E402
 from obact_jax.splat.fit import align_heldout_pose, heldout_psnr, render_in_robot_frame  # noqa: E402
 
@@ -71,11 +71,7 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
         rec["heldout_psnr_aligned_db"] = aligned_heldout_psnr(plan, config)
     if plan.fit is not None and len(set(plan.fit_views)) >= 2:
         # observer views relative to the first (the gauge-free error a registration among them can fix)
-        first = [plan.fit_views.index(i) for i in dict.fromkeys(plan.fit_views)]  # distinct views
-        views = [plan.exploration.views[plan.fit_views[k]] for k in first]
-        T_true = np.stack([v.T_world_cam_true for v in views])
-        rep = relative_pose_errors(np.stack([v.T_world_cam_reported for v in views]), T_true)
-        fitted = relative_pose_errors(robot.to_matrix(plan.fit.T_world_cam)[first], T_true)
+        rep, fitted = fit_pose_errors(plan)
         rec["fit_views_relative_error_reported"] = rep.tolist()
         rec["fit_views_relative_error_fitted"] = fitted.tolist()
     T_obj = task.object_pose(ts, data)

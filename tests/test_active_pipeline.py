@@ -16,6 +16,7 @@ from obact_jax.active.explore import Exploration  # noqa: E402
 from obact_jax.active.pipeline import PipelineConfig, centre_window, object_window, plan_view  # noqa: E402
 from obact_jax.active.roles import RoleAssignment  # noqa: E402
 from obact_jax.geometry import Camera, project  # noqa: E402
+from obact_jax.evaluate.views import fit_pose_errors  # noqa: E402
 from obact_jax.geometry.se3 import SE3  # noqa: E402
 from obact_jax.splat.fit import init_from_rgbd  # noqa: E402
 
@@ -128,18 +129,9 @@ def test_plan_view_end_to_end_on_pick_mug(mug):
     # perfect calibration here: the registration of the observer views must keep exact poses exact (the
     # slow acceptance test checks it corrects noisy ones)
     assert len(set(plan.fit_views)) >= 2
-    rep, fitted = _fit_pose_errors(plan)
+    rep, fitted = fit_pose_errors(plan)
     assert np.all(rep[:, 0] < 1e-5) and np.all(fitted[:, 0] < 1e-3) and np.all(fitted[:, 1] < 0.1), fitted
 
-
-def _fit_pose_errors(plan):
-    """(reported, fitted) relative pose errors (U - 1, 2) of the plan's U distinct reconstruction views."""
-    from obact_jax.evaluate.views import relative_pose_errors
-    first = [plan.fit_views.index(i) for i in dict.fromkeys(plan.fit_views)]
-    views = [plan.exploration.views[plan.fit_views[k]] for k in first]
-    T_true = np.stack([v.T_world_cam_true for v in views])
-    return (relative_pose_errors(np.stack([v.T_world_cam_reported for v in views]), T_true),
-            relative_pose_errors(robot.to_matrix(plan.fit.T_world_cam)[first], T_true))
 
 
 def _run_scenes(occluders: bool, n: int):
@@ -191,7 +183,7 @@ def test_acceptance_unoccluded_reached_view_near_the_demo_view():
     res = _run_scenes(False, 20)
     for r in res:
         if len(set(r["plan"].fit_views)) >= 2:
-            rep, fitted = _fit_pose_errors(r["plan"])
+            rep, fitted = fit_pose_errors(r["plan"])
             assert np.all(fitted[:, 0] < rep[:, 0]), (rep, fitted)
     ok = np.mean([r["err"][0] <= 0.10 and r["err"][1] <= 20.0 for r in res])
     assert ok >= 0.8, f"within 10 cm / 20 deg in {ok:.0%}: {[tuple(np.round(r['err'], 3)) for r in res]}"
