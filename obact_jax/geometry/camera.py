@@ -158,12 +158,24 @@ def depth_to_points(depth: Array, camera: Camera, mask: Array | None = None):
     return pts, valid
 
 
+def batch_cameras(camera: Camera, n: int) -> Camera:
+    """One Camera with (n,) float32 leaves: a single camera is shared by all n views; a batched one (e.g. a
+    crop window per view, ``Camera.crop``) must already have one entry per view."""
+    fx = jnp.asarray(camera.fx)
+    if fx.ndim == 0:
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (n,)), camera)
+    if fx.shape != (n,):
+        raise ValueError(f"camera must be one Camera or a batch of {n} (one per view), got leaves of shape "
+                         f"{fx.shape}")
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), camera)
+
+
 def depth_normals(pts: Array, valid: Array, max_ratio: float = 3.0, max_jump: float = 0.3):
     """Unit surface normals (H, W, 3) of a lifted depth map (H, W, 3 camera-frame points, ``depth_to_points``)
-    by central differences, and where they are usable (H, W) bool: the four neighbours valid, each no farther than ``max_jump`` x depth, and the
-    two steps along each image axis within a factor ``max_ratio`` of each other (a smooth surface, even at
-    a grazing angle; a depth edge makes one step much longer).  Oriented towards the camera; (0, 0, -1)
-    where not usable."""
+    by central differences, and where they are usable (H, W) bool: the four neighbours valid, each no
+    farther than ``max_jump`` x depth, and the two steps along each image axis within a factor ``max_ratio``
+    of each other (a smooth surface, even at a grazing angle; a depth edge makes one step much longer).
+    Oriented towards the camera; (0, 0, -1) where not usable."""
     pad = lambda a: jnp.pad(a, ((1, 1), (1, 1)) + ((0, 0),) * (a.ndim - 2))  # noqa: E731
     p, v = pad(pts), pad(valid)
     right, left, down, up = p[1:-1, 2:], p[1:-1, :-2], p[2:, 1:-1], p[:-2, 1:-1]

@@ -23,7 +23,7 @@ import numpy as np
 
 from obact_jax._validate import check_finite, check_shape
 from obact_jax.geometry.align import _kabsch_core
-from obact_jax.geometry.camera import Camera, depth_normals, depth_to_points, project
+from obact_jax.geometry.camera import Camera, batch_cameras, depth_normals, depth_to_points, project
 from obact_jax.geometry.se3 import SE3, SO3
 
 Array = jax.Array
@@ -207,9 +207,10 @@ def projective_icp(src: Array, src_normals: Array, dst_points: Array, dst_normal
     """Align world points ``src`` onto J depth maps by projective point-to-plane ICP: T with ``T @ src`` on
     the surfaces the maps see.
 
-    src, src_normals: (N, 3) world points and their unit normals; dst_points, dst_normals: (J, H, W, 3) camera-frame points and unit normals of
-    each map (e.g. ``depth_to_points``); dst_mask: (J, H, W) usable pixels; T_world_dst: SE3 (J,) the maps'
-    OpenCV camera poses; cameras: one Camera shared by the maps or one with (J,) leaves.  Each source point
+    src, src_normals: (N, 3) world points and their unit normals; dst_points, dst_normals: (J, H, W, 3)
+    camera-frame points and unit normals of each map (e.g. ``depth_to_points``, ``depth_normals``);
+    dst_mask: (J, H, W) usable pixels; T_world_dst: SE3 (J,) the maps' OpenCV camera poses; cameras: one
+    Camera shared by the maps or one with (J,) leaves.  Each source point
     pairs with the pixel it projects to in every map, keeping the nearest partner closer than the current
     threshold of ``max_distances`` (coarse to fine, ``iterations`` steps each) and whose normal is within
     ``max_normal_angle_deg`` of the source point's (normals of both must face their own cameras' side, as
@@ -238,9 +239,7 @@ def projective_icp(src: Array, src_normals: Array, dst_points: Array, dst_normal
         raise ValueError(f"max_distances must be positive thresholds, got {max_distances!r}")
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
-    fx = jnp.asarray(cameras.fx)
-    cams = cameras if fx.ndim == 1 else jax.tree_util.tree_map(
-        lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (j,)), cameras)
+    cams = batch_cameras(cameras, j)
     init = SE3.identity((), jnp.asarray(src).dtype) if init is None else init
     T, rmse, frac = _projective_icp_jit(jnp.asarray(src), jnp.asarray(src_normals), src_mask, jnp.asarray(dst_points),
                                         jnp.asarray(dst_normals), dst_mask, T_world_dst, cams, init, distances,
@@ -325,10 +324,7 @@ def register_views(key: Array, depths: Array, T_world_cam: SE3, camera: Camera, 
         raise ValueError(f"max_distances must be positive thresholds, got {max_distances!r}")
     if num_points < 6 or iterations < 1:
         raise ValueError(f"num_points must be >= 6 and iterations >= 1, got {num_points}, {iterations}")
-    fx = jnp.asarray(camera.fx)
-    if fx.ndim not in (0, 1) or (fx.ndim == 1 and fx.shape != (v,)):
-        raise ValueError(f"camera must be one Camera or one with ({v},) leaves, got leaves of shape {fx.shape}")
-    cams = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (v,)), camera)
+    cams = batch_cameras(camera, v)
     T, overlap, rmse = _register(key, depths, T_world_cam, cams, int(num_points), int(iterations), distances,
                                  float(min_depth))
     return ViewRegistration(T, overlap, rmse)

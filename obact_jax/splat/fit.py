@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from obact_jax import optim
 from obact_jax._validate import check_finite, check_shape
 from obact_jax.geometry.align import _umeyama_core
-from obact_jax.geometry.camera import Camera, depth_normals, depth_to_points
+from obact_jax.geometry.camera import Camera, batch_cameras, depth_normals, depth_to_points
 from obact_jax.geometry.se3 import SE3, Sim3
 from obact_jax.splat.gaussians import Gaussians, rgb_to_sh0
 from obact_jax.splat.losses import l1, psnr, ssim
@@ -90,17 +90,6 @@ class FitResult:
     losses: Array  # (S,) total loss per step
     num_overflow: Array  # () int32, max tile overflow seen in the last step (0 = exact renders)
     valid: Array  # () bool: finite losses and a well-posed alignment
-
-
-def _view_cameras(camera: Camera, v: int) -> Camera:
-    """One Camera with (V,) leaves: a single camera is shared by every view; a batched one (e.g. a crop
-    window per view, see ``Camera.crop``) must have one entry per view."""
-    fx = jnp.asarray(camera.fx)
-    if fx.ndim == 0:
-        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (v,)), camera)
-    if fx.shape != (v,):
-        raise ValueError(f"camera must be one Camera or a batch of {v} (one per view), got leaves of shape {fx.shape}")
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), camera)
 
 
 def _check_views(images, depths, T_world_cam, camera, labels):
@@ -157,14 +146,15 @@ def init_from_rgbd(
     _check_views(images, depths, T_world_cam, camera, labels)
     imgs = _as_float_image(images)
     v, h, w = depths.shape
-    cams = _view_cameras(camera, v)
+    cams = batch_cameras(camera, v)
     pts_cam, valid = jax.vmap(lambda d, c: depth_to_points(d, c))(jnp.asarray(depths, jnp.float32), cams)
     pts_world = T_world_cam[:, None, None] @ pts_cam  # (V, H, W, 3)
     flat_valid = valid.reshape(-1)
     num_valid = jnp.sum(flat_valid)
     # Uniform sample without replacement among valid pixels (Gumbel top-k).
     if num_gaussians > flat_valid.shape[0]:
-        raise ValueError(f"num_gaussians ({num_gaussians}) exceeds the pixel count of the views ({flat_valid.shape[0]})")
+        raise ValueError(f"num_gaussians ({num_gaussians}) exceeds the pixel count of the views "
+                         f"({flat_valid.shape[0]})")
     g = jax.random.gumbel(key, flat_valid.shape)
     _, idx = jax.lax.top_k(jnp.where(flat_valid, g, -jnp.inf), num_gaussians)
     chosen_valid = flat_valid[idx]
@@ -289,7 +279,7 @@ def align_scene_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3, dept
     the rotation to ~2 deg, which moves an object 40 cm in front of the cameras by over a centimetre.
     """
     v = depths.shape[0]
-    cams = _view_cameras(camera, v)
+    cams = batch_cameras(camera, v)
     pts, valid = jax.vmap(depth_to_points)(jnp.asarray(depths, jnp.float32), cams)
     pts, valid = pts[:, ::stride, ::stride].reshape(v, -1, 3), valid[:, ::stride, ::stride].reshape(v, -1)
     src = (T_world_cam_recon[:, None] @ pts).reshape(-1, 3)
@@ -339,7 +329,7 @@ def fit_gaussians(
     g0 = init_from_rgbd(key, imgs, depths, T_world_cam, camera, labels, num_gaussians=config.num_gaussians,
                         init_opacity=config.init_opacity, scale_factor=config.scale_factor,
                         surfels=config.surfels)
-    g, T_refined, losses, overflow = _fit(g0, imgs, depths, T_world_cam, _view_cameras(camera, v), config)
+    g, T_refined, losses, overflow = _fit(g0, imgs, depths, T_world_cam, batch_cameras(camera, v), config)
     reported = T_world_cam if T_world_cam_reported is None else T_world_cam_reported
     if not (config.refine_poses or T_world_cam_reported is not None):
         # the poses were not moved: the reconstruction frame is the robot frame, exactly (any V)
