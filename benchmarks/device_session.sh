@@ -17,6 +17,10 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
 egl=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
 [ -f "$egl" ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$egl
+# The command may start pinned to one core (seen 2026-12-14: nproc 1 of 16, so every shard shared core 0 and
+# none finished an episode in 470 s): widen this shell's affinity to every core before pinning the jobs.
+NALL=$(python3 -c "import os; print(os.cpu_count())")
+echo "nproc at start $(nproc) of $NALL"; taskset -a -p -c "0-$((NALL - 1))" $$ > /dev/null || echo "taskset -p failed"
 NCPU=$(nproc); RUN_S=${RUN_S:-500}; NB=${BENCH_SCENES:-0}; NC=${CPU_SHARDS:-8}; NG=${GPU_SHARDS:-8}
 T0=$SECONDS
 EVAL_ARGS=${EVAL_ARGS:---method tt --camera static,av --occlusion off,on --tasks all --episodes 100 --seed 0 --first-episode 50}
