@@ -1,10 +1,15 @@
 """Vision stand-ins on the CPU: SIFT matching throughput and the descriptor pyramid (JAX) vs its NumPy/SciPy twin.
 
 Rows:
-  sift_pair            detect both images + match (the Matcher call), 320x240
-  sift_cached_demo     detect one image + match against cached demo features (candidate scoring)
+  sift_pair_plain      plain SIFT (affine_tilts=()): detect both images + match, 320x240
+  sift_pair            the default matcher (half-ASIFT on image a, its detection memoised as in use): a Matcher call
+  sift_affine_detect   the default's affine detection of image a, memo cleared each call (once per demonstration)
+  sift_cached_demo     detect one image + match against cached (affine) demo features (candidate scoring)
+  sift_cached_demo_plain  as sift_cached_demo, plain SIFT features
   sift_detect          SIFT detection + descriptors of one image
-  sift_cached_demo_500 as sift_cached_demo with a 500-keypoint budget
+  sift_cached_demo_500 as sift_cached_demo_plain with a 500-keypoint budget
+Summary ``tilt_matches``: correct matches (true homography, < 2 px) of a textured plane against its image after
+the camera turns by 0-75 deg about the plane's vertical axis, plain SIFT vs the default matcher.
   pyramid_numpy        descriptor_pyramid_reference (SciPy gaussian_filter1d), one image
   pyramid_jax_fwd      jitted descriptor_pyramid, one image
   pyramid_jax_fwd_b8   jitted, a batch of 8 images (time per call; per-image = /8)
@@ -26,6 +31,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from harness import Bench, time_fn  # noqa: E402
 
+from obact_jax.vision import matching as _matching  # noqa: E402
 from obact_jax.vision import (  # noqa: E402
     PyramidConfig,
     SiftMatcher,
@@ -46,6 +52,36 @@ def textured(seed):
     return np.clip(img, 0, 1)
 
 
+def turned_plane(deg, f=300.0):
+    """Homography (OpenCV pixels) from a fronto-parallel plane at depth 1 to its image after the camera turns by
+    ``deg`` about the plane's vertical axis through the image centre."""
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    t = np.radians(deg)
+    R = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])
+    c = np.array([0.0, 0.0, 1.0])
+    Hm = K @ (R + np.outer(c - R @ c, [0.0, 0.0, 1.0])) @ np.linalg.inv(K)
+    return Hm / Hm[2, 2]
+
+
+def tilt_matches(matchers, degrees):
+    """deg -> {name: correct matches} on textured(5) against its turned image (inside the warped frame)."""
+    a = textured(5)
+    out = {}
+    for deg in degrees:
+        Hm = turned_plane(deg)
+        b = cv2.warpPerspective(a, Hm, (W, H), flags=cv2.INTER_LINEAR)
+        inside = cv2.warpPerspective(np.ones((H, W), np.float32), Hm, (W, H), flags=cv2.INTER_NEAREST) > 0.5
+        row = {}
+        for name, m in matchers.items():
+            mt = m(a, b, None, inside)
+            p = np.c_[np.asarray(mt.uv_a) - 0.5, np.ones(mt.size)] @ Hm.T
+            err = np.linalg.norm(p[:, :2] / p[:, 2:] + 0.5 - np.asarray(mt.uv_b), axis=1)
+            row[name] = int(np.sum(err < 2.0))
+            row[name + "_matches"] = int(mt.size)
+        out[str(deg)] = row
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=20)
@@ -56,15 +92,27 @@ def main():
     a = textured(0)
     hmat = np.array([[1.03, 0.04, 5.0], [-0.03, 0.98, -4.0], [2e-5, -1e-5, 1.0]])
     b = cv2.warpPerspective(a, hmat, (W, H))
-    matcher = SiftMatcher()
-    n_matches = matcher(a, b).size
-    bench.add("sift_pair", time_fn(matcher, (a, b), repeats=args.repeats), size=f"{W}x{H}", matches=n_matches)
-    fa = matcher.detect(a)
+    plain, matcher = SiftMatcher(affine_tilts=()), SiftMatcher()
+    bench.add("sift_pair_plain", time_fn(plain, (a, b), repeats=args.repeats), size=f"{W}x{H}",
+              matches=plain(a, b).size)
+    bench.add("sift_pair", time_fn(matcher, (a, b), repeats=args.repeats), size=f"{W}x{H}", matches=matcher(a, b).size)
+
+    def affine_detect(img):
+        _matching._AFFINE_CACHE.clear()
+        return matcher.detect(img, affine=True)
+
+    bench.add("sift_affine_detect", time_fn(affine_detect, (a,), repeats=args.repeats), size=f"{W}x{H}",
+              copies=len(_matching.affine_views(matcher.affine_tilts)), keypoints=len(affine_detect(a)))
+    fa = matcher.detect(a, affine=True)
     cached = lambda img: matcher.match_features(fa, matcher.detect(img))
     bench.add("sift_cached_demo", time_fn(cached, (b,), repeats=args.repeats), size=f"{W}x{H}",
               keypoints=len(fa))
+    fa_plain = plain.detect(a)
+    cached_plain = lambda img: plain.match_features(fa_plain, plain.detect(img))
+    bench.add("sift_cached_demo_plain", time_fn(cached_plain, (b,), repeats=args.repeats), size=f"{W}x{H}",
+              keypoints=len(fa_plain))
     bench.add("sift_detect", time_fn(matcher.detect, (b,), repeats=args.repeats), size=f"{W}x{H}")
-    small = SiftMatcher(max_features=500)
+    small = SiftMatcher(max_features=500, affine_tilts=())
     fa_small = small.detect(a)
     cached_small = lambda img: small.match_features(fa_small, small.detect(img))
     bench.add("sift_cached_demo_500", time_fn(cached_small, (b,), repeats=args.repeats), size=f"{W}x{H}",
@@ -91,8 +139,12 @@ def main():
     bench.ratio("pyramid_numpy", "pyramid_jax_fwd", label="jax fwd speed-up over numpy/scipy")
     bench.ratio("pyramid_jax_fwd_bwd", "pyramid_jax_fwd", label="fwd+bwd cost / fwd cost")
     bench.ratio("sift_pair", "sift_cached_demo", label="cached demo speed-up")
+    bench.ratio("sift_cached_demo", "sift_cached_demo_plain", label="affine / plain cost, cached demo")
     rows = {r["variant"]: r["median_s"] for r in bench.rows}
     summary = {
+        "tilt_matches": tilt_matches({"plain": plain, "affine": matcher}, (0, 30, 45, 60, 70, 75)),
+        "affine_detect_ms": 1e3 * rows["sift_affine_detect"],
+        "sift_cached_pairs_per_s_plain": 1.0 / rows["sift_cached_demo_plain"],
         "sift_pairs_per_s": 1.0 / rows["sift_pair"],
         "sift_cached_pairs_per_s": 1.0 / rows["sift_cached_demo"],
         "sift_cached_pairs_per_s_500_features": 1.0 / rows["sift_cached_demo_500"],
@@ -111,7 +163,7 @@ def main():
     summary["fwd_bwd_over_fwd_min"] = mins["pyramid_jax_fwd_bwd"] / mins["pyramid_jax_fwd"]
     bench.finish(extra={"summary": summary})
     for k, v in summary.items():
-        print(f"{k}: {v:.4g}")
+        print(f"{k}: {v}" if isinstance(v, dict) else f"{k}: {v:.4g}")
 
 
 if __name__ == "__main__":

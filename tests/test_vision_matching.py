@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from obact_jax.vision import Matcher, Matches, SiftFeatures, SiftMatcher, match_score, match_scores
+from obact_jax.vision.matching import _affine_copy, affine_views
 
 H, W = 240, 320
 
@@ -99,8 +100,10 @@ def test_masks_restrict_keypoints_and_matches(pair, matcher):
     assert np.all(mask_a[rows, cols]) and len(fa) < len(matcher.detect(a))
 
 
-def test_matching_is_symmetric(pair, matcher):
+def test_plain_sift_matching_is_symmetric(pair):
+    # Plain SIFT only: the default simulates affine copies of image a (the reference) alone, by design.
     a, b = pair
+    matcher = SiftMatcher(affine_tilts=())
     ab, ba = matcher(a, b), matcher(b, a)
     assert ab.size == ba.size
     assert float(match_score(ab)) == pytest.approx(float(match_score(ba)), rel=1e-5)
@@ -256,3 +259,83 @@ def test_match_scores_against_many_views_equals_individual_scores(pair, matcher)
     np.testing.assert_allclose(match_scores(Plain(), a, mask, views, masks), want, rtol=1e-6)
     with pytest.raises(ValueError, match="masks"):
         match_scores(matcher, a, mask, views, [mask])
+
+
+# ---- half-ASIFT (affine_tilts) -----------------------------------------------------------------------------------
+
+def plane_tilt_homography(deg, h=H, w=W, f=300.0):
+    """The image of a fronto-parallel textured plane seen after rotating the camera by ``deg`` about the
+    plane's vertical axis through the image centre (OpenCV pixel convention)."""
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    t = np.radians(deg)
+    R = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])
+    d = 1.0  # plane z = d in the first camera; the second camera rotates about the point (0, 0, d)
+    c = np.array([0, 0, d])
+    # x2 = R (x1 - c) + c  ->  for points on the plane n.x1 = d: H = K (R + (c - R c) n^T / d) K^-1
+    n = np.array([0, 0, 1.0])
+    Hm = K @ (R + np.outer(c - R @ c, n) / d) @ np.linalg.inv(K)
+    return Hm / Hm[2, 2]
+
+
+def test_affine_views_sampling():
+    v = affine_views((np.sqrt(2.0), 2.0))
+    assert v[0] == (1.0, 0.0) and len(v) == 1 + 4 + 5  # ASIFT: 72/t deg steps below 180 deg
+    assert affine_views(()) == [(1.0, 0.0)]
+
+
+@pytest.mark.parametrize("tilt,phi", [(1.0, 37.0), (2.0, 0.0), (np.sqrt(2.0), 51.4), (2.0, 144.0)])
+def test_affine_copy_maps_pixels_where_its_matrix_says(tilt, phi):
+    """A bright dot at a known pixel appears in the copy where A sends it (the keypoint back-mapping)."""
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        x, y = int(rng.integers(40, W - 40)), int(rng.integers(40, H - 40))
+        img = np.zeros((H, W), np.uint8)
+        cv2.circle(img, (x, y), 3, 255, -1)
+        gray, mask, A = _affine_copy(img, np.full((H, W), 255, np.uint8), tilt, phi)
+        assert gray.shape == mask.shape
+        m = cv2.moments(gray.astype(np.float32))
+        got = np.array([m["m10"] / m["m00"], m["m01"] / m["m00"]])
+        want = A @ np.array([x, y, 1.0])
+        assert np.linalg.norm(got - want) < 0.5, (got, want)
+        assert mask[int(round(want[1])), int(round(want[0]))] == 255
+
+
+def test_affine_matching_finds_correct_matches_past_sift_range():
+    """A plane seen 65 deg apart: plain SIFT finds few correct matches; with the default affine copies of
+    image a there are several times more, nearly all correct (by the true homography)."""
+    a = textured(3)
+    Hm = plane_tilt_homography(65.0)
+    b = cv2.warpPerspective(a, Hm, (W, H), flags=cv2.INTER_LINEAR)
+    inside = cv2.warpPerspective(np.ones((H, W), np.float32), Hm, (W, H), flags=cv2.INTER_NEAREST) > 0.5
+
+    def correct(m):
+        err = np.linalg.norm(apply_h(Hm, np.asarray(m.uv_a)) - np.asarray(m.uv_b), axis=1)
+        return int(np.sum(err < 2.0)), float(np.mean(err < 2.0)) if len(err) else 0.0
+
+    plain, _ = correct(SiftMatcher(affine_tilts=())(a, b, None, inside))
+    m = SiftMatcher()(a, b, None, inside)
+    n_ok, frac = correct(m)
+    print("correct matches at 65 deg: plain", plain, "affine", n_ok, f"({frac:.2f} correct)")
+    assert n_ok >= max(40, 3 * plain), (n_ok, plain)
+    assert frac > 0.85, frac
+    assert m.size <= len(SiftMatcher().detect(b, inside)), "at most one match per keypoint of b"
+    assert np.all(np.diff(m.confidence) <= 0)
+
+
+def test_affine_detection_is_cached_and_keyed_on_mask(pair):
+    a, _ = pair
+    matcher = SiftMatcher()
+    f1 = matcher.detect(a, affine=True)
+    assert f1.group is not None and len(np.unique(f1.group)) == len(affine_views(matcher.affine_tilts))
+    assert matcher.detect(a, affine=True) is f1  # the memo
+    half = np.zeros((H, W), bool)
+    half[:, : W // 2] = True
+    f2 = matcher.detect(a, half, affine=True)
+    assert len(f2) < len(f1) and np.all(f2.uv[:, 0] < W // 2 + 1)
+    assert len(matcher.detect(a)) < len(f1) and matcher.detect(a).group is None
+
+
+@pytest.mark.parametrize("bad", [(1.0,), (0.5,), (float("nan"),), (9.0,)])
+def test_bad_affine_tilts_raise(bad):
+    with pytest.raises(ValueError, match="affine_tilts"):
+        SiftMatcher(affine_tilts=bad)

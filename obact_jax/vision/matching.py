@@ -8,6 +8,12 @@ that lie on the object in both images.
 Pixel coordinates follow the package convention (pixel centre of row i, col j at
 uv = (j + 0.5, i + 0.5)); OpenCV keypoints (centre at j) are shifted by +0.5.
 
+RoMa matches across large viewpoint changes; plain SIFT stops at about 30-40 deg of out-of-plane rotation.
+``SiftMatcher.affine_tilts`` closes part of that gap the way ASIFT does (Morel & Yu 2009), on one side only:
+image a (the demonstration) is also detected on affine-simulated copies (tilt t along x after a rotation phi,
+phi in steps of 72/t deg), each copy is matched to image b on its own (ratio test and mutual check within the
+copy), and the union is kept with one match per keypoint of b.
+
 SIFT runs in OpenCV on the host (not jittable); ``Matches`` is a pytree with a ``valid``
 flag per row, so ``Matches.pad`` gives it a static size for jitted consumers
 (``match_score``, trajectory transfer).
@@ -185,13 +191,73 @@ def _knn2(da: Array, db: Array, na: Array, nb: Array):
 
 @dataclasses.dataclass(frozen=True)
 class SiftFeatures:
-    """Keypoints of one image: uv (N, 2) float32 pixels, descriptors (N, 128) float32."""
+    """Keypoints of one image: uv (N, 2) float32 pixels, descriptors (N, 128) float32; group: None, or (N,)
+    int64, the affine-simulated copy each keypoint was detected in (keypoints of one copy are matched together,
+    see ``SiftMatcher.affine_tilts``)."""
 
     uv: np.ndarray
     descriptors: np.ndarray
+    group: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.uv.shape[0])
+
+    def subset(self, keep: np.ndarray) -> "SiftFeatures":
+        return SiftFeatures(self.uv[keep], self.descriptors[keep], None if self.group is None else self.group[keep])
+
+
+def affine_views(tilts: tuple[float, ...]) -> list[tuple[float, float]]:
+    """ASIFT's sampling of simulated views: (tilt, rotation deg) pairs, (1, 0) first, then for each tilt t
+    the rotations 0, 72/t, 2*72/t, ... below 180 deg."""
+    out = [(1.0, 0.0)]
+    for t in tilts:
+        out += [(float(t), float(phi)) for phi in np.arange(0.0, 180.0, 72.0 / t)]
+    return out
+
+
+def _affine_copy(gray: np.ndarray, mask: np.ndarray, tilt: float, phi_deg: float):
+    """gray (H, W) uint8 and mask (H, W) uint8 seen through rotation phi then tilt along x.
+
+    Returns (gray', mask', A) with A (2, 3) mapping original OpenCV pixel coordinates (centre at integer) to
+    the copy's.  The tilt subsamples x by 1/t after a Gaussian blur of 0.8 sqrt(t^2 - 1) along x (ASIFT's
+    anti-aliasing); pixels the copy invents (outside the rotated original) are masked out with a 4 px margin,
+    so no keypoint sits on the canvas border."""
+    import cv2
+
+    h, w = gray.shape
+    A = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    valid = np.full((h, w), 255, np.uint8)
+    if phi_deg != 0.0:
+        R = np.vstack([cv2.getRotationMatrix2D((0.0, 0.0), phi_deg, 1.0), [0.0, 0.0, 1.0]])
+        corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64) @ R[:2, :2].T
+        lo, hi = corners.min(0), corners.max(0)
+        R[:2, 2] = -lo
+        size = (int(np.ceil(hi[0] - lo[0])) + 1, int(np.ceil(hi[1] - lo[1])) + 1)
+        gray = cv2.warpAffine(gray, R[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        mask = cv2.warpAffine(mask, R[:2], size, flags=cv2.INTER_NEAREST, borderValue=0)
+        valid = cv2.warpAffine(valid, R[:2], size, flags=cv2.INTER_NEAREST, borderValue=0)
+        A = R @ A
+    if tilt != 1.0:
+        sigma = 0.8 * np.sqrt(tilt * tilt - 1.0)
+        k = cv2.getGaussianKernel(2 * int(np.ceil(3.0 * sigma)) + 1, sigma)
+        gray = cv2.sepFilter2D(gray, -1, k, np.ones((1, 1)), borderType=cv2.BORDER_REPLICATE)
+        S = np.array([[1.0 / tilt, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        size = (max(1, int(np.floor((gray.shape[1] - 1) / tilt)) + 1), gray.shape[0])
+        gray = cv2.warpAffine(gray, S[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        mask = cv2.warpAffine(mask, S[:2], size, flags=cv2.INTER_NEAREST, borderValue=0)
+        valid = cv2.warpAffine(valid, S[:2], size, flags=cv2.INTER_NEAREST, borderValue=0)
+        A = S @ A
+    if phi_deg != 0.0 or tilt != 1.0:
+        valid = cv2.erode(valid, np.ones((9, 9), np.uint8))
+        mask = np.where(valid > 0, mask, 0).astype(np.uint8)
+    return gray, mask, A[:2]
+
+
+# (image hash, mask hash, detector settings) -> SiftFeatures of the affine-simulated detection: the
+# demonstration is matched against many images (roles, registration, transfer) and its ~10-30 copies take
+# 0.3-0.6 s to detect.  A memo of a pure function of its key; bounded.
+_AFFINE_CACHE: "dict[tuple, SiftFeatures]" = {}
+_AFFINE_CACHE_SIZE = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,7 +268,10 @@ class SiftMatcher:
     max_features: SIFT keypoint budget per image (0 = unlimited); contrast_threshold:
     SIFT's (lower finds more keypoints on low-texture renders); root_sift: Hellinger
     normalisation of descriptors (RootSIFT, usually more robust); max_matches: keep at most
-    this many (most confident) matches (None = all).
+    this many (most confident) matches (None = all); affine_tilts: tilts (each > 1) simulated on
+    image a besides the original (half-ASIFT, see the module docstring; () = plain SIFT).  The default
+    (sqrt 2, 2: 10 copies) registers the demonstration to Open Drawer exploration views 60-90 deg away that
+    plain SIFT never registered.
 
     Confidence of a match: ``1 - r / ratio`` in (0, 1], where r is its distance ratio
     (with ``mutual``, the larger of the a->b and b->a ratios, so matching is symmetric).
@@ -215,6 +284,7 @@ class SiftMatcher:
     edge_threshold: float = 10.0
     root_sift: bool = True
     max_matches: int | None = None
+    affine_tilts: tuple[float, ...] = (float(np.sqrt(2.0)), 2.0)
 
     def __post_init__(self):
         if not 0.0 < self.ratio <= 1.0:
@@ -225,18 +295,56 @@ class SiftMatcher:
             raise ValueError(f"contrast_threshold must be positive, got {self.contrast_threshold}")
         if self.max_matches is not None and self.max_matches < 0:
             raise ValueError(f"max_matches must be >= 0 or None, got {self.max_matches}")
+        tilts = tuple(self.affine_tilts)
+        if not all(isinstance(t, (int, float)) and np.isfinite(t) and 1.0 < t <= 8.0 for t in tilts):
+            raise ValueError(f"affine_tilts must be finite numbers in (1, 8], got {self.affine_tilts!r}")
+        object.__setattr__(self, "affine_tilts", tuple(float(t) for t in tilts))
 
-    def detect(self, image, mask=None, *, name: str = "image") -> SiftFeatures:
+    def detect(self, image, mask=None, *, name: str = "image", affine: bool = False) -> SiftFeatures:
         """SIFT keypoints and descriptors; with ``mask`` only keypoints inside it.
 
-        image: (H, W, 3) uint8 or float in [0, 1]; mask: optional (H, W) bool/float.
-        Detect once and reuse with :meth:`match_features` when one image (the
-        demonstration) is matched against many.
+        image: (H, W, 3) uint8 or float in [0, 1]; mask: optional (H, W) bool/float; affine: also detect on
+        the copies of ``affine_tilts`` (the features then carry ``group``; a no-op when affine_tilts is ()).
+        Detect once and reuse with :meth:`match_features` when one image (the demonstration) is matched
+        against many; as image a, detect it with ``affine=True``.
         """
-        import cv2
-
         gray = _to_gray_u8(name, image)
         m = _to_mask_bool(f"mask for {name}", mask, gray.shape)
+        if not (affine and self.affine_tilts):
+            return self._detect_gray(gray, m)
+        import hashlib
+
+        key = (hashlib.sha1(gray.tobytes()).hexdigest(), gray.shape,
+               None if m is None else hashlib.sha1(np.packbits(m).tobytes()).hexdigest(),
+               self.max_features, self.contrast_threshold, self.edge_threshold, self.root_sift, self.affine_tilts)
+        hit = _AFFINE_CACHE.get(key)
+        if hit is not None:
+            return hit
+        m8 = np.full(gray.shape, 255, np.uint8) if m is None else m.astype(np.uint8) * 255
+        uvs, descs, groups = [], [], []
+        for g, (tilt, phi) in enumerate(affine_views(self.affine_tilts)):
+            gray_c, mask_c, A = _affine_copy(gray, m8, tilt, phi)
+            f = self._detect_gray(gray_c, mask_c > 0, root_sift=self.root_sift)
+            if len(f) == 0:
+                continue
+            Ainv = np.linalg.inv(np.vstack([A, [0.0, 0.0, 1.0]]))[:2]
+            uv = (f.uv - 0.5) @ Ainv[:, :2].T + Ainv[:, 2] + 0.5  # back to the original's pixels
+            keep = points_in_mask(uv, m) if m is not None else np.ones(len(uv), bool)
+            uvs.append(uv[keep].astype(np.float32))
+            descs.append(f.descriptors[keep])
+            groups.append(np.full(int(keep.sum()), g, np.int64))
+        if uvs:
+            out = SiftFeatures(np.concatenate(uvs), np.concatenate(descs), np.concatenate(groups))
+        else:
+            out = SiftFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0, np.int64))
+        if len(_AFFINE_CACHE) >= _AFFINE_CACHE_SIZE:
+            _AFFINE_CACHE.pop(next(iter(_AFFINE_CACHE)))
+        _AFFINE_CACHE[key] = out
+        return out
+
+    def _detect_gray(self, gray: np.ndarray, m: np.ndarray | None, *, root_sift: bool | None = None) -> SiftFeatures:
+        import cv2
+
         sift = cv2.SIFT_create(nfeatures=self.max_features, contrastThreshold=self.contrast_threshold,
                                edgeThreshold=self.edge_threshold)
         cv_mask = None if m is None else m.astype(np.uint8) * 255
@@ -248,15 +356,41 @@ class SiftMatcher:
         if m is not None:  # OpenCV's mask is on the detection scale-space; enforce on the pixel
             keep = points_in_mask(uv, m)
             uv, desc = uv[keep], desc[keep]
-        if self.root_sift:
+        if self.root_sift if root_sift is None else root_sift:
             desc = desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
             desc = np.sqrt(desc)
         return SiftFeatures(np.ascontiguousarray(uv), np.ascontiguousarray(desc))
 
     def match_features(self, fa: SiftFeatures, fb: SiftFeatures) -> Matches:
-        """Match two keypoint sets -> Matches (host NumPy arrays, all rows valid)."""
+        """Match two keypoint sets -> Matches (host NumPy arrays, all rows valid).
+
+        With ``fa.group`` (an affine detection) each group is matched to ``fb`` on its own; the union keeps one
+        match per keypoint of b (the original image's where it matched, else the most confident copy's)."""
+        if fa.group is not None and len(fa) and np.any(fa.group != fa.group[0]):
+            ia_all, ib_all, conf_all = [], [], []
+            for g in np.unique(fa.group):
+                sel = np.flatnonzero(fa.group == g)
+                ia, ib, conf = self._match_indices(fa.subset(sel), fb)
+                ia_all.append(sel[ia]), ib_all.append(ib), conf_all.append(conf)
+            ia, ib, conf = (np.concatenate(x) for x in (ia_all, ib_all, conf_all))
+            # One match per keypoint of b: the original's (group 0) where it has one, since its keypoints are
+            # localised best, else the most confident copy's.
+            plain = fa.group[ia] == 0
+            order = np.lexsort((-conf, ~plain))
+            ia, ib, conf = ia[order], ib[order], conf[order]
+            _, first = np.unique(ib, return_index=True)
+            first = first[np.argsort(-conf[first], kind="stable")]
+            ia, ib, conf = ia[first], ib[first], conf[first]
+        else:
+            ia, ib, conf = self._match_indices(fa, fb)
+        if self.max_matches is not None:
+            ia, ib, conf = ia[: self.max_matches], ib[: self.max_matches], conf[: self.max_matches]
+        return Matches(fa.uv[ia].copy(), fb.uv[ib].copy(), conf, np.ones(len(ia), bool))
+
+    def _match_indices(self, fa: SiftFeatures, fb: SiftFeatures):
+        """(ia, ib, conf) of the ratio-tested (and mutual) matches, most confident first."""
         if len(fa) < 2 or len(fb) < 2:  # the ratio test needs two neighbours
-            return Matches.empty(0)
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
         na, nb = len(fa), len(fb)
         pa, pb = _bucket(na), _bucket(nb)
         da = np.zeros((pa, fa.descriptors.shape[1]), np.float32)
@@ -279,14 +413,13 @@ class SiftMatcher:
         ib = nn_ab[keep]
         conf = np.clip(1.0 - r[keep] / self.ratio, 0.0, 1.0).astype(np.float32)
         order = np.argsort(-conf, kind="stable")
-        if self.max_matches is not None:
-            order = order[: self.max_matches]
-        ia, ib, conf = ia[order], ib[order], conf[order]
-        return Matches(fa.uv[ia].copy(), fb.uv[ib].copy(), conf, np.ones(len(ia), bool))
+        return ia[order], ib[order], conf[order]
 
     def __call__(self, img_a, img_b, mask_a=None, mask_b=None) -> Matches:
-        """See ``Matcher``. Returns host NumPy Matches sorted by confidence (descending)."""
-        return self.match_features(self.detect(img_a, mask_a, name="img_a"), self.detect(img_b, mask_b, name="img_b"))
+        """See ``Matcher``. Returns host NumPy Matches sorted by confidence (descending).  Image a is the
+        reference (the demonstration): it is the side ``affine_tilts`` simulates."""
+        return self.match_features(self.detect(img_a, mask_a, name="img_a", affine=True),
+                                   self.detect(img_b, mask_b, name="img_b"))
 
 
 # --------------------------------------------------------------------------- scoring
@@ -333,7 +466,8 @@ def match_scores(matcher: Matcher, ref_image, ref_mask, images, masks=None) -> n
     if masks is not None and len(masks) != n:
         raise ValueError(f"masks must have one entry per image ({n}), got {len(masks)}")
     out = np.zeros((n,), np.float32)
-    cached = matcher.detect(ref_image, ref_mask, name="ref_image") if isinstance(matcher, SiftMatcher) else None
+    cached = (matcher.detect(ref_image, ref_mask, name="ref_image", affine=True) if isinstance(matcher, SiftMatcher)
+              else None)
     for i in range(n):
         mask_i = None if masks is None else masks[i]
         if cached is not None:
