@@ -31,23 +31,25 @@ def kabsch_np(src, dst, w):
 
 
 def ransac_np(rng, src, dst, num_hypotheses, sample_size, thr, refits):
+    """The same algorithm as a loop: MSAC cost (squared residuals truncated at thr^2), refits kept if cheaper."""
     n = len(src)
-    best, best_count = None, -1
     thr_sq = thr**2
+    cost = lambda r, t: float(np.minimum(np.sum((src @ r.T + t - dst) ** 2, -1), thr_sq).sum())  # noqa: E731
+    best, best_cost = None, np.inf
     for _ in range(num_hypotheses):
         ids = rng.choice(n, sample_size, replace=False)
         r, t = kabsch_np(src[ids], dst[ids], np.ones(sample_size))
-        inl = np.sum((src @ r.T + t - dst) ** 2, -1) < thr_sq
-        c = int(inl.sum())
-        if c > best_count:
-            best, best_count, best_inl = (r, t), c, inl
+        c = cost(r, t)
+        if c < best_cost:
+            best, best_cost = (r, t), c
     r, t = best
-    inl = best_inl
     for _ in range(refits):
+        inl = np.sum((src @ r.T + t - dst) ** 2, -1) < thr_sq
         r2, t2 = kabsch_np(src, dst, inl.astype(float))
-        inl2 = np.sum((src @ r2.T + t2 - dst) ** 2, -1) < thr_sq
-        if inl2.sum() >= inl.sum():
-            r, t, inl = r2, t2, inl2
+        c2 = cost(r2, t2)
+        if c2 <= best_cost:
+            r, t, best_cost = r2, t2, c2
+    inl = np.sum((src @ r.T + t - dst) ** 2, -1) < thr_sq
     return r, t, inl
 
 
