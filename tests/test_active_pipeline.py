@@ -2,6 +2,7 @@
 of ``plan_view`` on Pick Mug (one scene in the default suite; the 20-scene acceptance rates are slow tests,
 also measured by benchmarks/bench_pipeline.py)."""
 
+import dataclasses
 import os
 
 import jax
@@ -107,18 +108,24 @@ def test_plan_without_any_object_view_is_invalid_with_a_reason(mug):
     assert plan.reached is None and not plan.moved
 
 
-def test_plan_view_end_to_end_on_pick_mug(mug):
-    """Stages 1-8 on one occluded scene: a valid plan, lower eq.-7 loss after refinement, a reached view
-    that shows the key part, finite numbers everywhere."""
+@pytest.fixture(scope="module")
+def mug_plan(mug):
     from obact_jax.demo import record_demo_view
     from obact_jax.sim.render import SceneRenderer
     task, ts, cfg, calib = mug
     state = task.randomise(0, cfg)
     renderer = SceneRenderer(ts.scene)
     demo = record_demo_view(task, ts, state, calib, renderer, CAM)
-    assert demo.obj_mask.sum() > 500
     data = task.reset(ts, state)
     plan = plan_view(task, ts, data, calib, demo, config=PipelineConfig.fast(), renderer=renderer)
+    return demo, state, renderer, plan
+
+
+def test_plan_view_end_to_end_on_pick_mug(mug_plan):
+    """Stages 1-8 on one occluded scene: a valid plan, lower eq.-7 loss after refinement, a reached view
+    that shows the key part, finite numbers everywhere."""
+    demo, _, _, plan = mug_plan
+    assert demo.obj_mask.sum() > 500
     assert plan.valid, plan.reason
     assert plan.moved and plan.reached is not None
     assert plan.refine.loss <= plan.refine.initial_losses[plan.refine.start] + 1e-6
@@ -131,6 +138,25 @@ def test_plan_view_end_to_end_on_pick_mug(mug):
     assert len(set(plan.fit_views)) >= 2
     rep, fitted = fit_pose_errors(plan)
     assert np.all(rep[:, 0] < 1e-5) and np.all(fitted[:, 0] < 1e-3) and np.all(fitted[:, 1] < 0.1), fitted
+
+
+def test_start_from_location_refines_from_the_located_demo_camera(mug, mug_plan):
+    """With start_from_location the refinement starts at the demo camera the roles located (the demo was
+    recorded in this very scene, so that is v*_demo itself, up to the registration), not at a candidate."""
+    from obact_jax.geometry import pose_error
+    task, ts, cfg, calib = mug
+    demo, state, renderer, plan0 = mug_plan
+    loc = plan0.roles.location
+    assert loc is not None and loc.valid, "the demo view registers to some exploration view of its own scene"
+    err = pose_error(loc.T_world_cam, demo.T_world_cam_true)
+    assert err[0] < 0.02 and err[1] < 3.0, err
+    data = task.reset(ts, state)
+    plan = plan_view(task, ts, data, calib, demo, exploration=plan0.exploration, roles=plan0.roles,
+                     config=dataclasses.replace(PipelineConfig.fast(), start_from_location=True), renderer=renderer)
+    assert plan.valid, plan.reason
+    assert plan.init_source == "located"
+    np.testing.assert_allclose(plan.T_world_cam_init, loc.T_world_cam, atol=1e-9)
+    assert plan0.init_source != "located"  # off by default
 
 
 

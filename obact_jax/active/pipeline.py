@@ -76,6 +76,11 @@ class PipelineConfig:
     20 Pick Mug scenes (10 occluded): the nearer arm became the observer in 18 with "location", 15 with
     "match" (occluders hide the nearer arm's demo-like views, so its match score drops).
     register_views: correct the observer views' relative poses by ICP before the fit (``reconstruct``).
+    start_from_location: where the roles located the demonstration camera (``RoleAssignment.location``,
+    from real RGB-D matches) and the observer can reach it, refine from there instead of the best-scoring
+    candidate (beyond the paper).  Render match scores are a weak ranking with the SIFT stand-in: in one
+    Insert Coin scene the best candidate was 15 cm / 58 deg from v*_demo with score 2.0, and the candidate
+    nearest to it (5 cm / 5 deg) ranked 51st with 0.6.
     """
 
     window: tuple[int, int] = (112, 84)
@@ -98,6 +103,7 @@ class PipelineConfig:
     register_top: int = 3
     roles: str = "location"
     register_views: bool = True
+    start_from_location: bool = False
 
     def __post_init__(self):
         w, h = self.window
@@ -131,11 +137,11 @@ class ViewPlan:
     reported pose (``splat.fit.align_heldout_pose`` gives the pose-aligned one); heldout_view: that view's
     index (-1 if none); centre: (3,) object centre; candidates,
     scores: stages 5-6; registration: the best candidates registered to the demo (None when off);
-    init_source: 'candidate<i>' or 'registered<i>' (the start of refinement); refine: RefineResult;
+    init_source: 'candidate<i>', 'registered<i>' or 'located' (the start of refinement); refine: RefineResult;
     T_world_cam_init / _refined / _goal: the initialisation,
     the refined view, and the view finally driven to (a fallback when the refined one is unreachable);
-    goal_source: 'refined', 'refined-start<k>', 'registered<i>', 'candidate<i>' or ''; moved: the observer was driven
-    (``data`` advanced); reached: Observation there (None if not moved); work_camera: the centre
+    goal_source: 'refined', 'refined-start<k>', 'registered<i>', 'located', 'candidate<i>' or ''; moved: the
+    observer was driven (``data`` advanced); reached: Observation there (None if not moved); work_camera: the centre
     window's camera; demo_window / demo_window_mask / grip_mask: eq. 7 inputs; renders: name -> (rgb,
     object mask) of the 3DGS at the initial and refined views; timings: stage -> wall seconds
     (exploration also as simulated seconds in ``exploration_sim_s``); compile_note: first-call JIT
@@ -432,6 +438,12 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
             if s_reg[j] >= scores.scores[top[0]]:
                 starts_world = np.concatenate([T_reg[ok[j]][None], starts_world[:-1]])
                 init_source = f"registered{int(top_r[ok[j]])}"
+    loc = roles.location
+    if config.start_from_location and loc is not None and loc.valid:
+        T_loc = np.asarray(loc.T_world_cam, np.float64)
+        if bool(np.asarray(feasible(robot.to_se3(T_loc[None])), bool)[0]):
+            starts_world = np.concatenate([T_loc[None], starts_world[:-1]])
+            init_source = "located"
     clock("initialisation", t0)
     T_init = starts_world[0]
     base.update(T_world_cam_init=T_init, init_source=init_source)
@@ -459,7 +471,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     for k in np.argsort(ref.final_losses):
         if int(k) != ref.start:
             goals.append((f"refined-start{int(k)}", fin[int(k)]))
-    if init_source.startswith("registered"):
+    if init_source.startswith("registered") or init_source == "located":
         goals.append((init_source, T_init))
     goals += [(f"candidate{int(i)}", allc[int(i)]) for i in scores.top_k(8)]
     q_now = data.qpos[ts.scene.arm_qpos_adr[observer]].copy()

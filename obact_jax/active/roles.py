@@ -26,7 +26,8 @@ from obact_jax.vision import Matcher, SiftMatcher, match_scores, relative_object
 class RoleAssignment:
     """observer, actor: arm names; view_scores: arm -> (V,) float32 match score per exploration view;
     aggregate: arm -> float; valid: False when no view of either arm has a match on the object
-    (the observer is then the first arm, arbitrarily); reason: '' or why not valid."""
+    (the observer is then the first arm, arbitrarily); reason: '' or why not valid; location: the
+    ``DemoLocation`` that ``exploration_roles`` found with method "location" (valid or not), else None."""
 
     observer: str
     actor: str
@@ -35,6 +36,7 @@ class RoleAssignment:
     valid: bool
     reason: str
     method: str = "match"  # "match" (the paper) or "location" (see reassign_by_location)
+    location: "DemoLocation | None" = None
 
 
 def assign_roles(
@@ -163,5 +165,5 @@ def exploration_roles(key, demo, exploration, *, method: str = "location",
     loc = locate_demo_view(key, demo.rgb, demo.depth, demo.obj_mask, demo.camera, views, matcher=matcher)
     eyes = {a: np.stack([exploration.views[i].T_world_cam_reported[:3, 3] for i in exploration.of_arm(a)])
             for a in arms}
-    return reassign_by_location(roles, loc, eyes)
+    return dataclasses.replace(reassign_by_location(roles, loc, eyes), location=loc)
 
