@@ -12,7 +12,7 @@ RoMa matches across large viewpoint changes; plain SIFT stops at about 30-40 deg
 ``SiftMatcher.affine_tilts`` closes part of that gap the way ASIFT does (Morel & Yu 2009), on one side only:
 image a (the demonstration) is also detected on affine-simulated copies (tilt t along x after a rotation phi,
 phi in steps of 72/t deg), each copy is matched to image b on its own (ratio test and mutual check within the
-copy), and the union is kept with one match per keypoint of b.
+copy), and the union keeps one match per keypoint of b (the original's where it has one: it is localised best).
 
 SIFT runs in OpenCV on the host (not jittable); ``Matches`` is a pytree with a ``valid``
 flag per row, so ``Matches.pad`` gives it a static size for jitted consumers
@@ -269,9 +269,9 @@ class SiftMatcher:
     SIFT's (lower finds more keypoints on low-texture renders); root_sift: Hellinger
     normalisation of descriptors (RootSIFT, usually more robust); max_matches: keep at most
     this many (most confident) matches (None = all); affine_tilts: tilts (each > 1) simulated on
-    image a besides the original (half-ASIFT, see the module docstring; () = plain SIFT).  The default
-    (sqrt 2, 2: 10 copies) registers the demonstration to Open Drawer exploration views 60-90 deg away that
-    plain SIFT never registered.
+    image a besides the original (half-ASIFT, see the module docstring; () = plain SIFT).  With the default
+    (sqrt 2, 2: 10 copies) the demonstration registered to some exploration view in 22 of 24 TT grid episodes
+    (Retrieve Pack aside), plain SIFT in 9.
 
     Confidence of a match: ``1 - r / ratio`` in (0, 1], where r is its distance ratio
     (with ``mutual``, the larger of the a->b and b->a ratios, so matching is symmetric).
@@ -324,7 +324,7 @@ class SiftMatcher:
         uvs, descs, groups = [], [], []
         for g, (tilt, phi) in enumerate(affine_views(self.affine_tilts)):
             gray_c, mask_c, A = _affine_copy(gray, m8, tilt, phi)
-            f = self._detect_gray(gray_c, mask_c > 0, root_sift=self.root_sift)
+            f = self._detect_gray(gray_c, mask_c > 0)
             if len(f) == 0:
                 continue
             Ainv = np.linalg.inv(np.vstack([A, [0.0, 0.0, 1.0]]))[:2]
@@ -342,7 +342,7 @@ class SiftMatcher:
         _AFFINE_CACHE[key] = out
         return out
 
-    def _detect_gray(self, gray: np.ndarray, m: np.ndarray | None, *, root_sift: bool | None = None) -> SiftFeatures:
+    def _detect_gray(self, gray: np.ndarray, m: np.ndarray | None) -> SiftFeatures:
         import cv2
 
         sift = cv2.SIFT_create(nfeatures=self.max_features, contrastThreshold=self.contrast_threshold,
@@ -356,7 +356,7 @@ class SiftMatcher:
         if m is not None:  # OpenCV's mask is on the detection scale-space; enforce on the pixel
             keep = points_in_mask(uv, m)
             uv, desc = uv[keep], desc[keep]
-        if self.root_sift if root_sift is None else root_sift:
+        if self.root_sift:
             desc = desc / np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
             desc = np.sqrt(desc)
         return SiftFeatures(np.ascontiguousarray(uv), np.ascontiguousarray(desc))
