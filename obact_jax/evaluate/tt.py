@@ -270,10 +270,10 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
     exploration view registered to the demo), actor, demo_observer, demo_actor, swapped, roles_valid,
     view_scores, static_view, test_view (which view was used), observer_moved, actor_home, av_valid,
     av_reason, av_fallback, av_timings, key_visibility (at the test view), view_err_m / _deg (test camera
-    vs demo camera in the object frame, truth), object_pixels, num_matches, num_lifted, num_inliers, rmse_m, pose_valid, delta_err_m / _deg (Delta^C vs truth),
-    key_point_err_m (the key part's centre moved by both), transfer_err_m / _deg, transfer_err_truedelta_m /
-    _deg, keyframes_ok (fraction of transferred keyframes the actor reaches, believed IK), executor (the arm
-    that executed), task_actor (the task's own choice of actor), yaw_rel_deg (object yaw minus the demo's),
+    vs demo camera in the object frame, truth), object_pixels, num_matches, num_lifted, num_inliers, rmse_m,
+    pose_valid, delta_err_m / _deg (Delta^C vs truth), key_point_err_m (the key part's centre moved by
+    both), transfer_err_m / _deg, transfer_err_truedelta_m / _deg, keyframes_ok (fraction of transferred
+    keyframes the actor reaches, believed IK), executor (the arm that executed), task_actor (the task's own choice of actor), yaw_rel_deg (object yaw minus the demo's),
     object_moved_m (before execution, from the reset pose), ik_ok (fraction of dense IK steps feasible), times
     (stage -> wall s), total_s.
     """
