@@ -273,9 +273,9 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
     vs demo camera in the object frame, truth), object_pixels, num_matches, num_lifted, num_inliers, rmse_m,
     pose_valid, delta_err_m / _deg (Delta^C vs truth), key_point_err_m (the key part's centre moved by
     both), transfer_err_m / _deg, transfer_err_truedelta_m / _deg, keyframes_ok (fraction of transferred
-    keyframes the actor reaches, believed IK), executor (the arm that executed), task_actor (the task's own choice of actor), yaw_rel_deg (object yaw minus the demo's),
-    object_moved_m (before execution, from the reset pose), ik_ok (fraction of dense IK steps feasible), times
-    (stage -> wall s), total_s.
+    keyframes the actor reaches, believed IK), executor (the arm that executed), task_actor (the task's own
+    choice of actor), yaw_rel_deg (object yaw minus the demo's), object_moved_m (before execution, from the
+    reset pose), ik_ok (fraction of dense IK steps feasible), times (stage -> wall s), total_s.
     """
     t_all = time.perf_counter()
     times: dict[str, float] = {}
