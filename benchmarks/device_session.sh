@@ -5,7 +5,8 @@
 #               the other GPU eval shards (JAX on the GPU, one core each for MuJoCo and OpenCV);
 #   optional:   BENCH_SCENES > 0 adds 8 bench_pipeline.py processes (4 occluded, 4 not) of that many scenes.
 # All eval shards split one grid (EVAL_ARGS) as --shard i/N, so their episodes.jsonl merge by concatenation.
-# Comes back in $OUT: raster_gpu.json, raster.log, episodes.jsonl, shard_times.json (median episode seconds of
+# Optional second grid: EVAL2_ARGS on CPU2_SHARDS more CPU cores (after the others), merged to episodes2.jsonl.
+# Comes back in $OUT: raster_gpu.json, raster.log, episodes.jsonl (+ episodes2.jsonl), shard_times.json (median episode seconds of
 # CPU-JAX and GPU-JAX shards on one host), pipeline_device.json if benched, logs.tar.gz.
 # Carry .whl (mujoco, mujoco-core, mujoco-mjx, trimesh, glfw, pyopengl cp312 wheels), .gl (EGL debs) and
 # results/device_in (an episodes.jsonl to resume from; may be empty).
@@ -28,17 +29,22 @@ NSH=$((NC + NG))
 echo "cpus $NCPU shards cpu $NC gpu $NG run_s $RUN_S eval: $EVAL_ARGS"; nvidia-smi -L
 mkdir -p /tmp/ev /tmp/bp
 
-shard() {  # index, JAX platform, cores, seconds
-  mkdir -p /tmp/ev/s$1
-  [ -s results/device_in/episodes.jsonl ] && cp results/device_in/episodes.jsonl /tmp/ev/s$1/
-  echo "$2" > /tmp/ev/s$1/platform
+shard() {  # index, JAX platform, cores, seconds[, grid 2: its index, shard count]
+  local dir=/tmp/ev/s$1 args=$EVAL_ARGS sh="$1/$NSH"
+  if [ $# -gt 4 ]; then dir=/tmp/ev2/s$5; args=$EVAL2_ARGS; sh="$5/$6"; fi
+  mkdir -p $dir
+  # grid 1 resumes from results/device_in; grid 2 is another grid (other options, same keys): it starts empty
+  [ $# -le 4 ] && [ -s results/device_in/episodes.jsonl ] && cp results/device_in/episodes.jsonl $dir/
+  echo "$2" > $dir/platform
   JAX_PLATFORMS=$2 XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_PYTHON_CLIENT_MEM_FRACTION=0.11 taskset -c "$3" \
     timeout "$4" python3 -c "import sys; from obact_jax.cli import main; sys.exit(main(sys.argv[1:]))" \
-    eval $EVAL_ARGS --shard $1/$NSH --out /tmp/ev/s$1 --no-progress > /tmp/ev/s$1.log 2>&1
+    eval $args --shard $sh --out $dir --no-progress > $dir.log 2>&1
 }
 
 core=2
 for i in $(seq 0 $((NC - 1))); do shard $i cpu $((core % NCPU)) "$RUN_S" & core=$((core + 1)); done
+NC2=${CPU2_SHARDS:-0}; [ "$NC2" -gt 0 ] && echo "grid 2 on $NC2 cpu shards: ${EVAL2_ARGS:?EVAL2_ARGS is needed with CPU2_SHARDS}"
+for i in $(seq 0 $((NC2 - 1))); do shard x cpu $((core % NCPU)) "$RUN_S" $i $NC2 & core=$((core + 1)); done
 if [ "$NB" -gt 0 ]; then
   for occ in 1 0; do
     for first in 0 100 200 300; do
@@ -66,33 +72,37 @@ wait
   --name pipeline_device > /tmp/bp/merge.log 2>&1
 python3 - <<'PY'
 import glob, json, os, statistics
-seen, lines, shards = set(), [], {}
-for p in sorted(glob.glob("/tmp/ev/s*/episodes.jsonl")):
-    d = os.path.dirname(p)
-    mine = {"platform": open(os.path.join(d, "platform")).read().strip(), "static": [], "av": []}
-    for line in open(p):
-        try:
-            r = json.loads(line)
-        except ValueError:
-            continue  # a line cut by the timeout
-        k = (r["method"], r["camera"], r["occlusion"], r["task"], r["episode"])
-        if k not in seen:
-            seen.add(k)
-            lines.append(json.dumps(r) + "\n")
-            mine[r["camera"]].append(round(float(r.get("total_s", 0.0)), 2))
-    shards[os.path.basename(d)] = mine
-med = {plat: {cam: (statistics.median(v) if v else None, len(v))
-              for cam in ("static", "av")
-              for v in [[t for s in shards.values() if s["platform"] == plat for t in s[cam]]]}
-       for plat in ("cpu", "cuda")}
-out = os.path.join(os.environ["OUT"], "episodes.jsonl")
-open(out + ".tmp", "w").writelines(lines)
-os.replace(out + ".tmp", out)
-json.dump({"median_episode_s_and_count": med, "shards": shards},
-          open(os.path.join(os.environ["OUT"], "shard_times.json"), "w"), indent=1)
-print("merged", len(lines), "episodes; (median episode s, count):", med)
+times = {}
+for grid, name in (("/tmp/ev", "episodes.jsonl"), ("/tmp/ev2", "episodes2.jsonl")):
+    seen, lines, shards = set(), [], {}
+    for p in sorted(glob.glob(f"{grid}/s*/episodes.jsonl")):
+        d = os.path.dirname(p)
+        mine = {"platform": open(os.path.join(d, "platform")).read().strip(), "static": [], "av": []}
+        for line in open(p):
+            try:
+                r = json.loads(line)
+            except ValueError:
+                continue  # a line cut by the timeout
+            k = (r["method"], r["camera"], r["occlusion"], r["task"], r["episode"])
+            if k not in seen:
+                seen.add(k)
+                lines.append(json.dumps(r) + "\n")
+                mine[r["camera"]].append(round(float(r.get("total_s", 0.0)), 2))
+        shards[os.path.basename(d)] = mine
+    if not shards:
+        continue
+    med = {plat: {cam: (statistics.median(v) if v else None, len(v))
+                  for cam in ("static", "av")
+                  for v in [[t for s in shards.values() if s["platform"] == plat for t in s[cam]]]}
+           for plat in ("cpu", "cuda")}
+    out = os.path.join(os.environ["OUT"], name)
+    open(out + ".tmp", "w").writelines(lines)
+    os.replace(out + ".tmp", out)
+    times[name] = {"median_episode_s_and_count": med, "shards": shards}
+    print(name, "merged", len(lines), "episodes; (median episode s, count):", med)
+json.dump(times, open(os.path.join(os.environ["OUT"], "shard_times.json"), "w"), indent=1)
 PY
-tar czf "$OUT/logs.tar.gz" -C /tmp ev bp
+mkdir -p /tmp/ev2; tar czf "$OUT/logs.tar.gz" -C /tmp ev ev2 bp
 tail -n 3 "$OUT/raster.log" 2>/dev/null
 [ "$NB" -gt 0 ] && tail -n 25 /tmp/bp/merge.log
-for f in /tmp/ev/s*.log; do echo "$f: $(tail -c 300 "$f")"; done | tail -n 40
+for f in /tmp/ev/s*.log /tmp/ev2/s*.log; do echo "$f: $(tail -c 300 "$f")"; done | tail -n 40
