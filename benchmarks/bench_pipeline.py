@@ -15,7 +15,8 @@ medians are over the rest.  Measured besides time, from the simulator's truth:
 - scenes are seeds whose v*_demo the observer can reach (the demonstration is captured there); the
   seeds passed over are listed (``skipped_seeds_demo_unreachable``);
 - held-out PSNR at the actor's view nearest the observer: at its reported pose, and after test-time pose
-  alignment with the Gaussians frozen (``splat.fit.align_heldout_pose``; not part of the timed stages);
+  alignment with the Gaussians frozen (``splat.fit.align_heldout_pose``; not part of the timed stages); each
+  also on the surface the fit's views saw (``heldout_psnrs``);
 - the observer views' poses relative to the first, reported vs as fitted (``PipelineConfig.register_views``):
   rate of scenes where every fitted view is nearer the truth, and the median errors.
 Every scene's record is kept in the JSON (``scenes``).
@@ -44,7 +45,7 @@ from obact_jax.geometry import Camera  # noqa: E402
 from obact_jax.sim import motion, noise  # noqa: E402
 from obact_jax.sim.render import SceneRenderer  # noqa: E402
 from obact_jax.sim.tasks import get_task  # noqa: E402
-from obact_jax.evaluate.views import demo_view_error, fit_pose_errors, nearer_arm  # noqa: E402
+from obact_jax.evaluate.views import demo_view_error, fit_pose_errors, nearer_arm, observed_surface_mask  # noqa: E402
 from obact_jax.sim.tasks.base import TaskConfig  # noqa: E402
 from obact_jax.splat.fit import align_heldout_pose, heldout_psnr, render_in_robot_frame  # noqa: E402
 
@@ -59,7 +60,8 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
     plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=checker, seed=seed)
     wall = time.perf_counter() - t0
     rec = {"seed": seed, "occluders": occluders, "valid": plan.valid, "reason": plan.reason,
-           "observer": plan.observer, "nearer_arm": nearer_arm(task, state), "roles_method": plan.roles.method, "timings_s": dict(plan.timings),
+           "observer": plan.observer, "nearer_arm": nearer_arm(task, state), "roles_method": plan.roles.method,
+           "timings_s": dict(plan.timings),
            "compute_s": plan.compute_seconds, "wall_s": wall, "exploration_sim_s": plan.exploration_sim_s,
            "heldout_psnr_db": plan.heldout_psnr, "goal_source": plan.goal_source}
     if plan.candidates is not None:
@@ -68,7 +70,7 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
         n = plan.candidates.count
         rec["candidate_renders_per_s"] = n / max(plan.scores.render_seconds, 1e-9)
     if plan.fit is not None and plan.heldout_view >= 0:
-        rec["heldout_psnr_aligned_db"] = aligned_heldout_psnr(plan, config)
+        rec.update(heldout_psnrs(plan, config))
     if plan.fit is not None and len(set(plan.fit_views)) >= 2:
         # observer views relative to the first (the gauge-free error a registration among them can fix)
         rep, fitted = fit_pose_errors(plan)
@@ -114,20 +116,40 @@ def demo_reachable_seeds(task, config: TaskConfig, n: int, first: int, skipped: 
         seed += 1
 
 
-def aligned_heldout_psnr(plan, config: PipelineConfig) -> float:
-    """PSNR (dB) at the plan's held-out view after test-time pose alignment (Gaussians frozen), inside the
-    region the scene covers at the aligned pose: the reconstruction's quality without the two arms'
-    calibration mismatch (the ~1 cm between the actor's reported pose and the observer's frame)."""
+def heldout_psnrs(plan, config: PipelineConfig) -> dict:
+    """Held-out PSNRs (dB) beside the plan's own (reported pose, every covered pixel):
+    - ``heldout_psnr_aligned_db``: after test-time pose alignment (Gaussians frozen), inside the region the
+      scene covers at the aligned pose: the reconstruction without the two arms' calibration mismatch (the
+      ~1 cm between the actor's reported pose and the observer's frame);
+    - ``heldout_psnr_observed_db`` / ``heldout_psnr_aligned_observed_db``: the same two, on the covered pixels
+      whose surface one of the fit's windows saw (``evaluate.views.observed_surface_mask``, true poses): how well
+      the observed surface renders from the new view, apart from surface no view saw;
+    - ``heldout_observed_fraction``: the share of the held-out window that is observed surface."""
     v = plan.exploration.views[plan.heldout_view]
     x0, y0 = object_window(v.obj_mask, config.window)
     cam = v.camera.crop(x0, y0, *config.window)
     img = v.rgb[y0:y0 + config.window[1], x0:x0 + config.window[0]]
     dep = v.depth[y0:y0 + config.window[1], x0:x0 + config.window[0]]
-    T, _ = align_heldout_pose(plan.fit, cam, img, dep, robot.to_se3(v.T_world_cam_reported),
-                              tile_capacity=config.tile_capacity)
-    covered = np.asarray(render_in_robot_frame(plan.fit, cam, T, tile_capacity=config.tile_capacity).alpha) > 0.5
-    return float(heldout_psnr(plan.fit, cam, img, T, mask=jax.numpy.asarray(covered),
-                              tile_capacity=config.tile_capacity))
+    seeing = []
+    for i in dict.fromkeys(plan.fit_views):
+        o = plan.exploration.views[i]
+        ox, oy = object_window(o.obj_mask, config.window)
+        window_depth = o.depth[oy:oy + config.window[1], ox:ox + config.window[0]]
+        seeing.append((window_depth, o.camera.crop(ox, oy, *config.window), o.T_world_cam_true))
+    observed = observed_surface_mask(dep, cam, v.T_world_cam_true, seeing)
+    T_rep = robot.to_se3(v.T_world_cam_reported)
+    T_al, _ = align_heldout_pose(plan.fit, cam, img, dep, T_rep, tile_capacity=config.tile_capacity)
+    out = {"heldout_observed_fraction": float(observed.mean())}
+    for name, T in (("", T_rep), ("aligned_", T_al)):
+        covered = np.asarray(render_in_robot_frame(plan.fit, cam, T, tile_capacity=config.tile_capacity).alpha) > 0.5
+        if name:
+            out["heldout_psnr_aligned_db"] = float(heldout_psnr(plan.fit, cam, img, T, mask=jax.numpy.asarray(covered),
+                                                                tile_capacity=config.tile_capacity))
+        both = covered & observed
+        out[f"heldout_psnr_{name}observed_db"] = (
+            float(heldout_psnr(plan.fit, cam, img, T, mask=jax.numpy.asarray(both), tile_capacity=config.tile_capacity))
+            if both.any() else float("nan"))
+    return out
 
 
 def _rate(xs) -> float | None:
@@ -178,9 +200,10 @@ def summarise(scenes: list, skipped: list, name: str, meta: dict, out_dir: str) 
         "refine_lowered_loss_rate": _rate(r["refine_loss_final"] <= r["refine_loss_init"] for r in scenes
                                           if "refine_loss_init" in r),
         "heldout_psnr_db_median": float(np.nanmedian([r["heldout_psnr_db"] for r in scenes])) if scenes else None,
-        "heldout_psnr_aligned_db_median": (float(np.nanmedian([r["heldout_psnr_aligned_db"] for r in scenes
-                                                               if "heldout_psnr_aligned_db" in r]))
-                                           if any("heldout_psnr_aligned_db" in r for r in scenes) else None),
+        **{f"{k}_median": (float(np.nanmedian([r[k] for r in scenes if k in r])) if any(k in r for r in scenes)
+                           else None)
+           for k in ("heldout_psnr_aligned_db", "heldout_psnr_observed_db", "heldout_psnr_aligned_observed_db",
+                     "heldout_observed_fraction")},
         "candidate_renders_per_s_median": float(np.median([r["candidate_renders_per_s"] for r in scenes
                                                            if "candidate_renders_per_s" in r] or [np.nan])),
         "paper_over_ours": ratios,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from obact_jax.geometry.camera import Camera
 from obact_jax.geometry.se3 import pose_error
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import Task, TaskState, exploration_poses
@@ -46,3 +47,36 @@ def fit_pose_errors(plan) -> tuple[np.ndarray, np.ndarray]:
     fitted = np.asarray(plan.fit.T_world_cam.as_matrix(), float)[first]
     return (relative_pose_errors(np.stack([v.T_world_cam_reported for v in views]), T_true),
             relative_pose_errors(fitted, T_true))
+
+
+def observed_surface_mask(depth: np.ndarray, camera: Camera, T_world_cam: np.ndarray, seen_by: list,
+                          tol: float = 0.01) -> np.ndarray:
+    """(H, W) bool: pixels of a capture whose surface point some other capture saw.
+
+    depth: (H, W) metres (0 = none) of the capture, camera its intrinsics, T_world_cam (4, 4) its true pose;
+    seen_by: (depth (h, w), Camera, T_world_cam (4, 4)) of each seeing capture (a window and its cropped
+    camera are fine).  A pixel's point (lifted with its depth) counts as seen when it projects inside a
+    seeing capture whose depth there agrees within ``tol`` metres (nothing in front of it).  With true poses
+    this separates what a sparse-view reconstruction could have learnt from surface none of its views saw."""
+    depth = np.asarray(depth, np.float64)
+    H, W = depth.shape
+    if (camera.height, camera.width) != (H, W):
+        raise ValueError(f"depth is {H}x{W} but camera is {camera.height}x{camera.width}")
+    vv, uu = np.mgrid[0:H, 0:W] + 0.5  # pixel centres, as geometry.camera.pixel_grid
+    x = (uu - float(camera.cx)) / float(camera.fx) * depth
+    y = (vv - float(camera.cy)) / float(camera.fy) * depth
+    p_world = np.stack([x, y, depth, np.ones_like(depth)], -1) @ np.asarray(T_world_cam, np.float64).T
+    seen = np.zeros((H, W), bool)
+    for d_o, cam_o, T_o in seen_by:
+        d_o = np.asarray(d_o, np.float64)
+        p = p_world @ C.inv(np.asarray(T_o, np.float64)).T
+        z = p[..., 2]
+        front = z > 1e-3
+        zs = np.where(front, z, 1.0)
+        col = np.floor(float(cam_o.fx) * p[..., 0] / zs + float(cam_o.cx)).astype(np.int64)
+        row = np.floor(float(cam_o.fy) * p[..., 1] / zs + float(cam_o.cy)).astype(np.int64)
+        inside = front & (col >= 0) & (col < d_o.shape[1]) & (row >= 0) & (row < d_o.shape[0])
+        d_there = np.zeros_like(z)
+        d_there[inside] = d_o[row[inside], col[inside]]
+        seen |= inside & (d_there > 0) & (np.abs(d_there - z) < tol)
+    return seen & (depth > 0)
