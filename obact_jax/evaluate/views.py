@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
-from obact_jax.geometry.camera import Camera
+from obact_jax.geometry.camera import Camera, pixel_grid, project, unproject
 from obact_jax.geometry.se3 import pose_error
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import Task, TaskState, exploration_poses
@@ -62,21 +63,17 @@ def observed_surface_mask(depth: np.ndarray, camera: Camera, T_world_cam: np.nda
     H, W = depth.shape
     if (camera.height, camera.width) != (H, W):
         raise ValueError(f"depth is {H}x{W} but camera is {camera.height}x{camera.width}")
-    vv, uu = np.mgrid[0:H, 0:W] + 0.5  # pixel centres, as geometry.camera.pixel_grid
-    x = (uu - float(camera.cx)) / float(camera.fx) * depth
-    y = (vv - float(camera.cy)) / float(camera.fy) * depth
-    p_world = np.stack([x, y, depth, np.ones_like(depth)], -1) @ np.asarray(T_world_cam, np.float64).T
+    p_cam = np.asarray(unproject(camera, pixel_grid(camera), jnp.asarray(depth, jnp.float32)), np.float64)
+    p_world = p_cam @ np.asarray(T_world_cam, np.float64)[:3, :3].T + np.asarray(T_world_cam, np.float64)[:3, 3]
     seen = np.zeros((H, W), bool)
     for d_o, cam_o, T_o in seen_by:
         d_o = np.asarray(d_o, np.float64)
-        p = p_world @ C.inv(np.asarray(T_o, np.float64)).T
-        z = p[..., 2]
-        front = z > 1e-3
-        zs = np.where(front, z, 1.0)
-        col = np.floor(float(cam_o.fx) * p[..., 0] / zs + float(cam_o.cx)).astype(np.int64)
-        row = np.floor(float(cam_o.fy) * p[..., 1] / zs + float(cam_o.cy)).astype(np.int64)
+        T_o_world = C.inv(np.asarray(T_o, np.float64))
+        uv, z, front = (np.asarray(a) for a in project(cam_o, jnp.asarray(
+            p_world @ T_o_world[:3, :3].T + T_o_world[:3, 3], jnp.float32), near=1e-3))
+        col, row = np.floor(uv[..., 0]).astype(np.int64), np.floor(uv[..., 1]).astype(np.int64)
         inside = front & (col >= 0) & (col < d_o.shape[1]) & (row >= 0) & (row < d_o.shape[0])
-        d_there = np.zeros_like(z)
+        d_there = np.zeros(z.shape)
         d_there[inside] = d_o[row[inside], col[inside]]
         seen |= inside & (d_there > 0) & (np.abs(d_there - z) < tol)
     return seen & (depth > 0)
