@@ -159,7 +159,6 @@ def test_start_from_location_refines_from_the_located_demo_camera(mug, mug_plan)
     assert plan0.init_source != "located"  # off by default
 
 
-
 def _run_scenes(occluders: bool, n: int):
     import jax
     from obact_jax.demo import record_demo_view
