@@ -173,6 +173,26 @@ class RolloutResult:
     stable: bool = True
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class ExecutionPlan:
+    """An open-loop execution, planned (``Task.plan_execution``): per 50 Hz control step i the full actuator
+    targets ctrl[i] (n, nu) float64 and equality activations eq_active[i] (n, neq) uint8, each held for the
+    scene's n_substeps physics steps; the trajectory part as in ``RolloutResult`` (q (T, 6) commanded actor
+    joints, gripper (T,), ik_ok (T,), t (T,)); n = T + the settle steps."""
+
+    arm: str
+    ctrl: np.ndarray
+    eq_active: np.ndarray
+    q: np.ndarray
+    gripper: np.ndarray
+    ik_ok: np.ndarray
+    t: np.ndarray
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.ctrl.shape[0])
+
+
 # --------------------------------------------------------------------------------------------------
 # IK of trajectories
 # --------------------------------------------------------------------------------------------------
@@ -583,30 +603,46 @@ class Task(abc.ABC):
         encoder_offset: (6,) rad, the actor's encoder error (``noise.Calibration.encoder_offset[arm]``:
         reading = truth + offset).  IK then runs on readings (the start is the reading of the true joints)
         and a commanded reading puts the joint at ``reading - offset``; ``q`` of the result holds the
-        commanded readings.  None: no encoder error."""
-        sc = ts.scene
+        commanded readings.  None: no encoder error.  ``sim.tasks.rollout.execute_many`` runs many of these
+        in one threaded ``mujoco.rollout`` call with the same result."""
         d = self.reset(ts, state) if data is None else data
+        plan = self.plan_execution(ts, state, traj, d, encoder_offset)
+        sc = ts.scene
+        for i in range(plan.num_steps):
+            d.eq_active[:] = plan.eq_active[i]
+            if before_step is not None:
+                j = min(i, len(plan.t) - 1)
+                before_step(i, i / aloha.CONTROL_HZ, d, np.concatenate([plan.q[j], [plan.gripper[j]]]))
+            C.control_step(sc, d, plan.ctrl[i])
+        return self.finish_execution(ts, plan, d), d
+
+    def plan_execution(self, ts: TaskScene, state: TaskState, traj: Trajectory, data: mujoco.MjData,
+                       encoder_offset: np.ndarray | None = None) -> "ExecutionPlan":
+        """The open-loop controls of ``execute`` from the current ``data`` (not changed): dense IK of the
+        trajectory on ``state.actor``, then per 50 Hz control step the full ctrl vector and eq_active."""
+        sc = ts.scene
         arm = state.actor
         off = np.zeros(6) if encoder_offset is None else np.asarray(encoder_offset, np.float64).reshape(6)
-        q0 = d.qpos[sc.arm_qpos_adr[arm]].copy() + off
-        g0 = C.gripper_opening(d.ctrl[sc.arm_ctrl_adr[arm][6]])
+        q0 = data.qpos[sc.arm_qpos_adr[arm]].copy() + off
+        g0 = C.gripper_opening(data.ctrl[sc.arm_ctrl_adr[arm][6]])
         t, q, g, weld, ok = trajectory_joints(arm, traj, q0, float(g0))
-        ctrl = d.ctrl.copy()
+        n = len(t) + int(round(self.settle_s * aloha.CONTROL_HZ))
+        j = np.minimum(np.arange(n), len(t) - 1)  # the last target is held while the scene settles
+        ctrl = np.repeat(data.ctrl[None].astype(np.float64), n, axis=0)
+        ctrl[:, sc.arm_ctrl_adr[arm][:6]] = q[j] - off
+        ctrl[:, sc.arm_ctrl_adr[arm][6]] = C.gripper_target(g[j])
+        eq = np.repeat(data.eq_active[None].copy(), n, axis=0)
         weld_id = ts.ext.weld_ids.get((self.welded, arm)) if self.welded else None
-        n_settle = int(round(self.settle_s * aloha.CONTROL_HZ))
-        for i in range(len(t) + n_settle):
-            j = min(i, len(t) - 1)
-            ctrl[sc.arm_ctrl_adr[arm][:6]] = q[j] - off
-            ctrl[sc.arm_ctrl_adr[arm][6]] = C.gripper_target(g[j])
-            if weld_id is not None:
-                d.eq_active[weld_id] = int(weld[j])
-            if before_step is not None:
-                before_step(i, i / aloha.CONTROL_HZ, d, np.concatenate([q[j], [g[j]]]))
-            C.control_step(sc, d, ctrl)
+        if weld_id is not None:
+            eq[:, weld_id] = np.asarray(weld, bool)[j]
+        return ExecutionPlan(arm, ctrl, eq, q, g, ok, t)
+
+    def finish_execution(self, ts: TaskScene, plan: "ExecutionPlan", data: mujoco.MjData) -> RolloutResult:
+        """Score ``data`` after ``plan`` ran: success and progress on the physics, and stability."""
         # MuJoCo resets the state after a NaN/Inf acceleration: such a rollout never counts as a success.
-        stable = int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number) == 0 and bool(np.isfinite(d.qpos).all())
-        res = RolloutResult(stable and bool(self.success(ts, d)), float(self.progress(ts, d)), q, g, ok, t, stable)
-        return res, d
+        stable = int(data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number) == 0 and bool(np.isfinite(data.qpos).all())
+        return RolloutResult(stable and bool(self.success(ts, data)), float(self.progress(ts, data)), plan.q,
+                             plan.gripper, plan.ik_ok, plan.t, stable)
 
     def run_oracle(self, seed, config: TaskConfig = TaskConfig()) -> RolloutResult:
         """Reset from ``seed``, run the oracle, return the result."""
