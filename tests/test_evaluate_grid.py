@@ -123,6 +123,16 @@ def test_batched_matches_single_and_respects_cells(tmp_path):
     assert len(batches) == 8 * 3  # 5 episodes a cell -> 2 + 2 + 1
 
 
+def test_batched_shards_run_the_same_episodes_as_one_by_one_shards(tmp_path):
+    # so shards of one grid may mix the two modes (e.g. a resumed store) without overlaps or gaps
+    for i in range(3):
+        one = run_grid(fake_episode, CELLS, 5, 2, EpisodeStore(tmp_path / f"o{i}.jsonl"), progress=False,
+                       shard=(i, 3))
+        many = run_grid(None, CELLS, 5, 2, EpisodeStore(tmp_path / f"b{i}.jsonl"), progress=False, shard=(i, 3),
+                        batch_episode_fn=lambda specs: [fake_episode(s) for s in specs], batch_size=2)
+        assert _strip(many) == _strip(one)
+
+
 def test_shards_cover_the_grid_once_and_merge_to_the_unsharded_store(tmp_path):
     full = run_grid(fake_episode, CELLS, 5, 2, EpisodeStore(tmp_path / "full.jsonl"), progress=False)
     parts = [run_grid(fake_episode, CELLS, 5, 2, EpisodeStore(tmp_path / f"s{i}.jsonl"), progress=False,

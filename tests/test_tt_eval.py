@@ -162,6 +162,14 @@ def test_tiny_grid_end_to_end_writes_all_outputs_and_resumes(tmp_path, perfect):
     # a second run resumes: nothing new is run or appended
     assert tt.run_eval(args) == 0
     assert (tmp_path / "episodes.jsonl").read_text().splitlines() == lines
+    # the default runs the three executions as one batched rollout; one by one gives the same records
+    one = _args(tmp_path / "one", "--batch-size", "1")
+    one.perfect_calibration = True
+    assert tt.run_eval(one) == 0
+    clocks = ("times", "total_s", "wall_s")
+    strip = lambda r: {k: v for k, v in r.items() if k not in clocks}  # noqa: E731
+    singles = [json.loads(x) for x in (tmp_path / "one" / "episodes.jsonl").read_text().splitlines()]
+    assert [strip(r) for r in singles] == [strip(r) for r in recs]
 
 
 def test_bc_is_refused_clearly(tmp_path):

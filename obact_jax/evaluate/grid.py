@@ -5,7 +5,7 @@ An *episode function* runs one rollout: ``episode_fn(spec: EpisodeSpec) -> Mappi
 ``{"success": bool}`` plus any per-episode diagnostics (pose errors, roles, stage times; numpy/JAX scalars
 and arrays are converted to JSON).  A *batch episode function* does the same for a list of specs at once
 (``batch_episode_fn(specs: list[EpisodeSpec]) -> list[Mapping]``, same order), for vectorised rollouts;
-``run_grid`` hands it up to ``batch_size`` consecutive episodes of one cell.
+``run_grid`` hands it up to ``batch_size`` episodes of one cell (each shard runs the same episodes either way).
 """
 
 from __future__ import annotations
@@ -135,7 +135,8 @@ def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequenc
     on read).  ``first_episode``: run episodes first_episode .. episodes-1 only (their seeds are unchanged), so
     separate machines can take separate episode ranges of one grid.
 
-    ``batch_episode_fn`` is used when given (``episode_fn`` may then be None), else ``episode_fn``.  Episodes whose
+    ``batch_episode_fn`` is used when given (``episode_fn`` may then be None), else ``episode_fn``; a batch is
+    at most ``batch_size`` episodes of one cell, and the same shard runs the same episodes either way.  Episodes whose
     key is in ``store.completed_keys()`` are skipped, so calling again after an interruption (an exception,
     Ctrl-C, a crash) resumes where it stopped; exceptions from the episode function propagate after the
     records already finished are safely on disk.  A record is the episode function's mapping plus
@@ -166,13 +167,17 @@ def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequenc
         raise ValueError(f"{store.path} holds {len(clash)} episode(s) of this grid with other seeds (e.g. "
                          f"{clash[0].key()}: stored {done[clash[0].key()]}, now {clash[0].seed}); it was written "
                          "with another seed or pairing: use another output folder")
-    if batch_episode_fn is None:
-        # Episode-major (episode 0 of every cell, then episode 1, ...): a run stopped early, or one shard of
-        # a time-limited parallel run, leaves the cells balanced.  Batched runs go cell by cell.
-        run = sorted(specs, key=lambda s: s.episode)  # stable: cells keep the grid order
-    else:
-        run = specs
+    # Episode-major (episode 0 of every cell, then episode 1, ...): a run stopped early, or one shard of
+    # a time-limited parallel run, leaves the cells balanced.  Shards split this order, batched or not.
+    run = sorted(specs, key=lambda s: s.episode)  # stable: cells keep the grid order
     todo = [s for s in run[i_shard::n_shard] if s.key() not in done]
+    if batch_episode_fn is not None:
+        # batches hold one cell: take batch_size rounds of the cells at a time and sort each such chunk by
+        # cell, so the cells stay balanced to within one batch
+        cell_index = {c: i for i, c in enumerate(dict.fromkeys(s.cell for s in specs))}
+        chunk = int(batch_size) * len(cell_index)
+        todo = [s for k in range(0, len(todo), chunk)
+                for s in sorted(todo[k:k + chunk], key=lambda s: cell_index[s.cell])]
 
     from tqdm.auto import tqdm
     mine = len(run[i_shard::n_shard])
@@ -241,7 +246,7 @@ def _csv(choices: Sequence[str], all_value: Sequence[str] | None = None):
 def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
     --method tt[,bc]  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
-    --seed 0  --out DIR  --batch-size 16  --unpaired  --no-progress  --no-paper  --perfect-calibration
+    --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
     --reassign-actor  --roles location|match  --first-episode F  --shard I/N  --report."""
     parser.add_argument("--method", type=_csv(_paper.METHODS), default=["tt"], help="comma list of tt, bc")
     parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
@@ -253,7 +258,9 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--episodes", type=int, default=100, help="episodes per cell")
     parser.add_argument("--seed", type=int, default=0, help="grid seed; per-episode seeds derive from it")
     parser.add_argument("--out", default="results/eval", help="output folder (episodes.jsonl, table.md, ...)")
-    parser.add_argument("--batch-size", type=int, default=16, help="episodes per batched rollout")
+    parser.add_argument("--batch-size", type=int, default=8,
+                        help="episodes of one cell whose physics runs as one batched rollout (they are all "
+                             "prepared first, so an interrupted batch is rerun); 1: one episode at a time")
     parser.add_argument("--unpaired", action="store_true",
                         help="independent scenes per method/camera instead of shared (paired) ones")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")

@@ -47,6 +47,7 @@ from obact_jax.sim.render import SceneRenderer
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, Trajectory, get_task
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import keyframes_feasible, solve_keyframes
+from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many
 from obact_jax.evaluate.views import pose_error
 from obact_jax.vision import SiftMatcher
 
@@ -277,6 +278,37 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
     choice of actor), yaw_rel_deg (object yaw minus the demo's), object_moved_m (before execution, from the
     reset pose), ik_ok (fraction of dense IK steps feasible), times (stage -> wall s), total_s.
     """
+    rec, job = _tt_prepare(spec, calib=calib, camera_mode=camera_mode, occlusion=occlusion, camera=camera,
+                           demo=demo, pipeline_config=pipeline_config, num_hypotheses=num_hypotheses,
+                           matcher=matcher, reassign_actor=reassign_actor, roles_method=roles_method)
+    if job is None:
+        return rec
+    t0 = time.perf_counter()
+    res, _ = job.task.execute(job.ts, job.state, job.traj, data=job.data, encoder_offset=job.encoder_offset)
+    return _finish(rec, res, time.perf_counter() - t0)
+
+
+def tt_episodes(specs, *, nthread: int | None = None, **kwargs) -> list[dict]:
+    """``tt_episode`` for each of ``specs`` (same keyword arguments), the open-loop executions of all of them
+    run as one batch (``sim.tasks.rollout.execute_many``, ``nthread`` threads; default every core), with the
+    same records as one by one.  times["execute"] is each episode's share of the batch's execution time."""
+    prepared = [_tt_prepare(spec, **kwargs) for spec in specs]
+    todo = [i for i, (_, job) in enumerate(prepared) if job is not None]
+    t0 = time.perf_counter()
+    results = execute_many([prepared[i][1] for i in todo], nthread=nthread)
+    share = (time.perf_counter() - t0) / max(1, len(todo))
+    out = [rec for rec, _ in prepared]
+    for i, (res, _) in zip(todo, results):
+        out[i] = _finish(out[i], res, share)
+    return out
+
+
+def _tt_prepare(spec, *, calib: noise.Calibration, camera_mode: str | None = None, occlusion: bool | None = None,
+               camera: Camera = DEFAULT_CAMERA, demo: TTDemo | None = None, pipeline_config=None,
+               num_hypotheses: int = 256, matcher=None, reassign_actor: bool = False,
+               roles_method: str = "location") -> tuple[dict, ExecutionJob | None]:
+    """``tt_episode`` up to the execution: (the record so far, the execution job), or (the finished record,
+    None) when the episode ended before it (no roles, no pose)."""
     t_all = time.perf_counter()
     times: dict[str, float] = {}
 
@@ -328,7 +360,7 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
                exploration_visibility=[float(v.key_visibility) for v in expl.views], static_view=int(static_view))
     if not roles.valid:
         rec.update(failure="roles", times=times, total_s=time.perf_counter() - t_all)
-        return rec
+        return rec, None
 
     # 3. the test view
     t0 = time.perf_counter()
@@ -385,7 +417,7 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
                key_point_err_m=float(np.linalg.norm((delta_est @ key_d - delta_true @ key_d)[:3])))
     if not rel.valid:
         rec.update(failure=_failure(rec), times=times, total_s=time.perf_counter() - t_all)
-        return rec
+        return rec, None
 
     # 5. transfer (believed poses) and its error against the truth
     t0 = time.perf_counter()
@@ -411,16 +443,22 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
     rec["executor"] = executor
     clock("transfer", t0)
 
-    # 6. open-loop execution on the executing arm (encoder error included), scored by the truth
-    t0 = time.perf_counter()
+    # 6. open-loop execution on the executing arm (encoder error included), scored by the truth: by the caller
     traj = Trajectory(demo.times.copy(), T_A_EA, demo.gripper.copy(), demo.weld.copy())
     st = dataclasses.replace(state, actor=executor, observer=_other(executor))
-    res, data = task.execute(ts, st, traj, data=data, encoder_offset=np.asarray(calib.encoder_offset[executor]))
-    clock("execute", t0)
+    job = ExecutionJob(task, ts, st, traj, data, np.asarray(calib.encoder_offset[executor]))
+    rec.update(times=times, total_s=time.perf_counter() - t_all)
+    return rec, job
+
+
+def _finish(rec: dict, res, execute_s: float) -> dict:
+    rec["times"]["execute"] = execute_s
     rec.update(success=bool(res.success), progress=float(res.progress), stable=bool(res.stable),
                ik_ok=float(np.mean(res.ik_ok)))
-    rec.update(failure=_failure(rec), times=times, total_s=time.perf_counter() - t_all)
+    rec.update(failure=_failure(rec), total_s=rec["total_s"] + execute_s)
     return rec
+
+
 
 
 # ------------------------------------------------------------------------------------------ obact eval
@@ -438,6 +476,8 @@ def run_eval(args: argparse.Namespace) -> int:
     Optional attributes read from ``args`` when present: ``perfect_calibration`` (bool),
     ``pipeline_config`` (an ``active.pipeline.PipelineConfig`` for the AV cells), ``reassign_actor``
     (bool, see ``tt_episode``), ``roles`` ("location" or "match", see ``tt_episode``'s roles_method).
+    ``--batch-size`` > 1 runs batches of one cell through ``tt_episodes`` (the same records; the physics of
+    a batch in one rollout), 1 one episode at a time.
     """
     from obact_jax.evaluate.grid import eval_main
 
@@ -449,12 +489,18 @@ def run_eval(args: argparse.Namespace) -> int:
     reassign = bool(getattr(args, "reassign_actor", False))
     roles_method = str(getattr(args, "roles", "location"))
 
+    kw = dict(calib=calib, pipeline_config=pipeline_config, reassign_actor=reassign, roles_method=roles_method)
+
     def episode_fn(spec):
-        return tt_episode(spec, calib=calib, pipeline_config=pipeline_config, reassign_actor=reassign,
-                          roles_method=roles_method)
+        return tt_episode(spec, **kw)
 
-    return eval_main(args, episode_fn)
+    def batch_fn(specs):
+        return tt_episodes(specs, **kw)
+
+    # --batch-size 1: one episode at a time; else each batch's open-loop executions run as one rollout
+    return eval_main(args, episode_fn, batch_episode_fn=batch_fn if int(args.batch_size) > 1 else None)
 
 
-__all__ = ["DEMO_SEED", "TTDemo", "record_tt_demo", "tt_episode", "run_eval", "run_calibration", "pose_error",
-           "true_delta_cam", "transferred_in_world", "believed_base_to_base", "believed_ee_base", "scene_tools"]
+__all__ = ["DEMO_SEED", "TTDemo", "record_tt_demo", "tt_episode", "tt_episodes", "run_eval", "run_calibration",
+           "pose_error", "true_delta_cam", "transferred_in_world", "believed_base_to_base", "believed_ee_base",
+           "scene_tools"]
