@@ -290,8 +290,9 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
 
 def tt_episodes(specs, *, nthread: int | None = None, **kwargs) -> list[dict]:
     """``tt_episode`` for each of ``specs`` (same keyword arguments), the open-loop executions of all of them
-    run as one batch (``sim.tasks.rollout.execute_many``, ``nthread`` threads; default every core), with the
-    same records as one by one.  times["execute"] is each episode's share of the batch's execution time."""
+    run as one batch (``sim.tasks.rollout.execute_many``, ``nthread`` threads; default the cores this process
+    may use), with the same records as one by one.  times["execute"] is each episode's share of the batch's
+    execution time."""
     prepared = [_tt_prepare(spec, **kwargs) for spec in specs]
     todo = [i for i, (_, job) in enumerate(prepared) if job is not None]
     t0 = time.perf_counter()
@@ -443,7 +444,8 @@ def _tt_prepare(spec, *, calib: noise.Calibration, camera_mode: str | None = Non
     rec["executor"] = executor
     clock("transfer", t0)
 
-    # 6. open-loop execution on the executing arm (encoder error included), scored by the truth: by the caller
+    # 6. open-loop execution on the executing arm (encoder error included), scored by the truth: the caller
+    # runs the job (tt_episode one by one, tt_episodes as a batch)
     traj = Trajectory(demo.times.copy(), T_A_EA, demo.gripper.copy(), demo.weld.copy())
     st = dataclasses.replace(state, actor=executor, observer=_other(executor))
     job = ExecutionJob(task, ts, st, traj, data, np.asarray(calib.encoder_offset[executor]))
@@ -457,8 +459,6 @@ def _finish(rec: dict, res, execute_s: float) -> dict:
                ik_ok=float(np.mean(res.ik_ok)))
     rec.update(failure=_failure(rec), total_s=rec["total_s"] + execute_s)
     return rec
-
-
 
 
 # ------------------------------------------------------------------------------------------ obact eval

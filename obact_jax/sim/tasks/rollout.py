@@ -76,13 +76,15 @@ def _check_job(i: int, job: ExecutionJob) -> None:
 def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None) -> list[tuple[RolloutResult, mujoco.MjData]]:
     """Run every job as ``job.task.execute(job.ts, job.state, job.traj, data=job.data,
     encoder_offset=job.encoder_offset)`` would, the physics batched; returns [(RolloutResult, MjData)] in
-    job order.  nthread: rollout threads (default: every core; 0 or 1 runs on the calling thread)."""
+    job order.  nthread: rollout threads (default: the cores this process may use; 0 or 1 runs on the calling
+    thread)."""
     jobs = list(jobs)
     for i, job in enumerate(jobs):
         _check_job(i, job)
     if not jobs:
         return []
-    nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
+    # the cores this process may run on (a shard pinned to one core gets one thread), not the machine's
+    nthread = len(os.sched_getaffinity(0)) if nthread is None else int(nthread)
     plans = [j.task.plan_execution(j.ts, j.state, j.traj, j.data, j.encoder_offset) for j in jobs]
     out: list = [None] * len(jobs)
     groups: dict[tuple, list[int]] = {}
