@@ -100,4 +100,8 @@ def test_bad_jobs_are_refused():
     with pytest.raises(ValueError, match=r"jobs\[0\].data has non-zero"):
         execute_many([ExecutionJob(task, ts, st, task.oracle(ts, st), d)])
     assert execute_many([]) == []
+    # a batch of one on a thread pool (it runs on the calling thread)
+    d.xfrc_applied[:] = 0.0
+    (res, d_out), = execute_many([ExecutionJob(task, ts, st, task.oracle(ts, st), d)], nthread=2)
+    assert d_out is d and res.stable and res.success
 

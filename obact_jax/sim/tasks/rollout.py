@@ -106,8 +106,9 @@ def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None) -> li
             mujoco.mj_getState(models[r], d, state0[r], FULL)
             warm[r] = d.qacc_warmstart
             control[r] = _control_rows(models[r], d, plans[i], n_sub, steps)
-        scratch = [mujoco.MjData(m0) for _ in range(max(1, nthread))]
-        with mr.Rollout(nthread=nthread if nthread > 1 and len(idx) > 1 else 0) as pool:
+        threads = nthread if nthread > 1 and len(idx) > 1 else 0  # 0: on this thread, with one MjData
+        scratch = [mujoco.MjData(m0) for _ in range(max(1, threads))]
+        with mr.Rollout(nthread=threads) as pool:
             states, _ = pool.rollout(models, scratch, state0, control, control_spec=CONTROL_SPEC,
                                      initial_warmstart=warm)
         for r, i in enumerate(idx):
