@@ -79,8 +79,8 @@ def test_an_episode_stopped_by_a_warning_is_run_one_by_one(monkeypatch):
         twins.append(copy.copy(d))
     one = [task.execute(ts, st, j.traj, data=t) for j, t in zip(jobs, twins)]
     calls = []
-    run_one = task.execute
-    monkeypatch.setattr(task, "execute", lambda *a, **k: calls.append(1) or run_one(*a, **k))
+    run_one = task.step_plan
+    monkeypatch.setattr(task, "step_plan", lambda *a, **k: calls.append(1) or run_one(*a, **k))
     many = execute_many(jobs, nthread=0)
     assert len(calls) == 1  # only the warned episode was run again one by one
     for (r1, d1), (r2, d2) in zip(one, many):

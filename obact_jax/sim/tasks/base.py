@@ -607,14 +607,18 @@ class Task(abc.ABC):
         in one threaded ``mujoco.rollout`` call with the same result."""
         d = self.reset(ts, state) if data is None else data
         plan = self.plan_execution(ts, state, traj, d, encoder_offset)
-        sc = ts.scene
+        self.step_plan(ts, plan, d, before_step)
+        return self.finish_execution(ts, plan, d), d
+
+    def step_plan(self, ts: TaskScene, plan: "ExecutionPlan", data: mujoco.MjData,
+                  before_step: Callable[[int, float, mujoco.MjData, np.ndarray], None] | None = None) -> None:
+        """Advance ``data`` through ``plan``'s control steps, one 50 Hz step at a time (``execute``'s loop)."""
         for i in range(plan.num_steps):
-            d.eq_active[:] = plan.eq_active[i]
+            data.eq_active[:] = plan.eq_active[i]
             if before_step is not None:
                 j = min(i, len(plan.t) - 1)
-                before_step(i, i / aloha.CONTROL_HZ, d, np.concatenate([plan.q[j], [plan.gripper[j]]]))
-            C.control_step(sc, d, plan.ctrl[i])
-        return self.finish_execution(ts, plan, d), d
+                before_step(i, i / aloha.CONTROL_HZ, data, np.concatenate([plan.q[j], [plan.gripper[j]]]))
+            C.control_step(ts.scene, data, plan.ctrl[i])
 
     def plan_execution(self, ts: TaskScene, state: TaskState, traj: Trajectory, data: mujoco.MjData,
                        encoder_offset: np.ndarray | None = None) -> "ExecutionPlan":

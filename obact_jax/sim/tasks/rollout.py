@@ -10,7 +10,7 @@ The result equals ``Task.execute``'s: the same physics steps from the same input
 ``MjData`` is left as ``execute`` leaves it (state after the last step, positions, contacts and other
 derived quantities from the start of the last step, as ``mj_step`` leaves them).  ``mujoco.rollout``
 stops a rollout at the first simulator warning; such an episode (e.g. a NaN acceleration, which
-``execute`` scores as unstable) is run again by ``Task.execute`` so that it, too, is scored the same way.
+``execute`` scores as unstable) is stepped again one by one (``Task.step_plan``), so it is scored the same way.
 """
 
 from __future__ import annotations
@@ -117,10 +117,11 @@ def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None) -> li
             t_end = d.time + n * m.opt.timestep
             # a rollout stopped by a warning holds its state from then on: its time falls short
             if not np.isclose(states[r, n - 1, 0], t_end, rtol=0.0, atol=0.25 * m.opt.timestep):
-                out[i] = job.task.execute(job.ts, job.state, job.traj, data=d, encoder_offset=job.encoder_offset)
+                job.task.step_plan(job.ts, plan, d)  # one by one from the untouched data, the plan reused
+                out[i] = (job.task.finish_execution(job.ts, plan, d), d)
                 continue
             # execute's loop leaves the last control applied and mj_step's derived quantities from the start
-            # of the last step: put that pre-step state in, run the position/velocity stages, then the end state
+            # of the last step: put that pre-step state in, mj_forward, then the end state
             mujoco.mj_setState(m, d, control[r, n - 1], CONTROL_SPEC)
             if n > 1:
                 mujoco.mj_setState(m, d, states[r, n - 2], FULL)
