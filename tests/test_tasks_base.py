@@ -45,13 +45,14 @@ def test_randomise_is_deterministic_and_in_range(name):
     np.testing.assert_array_equal(a.occluder_poses, b.occluder_poses)
     np.testing.assert_array_equal(a.distractor_poses, b.distractor_poses)
     assert a.actor == b.actor and a.observer != a.actor
-    c = task.randomise(8, cfg)
-    assert not np.allclose(a.T_world_obj, c.T_world_obj)
-    yaws = [task.randomise(s, cfg).yaw for s in range(4)]
-    dev = [abs((y - task.nominal_yaw + math.pi) % (2 * math.pi) - math.pi) for y in yaws]
+    states = [task.randomise(s, cfg) for s in (8, 0, 1, 2)]  # each randomise runs the roles' IK: few calls
+    assert not np.allclose(a.T_world_obj, states[0].T_world_obj)
+    dev = [abs((st.yaw - task.nominal_yaw + math.pi) % (2 * math.pi) - math.pi) for st in states]
     assert max(dev) <= math.radians(45.0) + 1e-9
-    xs = [task.randomise(s, cfg).T_world_obj[0, 3] for s in range(4)]
+    xs = [st.T_world_obj[0, 3] for st in states]
+    ys = [st.T_world_obj[1, 3] for st in states]
     assert min(xs) >= cfg.x_range[0] and max(xs) <= cfg.x_range[1]
+    assert min(ys) >= cfg.y_range[0] and max(ys) <= cfg.y_range[1]
     # Same seed through a jax key and through a numpy Generator are deterministic too.
     k = jax.random.PRNGKey(3)
     np.testing.assert_array_equal(task.randomise(k, cfg).T_world_obj, task.randomise(k, cfg).T_world_obj)
