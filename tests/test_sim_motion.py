@@ -37,7 +37,8 @@ def test_line_through_table_between_free_ends_is_rejected_and_rerouted(scene):
     b = np.array([0.43, 0.45, 0.06, 0.0, 1.29, 0.0])
     q = scene.home_qpos()
     q[scene.arm_qpos_adr["left"]] = a
-    direct_only = motion.CollisionChecker(scene, config=motion.MotionConfig(via_home=False, via_lift=0.0))
+    direct_only = motion.CollisionChecker(scene, config=motion.MotionConfig(via_home=False, via_lift=0.0,
+                                                                            rrt_iters=0))
     qb = q.copy()
     qb[scene.arm_qpos_adr["left"]] = b
     assert not direct_only.in_collision(q) and not direct_only.in_collision(qb)
@@ -66,6 +67,30 @@ def test_lift_route_rises_crosses_and_comes_down(scene):
         qq = q.copy()
         qq[scene.arm_qpos_adr["left"]] = qa
         assert not checker.in_collision(qq)
+
+
+def test_rrt_connect_finds_a_free_path_when_the_fixed_routes_are_off(scene):
+    """The same dip into the table with no fixed detour: the seeded RRT-Connect search goes around it."""
+    a = np.array([-0.73, 0.45, 0.43, 0.0, -0.67, 0.0])
+    b = np.array([0.43, 0.45, 0.06, 0.0, 1.29, 0.0])
+    q = scene.home_qpos()
+    q[scene.arm_qpos_adr["left"]] = a
+    cfg = motion.MotionConfig(via_home=False, via_lift=0.0)
+    checker = motion.CollisionChecker(scene, config=cfg)
+    plan = motion.plan_path(checker, q, "left", b)
+    assert plan.valid and plan.collision_index > 0  # the straight line was blocked
+    np.testing.assert_allclose(plan.path[[0, -1]], [a, b])
+    assert all(np.max(np.abs(np.diff(plan.path, axis=0)), axis=1) <= cfg.max_joint_step + 1e-12)
+    assert motion.path_is_free(checker, q, "left", plan.path)
+    assert not motion.path_is_free(checker, q, "left", motion.interpolate(a, b, cfg.max_joint_step))
+    lim = aloha.JOINT_LIMITS
+    box_lo = np.maximum(np.minimum(a, b) - cfg.rrt_margin, lim[:, 0]) - 1e-9
+    box_hi = np.minimum(np.maximum(a, b) + cfg.rrt_margin, lim[:, 1]) + 1e-9
+    assert np.all(plan.path >= box_lo) and np.all(plan.path <= box_hi)  # a detour near the direct line
+    again = motion.plan_path(checker, q, "left", b)
+    np.testing.assert_array_equal(again.path, plan.path)  # seeded by the problem: the same path
+    with pytest.raises(ValueError, match="rrt_iters"):
+        motion.MotionConfig(rrt_iters=-1)
 
 
 def test_free_path_is_valid_and_executes(scene):

@@ -122,8 +122,9 @@ def true_camera_pose(calib: noise.Calibration, arm: str, q_true: np.ndarray) -> 
 def plan_moves(checker: motion.CollisionChecker, data: mujoco.MjData, goals: dict) -> dict:
     """Collision-checked joint paths for several arms moving together: {arm: MotionPlan}.
 
-    goals: {arm: (6,) true joint goal}.  Each arm is checked with the others at their *goals* (the
-    order of arrival is not controlled) and at their starts; a plan is valid only if both pass.
+    goals: {arm: (6,) true joint goal}.  Each arm's path is checked with the others at their *goals* (the
+    order of arrival is not controlled) and at their starts; a plan is valid only if the same path passes
+    both (one planned with the others at their starts, else one planned with them at their goals).
     """
     qpos0 = data.qpos.copy()
     sc = checker.scene
@@ -134,8 +135,12 @@ def plan_moves(checker: motion.CollisionChecker, data: mujoco.MjData, goals: dic
             if other != arm:
                 q_end[sc.arm_qpos_adr[other]] = g
         p_start = motion.plan_path(checker, qpos0, arm, goal)
+        if len(goals) == 1 or (p_start.valid and motion.path_is_free(checker, q_end, arm, p_start.path)):
+            plans[arm] = p_start
+            continue
         p_end = motion.plan_path(checker, q_end, arm, goal)
-        plans[arm] = p_start if (p_start.valid and p_end.valid) else dataclasses.replace(p_start, valid=False)
+        ok = p_end.valid and motion.path_is_free(checker, qpos0, arm, p_end.path)
+        plans[arm] = p_end if ok else dataclasses.replace(p_start, valid=False)
     return plans
 
 

@@ -5,8 +5,8 @@ solution), sampled so no joint moves more than ``max_joint_step`` between checks
 with MuJoCo's own collision detection (kinematics + narrow phase on the primitive geoms): a contact that
 involves the robot (arm-arm, arm-table, arm-object) and penetrates deeper than ``penetration_tol`` makes
 the sample invalid, unless its label pair is allowed (e.g. the gripper and the object it holds).  If the
-direct line collides, a two-segment path through the home configuration is tried; ``valid=False`` when
-neither is free.
+direct line collides, fixed detours are tried (through the home configuration, then rising over the
+obstacle), and last a seeded RRT-Connect search in joint space; ``valid=False`` when none is free.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import zlib
 
 import mujoco
 import numpy as np
@@ -28,17 +29,29 @@ class MotionConfig:
     max_joint_speed: rad/s when a path is executed.  via_home: try the home pose as a via point.
     via_lift: when that fails too, rise first (the shoulder turned back by this many rad), cross over, and
     come down to the goal (0 = off): an arm starting right beside an obstacle, e.g. an occluder next to an
-    exploration pose, sweeps its gripper through it on both the straight and the via-home line."""
+    exploration pose, sweeps its gripper through it on both the straight and the via-home line.
+    rrt_iters: when every fixed route collides, this many RRT-Connect iterations (0 = off).  Seen on
+    occluded Pick Mug (seeds 1 and 37): the gripper starts beside an occluder and all three fixed routes
+    sweep through it on the way to a free goal.  rrt_step: rad, the largest joint move of one tree
+    extension.  rrt_margin: rad the sampling box reaches beyond the start and goal joints (keeps a detour
+    near the direct line rather than anywhere in the joint ranges)."""
 
     max_joint_step: float = 0.02
     penetration_tol: float = 1e-4
     max_joint_speed: float = 1.0
     via_home: bool = True
     via_lift: float = 0.35
+    rrt_iters: int = 300
+    rrt_step: float = 0.3
+    rrt_margin: float = 0.8
 
     def __post_init__(self):
         if not (self.max_joint_step > 0 and self.max_joint_speed > 0 and self.penetration_tol >= 0):
             raise ValueError("max_joint_step and max_joint_speed must be > 0, penetration_tol >= 0")
+        if not (isinstance(self.rrt_iters, int) and self.rrt_iters >= 0 and self.rrt_step > 0
+                and self.rrt_margin >= 0):
+            raise ValueError("rrt_iters must be an int >= 0, rrt_step > 0 and rrt_margin >= 0, got "
+                             f"{self.rrt_iters}, {self.rrt_step}, {self.rrt_margin}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,6 +129,12 @@ def interpolate(q_start: np.ndarray, q_goal: np.ndarray, max_step: float) -> np.
     return (1 - s) * q_start + s * q_goal
 
 
+def path_is_free(checker: CollisionChecker, qpos: np.ndarray, arm: str, path: np.ndarray) -> bool:
+    """Whether ``arm`` following ``path`` (T, 6) touches nothing, with the rest of ``qpos`` (nq,) held."""
+    return _first_collision(checker, np.asarray(qpos, np.float64), checker.scene.arm_qpos_adr[arm],
+                            np.asarray(path, np.float64))[0] < 0
+
+
 def _first_collision(checker: CollisionChecker, qpos: np.ndarray, adr: np.ndarray, path: np.ndarray):
     q = qpos.copy()
     for i, qa in enumerate(path):
@@ -163,7 +182,81 @@ def plan_path(checker: CollisionChecker, qpos_start: np.ndarray, arm: str, q_goa
                               for i, (a, b) in enumerate(zip(pts[:-1], pts[1:]))])
         if _first_collision(checker, qpos_start, adr, via)[0] < 0:
             return MotionPlan(arm, via, True, idx, pairs)
+    if config.rrt_iters > 0 and 0 < idx < len(direct) - 1:  # a blocked start or goal has no free path
+        path = _rrt_connect(checker, qpos_start, adr, q0, q_goal, config)
+        if path is not None:
+            return MotionPlan(arm, path, True, idx, pairs)
     return MotionPlan(arm, direct, False, idx, pairs)
+
+
+def _rrt_connect(checker: CollisionChecker, qpos: np.ndarray, adr: np.ndarray, q_start: np.ndarray,
+                 q_goal: np.ndarray, config: MotionConfig) -> np.ndarray | None:
+    """RRT-Connect (Kuffner & LaValle 2000) for one arm between two free configurations: a tree grows from
+    each end; each iteration extends one toward a random sample, then grows the other greedily toward the new
+    node.  The first joined path is shortcut and resampled at ``max_joint_step``.  Returns (T, 6) or None.
+
+    Seeded by the problem itself, so the same start and goal give the same path (no global RNG).
+    """
+    lim = aloha.JOINT_LIMITS
+    lo = np.maximum(np.minimum(q_start, q_goal) - config.rrt_margin, lim[:, 0])
+    hi = np.minimum(np.maximum(q_start, q_goal) + config.rrt_margin, lim[:, 1])
+    rng = np.random.default_rng(zlib.crc32(np.concatenate([q_start, q_goal]).tobytes()))
+
+    def free(a, b):  # a is known to be free
+        return _first_collision(checker, qpos, adr, interpolate(a, b, config.max_joint_step)[1:])[0] < 0
+
+    def extend(tree, target):  # index of the new node, or None when the step collides
+        nodes, parents = tree
+        i = int(np.argmin(np.abs(np.asarray(nodes) - target).max(axis=1)))
+        step = target - nodes[i]
+        n = np.abs(step).max()
+        q = target if n <= config.rrt_step else nodes[i] + step * (config.rrt_step / n)
+        if not free(nodes[i], q):
+            return None
+        nodes.append(q)
+        parents.append(i)
+        return len(nodes) - 1
+
+    def branch(tree, i):  # root .. node i
+        nodes, parents = tree
+        out = []
+        while i >= 0:
+            out.append(nodes[i])
+            i = parents[i]
+        return out[::-1]
+
+    start_tree, goal_tree = ([q_start], [-1]), ([q_goal], [-1])
+    a, b = start_tree, goal_tree
+    for _ in range(config.rrt_iters):
+        ia = extend(a, rng.uniform(lo, hi))
+        if ia is not None:
+            target = a[0][ia]
+            while (ib := extend(b, target)) is not None:
+                if np.abs(b[0][ib] - target).max() < 1e-12:  # the trees meet
+                    if a is start_tree:
+                        way = branch(a, ia) + branch(b, ib)[::-1][1:]
+                    else:
+                        way = branch(b, ib) + branch(a, ia)[::-1][1:]
+                    return _densify(_shortcut(way, free, rng), config.max_joint_step)
+        a, b = b, a
+    return None
+
+
+def _shortcut(way: list, free, rng, tries: int = 40) -> list:
+    """Random shortcutting: join two waypoints directly where the line between them is free."""
+    for _ in range(tries):
+        if len(way) < 3:
+            break
+        i, j = sorted(int(k) for k in rng.choice(len(way), 2, replace=False))
+        if j - i > 1 and free(way[i], way[j]):
+            way = way[:i + 1] + way[j:]
+    return way
+
+
+def _densify(way: list, max_step: float) -> np.ndarray:
+    """Waypoints joined by straight lines with every joint step <= max_step, (T, 6)."""
+    return np.concatenate([interpolate(p, q, max_step)[1 if k else 0:]
+                           for k, (p, q) in enumerate(zip(way[:-1], way[1:]))])
 
 
 def execute_path(env, state, plan: MotionPlan, *, gripper: float | None = None, settle_steps: int = 10,
