@@ -182,7 +182,8 @@ def plan_path(checker: CollisionChecker, qpos_start: np.ndarray, arm: str, q_goa
                               for i, (a, b) in enumerate(zip(pts[:-1], pts[1:]))])
         if _first_collision(checker, qpos_start, adr, via)[0] < 0:
             return MotionPlan(arm, via, True, idx, pairs)
-    if config.rrt_iters > 0 and 0 < idx < len(direct) - 1:  # a blocked start or goal has no free path
+    # a blocked start (idx 0) or goal has no free path: no search then
+    if config.rrt_iters > 0 and idx > 0 and _first_collision(checker, qpos_start, adr, q_goal[None])[0] < 0:
         path = _rrt_connect(checker, qpos_start, adr, q0, q_goal, config)
         if path is not None:
             return MotionPlan(arm, path, True, idx, pairs)
