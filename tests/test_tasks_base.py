@@ -60,9 +60,14 @@ def test_randomise_is_deterministic_and_in_range(name):
 
 def test_full_circle_yaw_covers_all_quadrants():
     task = get_task("pick_mug")
-    yaws = np.array([task.randomise(s).yaw for s in range(40)])
+    # placement() is randomise's own draw without the roles' IK (about 0.5 s a call): 40 seeds stay cheap
+    yaws = np.array([task.placement(s)[1] for s in range(40)])
     quad = np.floor((yaws + math.pi) / (math.pi / 2)).astype(int)
     assert set(quad) == {0, 1, 2, 3}
+    for s in (0, 5):
+        st = task.randomise(s)
+        T, yaw = task.placement(s)
+        assert st.yaw == yaw and np.array_equal(st.T_world_obj, T)
 
 
 def test_reset_is_deterministic():

@@ -395,11 +395,7 @@ class Task(abc.ABC):
     def randomise(self, seed, config: TaskConfig = TaskConfig()) -> TaskState:
         """Seeded reset state.  seed: int, numpy Generator, or a jax PRNG key."""
         seed_int, rng = _rng(seed)
-        x = rng.uniform(*config.x_range)
-        y = rng.uniform(*config.y_range)
-        yaw = self.nominal_yaw + math.radians(rng.uniform(-config.max_yaw_deg, config.max_yaw_deg))
-        yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
-        T = C.pose(C.rot_z(yaw), (x, y, 0.0))
+        T, yaw = self._draw_placement(rng, config)
         actor, mirror, demo_ok = self._split_roles(T, config.actor)
         observer = [a for a in aloha.ARMS if a != actor][0]
         key_c = T[:3, :3] @ self.key_centre_obj() + T[:3, 3]
@@ -412,6 +408,18 @@ class Task(abc.ABC):
         dposes = (occ.place_distractors(rng, T, self.footprint_radius, actor, poses, 2) if config.distractors
                   else np.zeros((0, 4, 4)))
         return TaskState(seed_int, T, yaw, actor, observer, poses, views, dposes, mirror, demo_ok)
+
+    def placement(self, seed, config: TaskConfig = TaskConfig()) -> tuple[np.ndarray, float]:
+        """The object pose ``randomise(seed, config)`` draws, alone (no roles' IK, no occluders): T_world_obj
+        (4, 4) and yaw (rad, in [-pi, pi))."""
+        return self._draw_placement(_rng(seed)[1], config)
+
+    def _draw_placement(self, rng: np.random.Generator, config: TaskConfig) -> tuple[np.ndarray, float]:
+        x = rng.uniform(*config.x_range)
+        y = rng.uniform(*config.y_range)
+        yaw = self.nominal_yaw + math.radians(rng.uniform(-config.max_yaw_deg, config.max_yaw_deg))
+        yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
+        return C.pose(C.rot_z(yaw), (x, y, 0.0)), yaw
 
     def assign_roles(self, T_world_obj: np.ndarray, actor: str | None) -> tuple[str, bool]:
         """(actor, demo mirror flag).
