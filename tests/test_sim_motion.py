@@ -31,12 +31,19 @@ def test_goal_below_table_is_rejected(scene):
     assert all(np.max(np.abs(np.diff(plan.path, axis=0)), axis=1) <= motion.MotionConfig().max_joint_step + 1e-12)
 
 
-def test_line_through_table_between_free_ends_is_rejected_and_rerouted(scene):
-    """Both ends clear the table; the straight joint line between them dips into it."""
+def _table_dip(scene):
+    """Left-arm joints a, b (6,) that both clear the table while the straight line between them dips into
+    it, and the scene's qpos (nq,) with the left arm at a."""
     a = np.array([-0.73, 0.45, 0.43, 0.0, -0.67, 0.0])
     b = np.array([0.43, 0.45, 0.06, 0.0, 1.29, 0.0])
     q = scene.home_qpos()
     q[scene.arm_qpos_adr["left"]] = a
+    return a, b, q
+
+
+def test_line_through_table_between_free_ends_is_rejected_and_rerouted(scene):
+    """Both ends clear the table; the straight joint line between them dips into it."""
+    a, b, q = _table_dip(scene)
     direct_only = motion.CollisionChecker(scene, config=motion.MotionConfig(via_home=False, via_lift=0.0,
                                                                             rrt_iters=0))
     qb = q.copy()
@@ -51,10 +58,7 @@ def test_line_through_table_between_free_ends_is_rejected_and_rerouted(scene):
 
 def test_lift_route_rises_crosses_and_comes_down(scene):
     """Without the home via point, the same dip into the table is avoided by rising first."""
-    a = np.array([-0.73, 0.45, 0.43, 0.0, -0.67, 0.0])
-    b = np.array([0.43, 0.45, 0.06, 0.0, 1.29, 0.0])
-    q = scene.home_qpos()
-    q[scene.arm_qpos_adr["left"]] = a
+    a, b, q = _table_dip(scene)
     cfg = motion.MotionConfig(via_home=False, via_lift=0.35)
     checker = motion.CollisionChecker(scene, config=cfg)
     plan = motion.plan_path(checker, q, "left", b)
@@ -71,10 +75,7 @@ def test_lift_route_rises_crosses_and_comes_down(scene):
 
 def test_rrt_connect_finds_a_free_path_when_the_fixed_routes_are_off(scene):
     """The same dip into the table with no fixed detour: the seeded RRT-Connect search goes around it."""
-    a = np.array([-0.73, 0.45, 0.43, 0.0, -0.67, 0.0])
-    b = np.array([0.43, 0.45, 0.06, 0.0, 1.29, 0.0])
-    q = scene.home_qpos()
-    q[scene.arm_qpos_adr["left"]] = a
+    a, b, q = _table_dip(scene)
     cfg = motion.MotionConfig(via_home=False, via_lift=0.0)
     checker = motion.CollisionChecker(scene, config=cfg)
     plan = motion.plan_path(checker, q, "left", b)
