@@ -41,6 +41,23 @@ def _table_dip(scene):
     return a, b, q
 
 
+def _free_detour_around_the_dip(scene, cfg):
+    """Plan the table dip with ``cfg`` and check what every detour must satisfy: valid although the straight
+    line was blocked, the right ends, every joint step <= max_joint_step, no collision anywhere on it.
+    Returns (a, b, q, checker, plan)."""
+    a, b, q = _table_dip(scene)
+    checker = motion.CollisionChecker(scene, config=cfg)
+    plan = motion.plan_path(checker, q, "left", b)
+    assert plan.valid and plan.collision_index > 0  # the straight line was blocked
+    np.testing.assert_allclose(plan.path[[0, -1]], [a, b])
+    assert all(np.max(np.abs(np.diff(plan.path, axis=0)), axis=1) <= cfg.max_joint_step + 1e-12)
+    for qa in plan.path:  # collision-free all the way (checked configuration by configuration)
+        qq = q.copy()
+        qq[scene.arm_qpos_adr["left"]] = qa
+        assert not checker.in_collision(qq)
+    return a, b, q, checker, plan
+
+
 def test_line_through_table_between_free_ends_is_rejected_and_rerouted(scene):
     """Both ends clear the table; the straight joint line between them dips into it."""
     a, b, q = _table_dip(scene)
@@ -58,31 +75,16 @@ def test_line_through_table_between_free_ends_is_rejected_and_rerouted(scene):
 
 def test_lift_route_rises_crosses_and_comes_down(scene):
     """Without the home via point, the same dip into the table is avoided by rising first."""
-    a, b, q = _table_dip(scene)
-    cfg = motion.MotionConfig(via_home=False, via_lift=0.35)
-    checker = motion.CollisionChecker(scene, config=cfg)
-    plan = motion.plan_path(checker, q, "left", b)
-    assert plan.valid and plan.collision_index > 0  # the straight line was blocked
+    a, b, _, _, plan = _free_detour_around_the_dip(scene, motion.MotionConfig(via_home=False, via_lift=0.35))
     for w in (a - [0, 0.35, 0, 0, 0, 0], b - [0, 0.35, 0, 0, 0, 0]):  # the two raised waypoints
         assert np.min(np.abs(plan.path - w).max(axis=1)) < 1e-9
-    np.testing.assert_allclose(plan.path[[0, -1]], [a, b])
-    assert all(np.max(np.abs(np.diff(plan.path, axis=0)), axis=1) <= cfg.max_joint_step + 1e-12)
-    for qa in plan.path:  # collision-free all the way
-        qq = q.copy()
-        qq[scene.arm_qpos_adr["left"]] = qa
-        assert not checker.in_collision(qq)
 
 
 def test_rrt_connect_finds_a_free_path_when_the_fixed_routes_are_off(scene):
     """The same dip into the table with no fixed detour: the seeded RRT-Connect search goes around it."""
-    a, b, q = _table_dip(scene)
     cfg = motion.MotionConfig(via_home=False, via_lift=0.0)
-    checker = motion.CollisionChecker(scene, config=cfg)
-    plan = motion.plan_path(checker, q, "left", b)
-    assert plan.valid and plan.collision_index > 0  # the straight line was blocked
-    np.testing.assert_allclose(plan.path[[0, -1]], [a, b])
-    assert all(np.max(np.abs(np.diff(plan.path, axis=0)), axis=1) <= cfg.max_joint_step + 1e-12)
-    assert motion.path_is_free(checker, q, "left", plan.path)
+    a, b, q, checker, plan = _free_detour_around_the_dip(scene, cfg)
+    assert motion.path_is_free(checker, q, "left", plan.path)  # agrees with the check in the helper
     assert not motion.path_is_free(checker, q, "left", motion.interpolate(a, b, cfg.max_joint_step))
     lim = aloha.JOINT_LIMITS
     box_lo = np.maximum(np.minimum(a, b) - cfg.rrt_margin, lim[:, 0]) - 1e-9
