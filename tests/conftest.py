@@ -1,12 +1,35 @@
-"""Shared pytest fixtures."""
+"""Shared pytest fixtures and the run's XLA compilation cache."""
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
+
+_CACHE_CREATED: str | None = None
+
+
+def pytest_configure(config):
+    # The suite is mostly XLA compilation and many tests (in both xdist workers, which inherit this
+    # process's environment) compile the same programs: one persistent cache for the run saves about 8 %
+    # of the suite's time.  Set OBACT_TEST_JAX_CACHE to keep a cache across runs; otherwise a temporary one
+    # is made here and removed at the end.
+    global _CACHE_CREATED
+    if "OBACT_TEST_JAX_CACHE" not in os.environ:
+        _CACHE_CREATED = tempfile.mkdtemp(prefix="obact-jax-cache-")
+        os.environ["OBACT_TEST_JAX_CACHE"] = _CACHE_CREATED
+    jax.config.update("jax_compilation_cache_dir", os.environ["OBACT_TEST_JAX_CACHE"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_unconfigure(config):
+    if _CACHE_CREATED is not None:
+        shutil.rmtree(_CACHE_CREATED, ignore_errors=True)
 
 
 @pytest.fixture
