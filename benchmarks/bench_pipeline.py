@@ -2,6 +2,7 @@
 paper's Table III, candidate renders per second, and the loop's acceptance rates over seeded scenes.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--task pick_mug] [--seeds 5] [--fast] [--no-occ-seeds 5]
+        [--sensor-noise d405]
 
 Per scene: a demonstration view is recorded (observer at v*_demo), the scene is reset and stages 1-8 run.
 The first scene of a process includes the JIT compiles: it is reported apart (``compile_s``), the
@@ -44,6 +45,7 @@ from obact_jax.demo import CAPTURE, record_demo_view  # noqa: E402
 from obact_jax.geometry import Camera  # noqa: E402
 from obact_jax.sim import motion, noise  # noqa: E402
 from obact_jax.sim.render import SceneRenderer  # noqa: E402
+from obact_jax.sim.sensor import sensor_preset  # noqa: E402
 from obact_jax.sim.tasks import get_task  # noqa: E402
 from obact_jax.evaluate.views import demo_view_error, fit_pose_errors, nearer_arm, observed_surface_mask  # noqa: E402
 from obact_jax.sim.tasks.base import TaskConfig  # noqa: E402
@@ -219,6 +221,7 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=0, help="scene seeds are first-seed, first-seed + 1, ...")
     ap.add_argument("--fast", action="store_true", help="PipelineConfig.fast()")
     ap.add_argument("--roles", choices=("match", "location"), default="location", help="PipelineConfig.roles")
+    ap.add_argument("--sensor-noise", choices=("off", "d405"), default="off", help="wrist-camera noise (sim.sensor)")
     ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="pipeline")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
@@ -229,7 +232,8 @@ def main() -> None:
     config = dataclasses.replace(config, roles=args.roles)
     task = get_task(args.task)
     scenes, skipped = [], []
-    meta = {"task": args.task, "fast": args.fast, "roles": args.roles, "config": repr(config)}
+    meta = {"task": args.task, "fast": args.fast, "roles": args.roles, "sensor_noise": args.sensor_noise,
+            "config": repr(config)}
     if args.merge:
         parts = [json.load(open(p)) for p in args.merge]
         meta = {**parts[0]["config"], "merged_from": [os.path.basename(p) for p in args.merge]}
@@ -240,7 +244,8 @@ def main() -> None:
         if n <= 0:
             continue
         ts = task.build(TaskConfig(occluders=occ))
-        renderer, checker = SceneRenderer(ts.scene), motion.CollisionChecker(ts.scene)
+        renderer = SceneRenderer(ts.scene, sensor=sensor_preset(args.sensor_noise, seed=args.first_seed))
+        checker = motion.CollisionChecker(ts.scene)
         for seed in demo_reachable_seeds(task, ts.config, n, args.first_seed, skipped):
             rec = run_scene(task, ts, seed, occ, config, renderer, checker)
             rec["first_in_process"] = not scenes

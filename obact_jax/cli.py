@@ -23,6 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="scene and calibration seed (default: 0)")
     d.add_argument("--no-occluder", action="store_true", help="leave the occluders out")
     d.add_argument("--fast", action="store_true", help="a cheaper pipeline preset (fewer Gaussians and steps)")
+    d.add_argument("--sensor-noise", choices=("off", "d405"), default="off",
+                   help="wrist-camera noise: 'off' (default; exact renders) or 'd405' (sim.sensor)")
     from obact_jax.evaluate.grid import add_eval_arguments
     add_eval_arguments(sub.add_parser("eval", help="run the Table I evaluation grid (trajectory transfer)"))
     return p
@@ -38,11 +40,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "demo":
         from obact_jax.active.pipeline import PipelineConfig
         from obact_jax.demo import run_demo
+        from obact_jax.sim.sensor import sensor_preset
         from obact_jax.sim.tasks import TASKS
         if args.task not in TASKS:
             parser.error(f"--task must be one of {sorted(TASKS)}, got {args.task!r}")
         run_demo(args.out, task_name=args.task, seed=args.seed, occluders=not args.no_occluder,
-                 config=PipelineConfig.fast() if args.fast else PipelineConfig())
+                 config=PipelineConfig.fast() if args.fast else PipelineConfig(),
+                 sensor=sensor_preset(args.sensor_noise, seed=args.seed))
         return 0
     if args.command == "eval":
         from obact_jax.evaluate.tt import run_eval

@@ -8,6 +8,7 @@ view versus at the reached view.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -24,6 +25,7 @@ from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, V
 from obact_jax.geometry import Camera
 from obact_jax.sim import motion, noise
 from obact_jax.sim.render import SceneRenderer
+from obact_jax.sim.sensor import SensorNoiseConfig
 from obact_jax.sim.tasks import get_task
 from obact_jax.sim.tasks.base import TaskConfig
 
@@ -98,8 +100,10 @@ def timing_table(plan: ViewPlan) -> str:
 
 
 def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: int = DEFAULT_SEED,
-             occluders: bool = True, config: PipelineConfig = PipelineConfig(), stream=sys.stderr) -> dict:
-    """Run the demo and write its outputs into ``out``; returns the summary dict (also summary.json)."""
+             occluders: bool = True, config: PipelineConfig = PipelineConfig(), stream=sys.stderr,
+             sensor: SensorNoiseConfig | None = None) -> dict:
+    """Run the demo and write its outputs into ``out``; returns the summary dict (also summary.json).
+    sensor: the wrist cameras' noise (``sim.sensor``; None = exact renders)."""
     t_start = time.perf_counter()
 
     def say(msg):
@@ -112,7 +116,7 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
     ts = task.build(cfg)
     state = task.randomise(seed, cfg)
     calib = noise.sample_calibration(jax.random.PRNGKey(seed))
-    renderer = SceneRenderer(ts.scene)
+    renderer = SceneRenderer(ts.scene, sensor=sensor)
     checker = motion.CollisionChecker(ts.scene)
     camera = Camera.d405(*CAPTURE)
     say("recording the demonstration view v*_demo")
@@ -129,7 +133,8 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
     px_best = plan.exploration.views[best].key_pixels
     px_reached = plan.reached.key_pixels if plan.reached is not None else None
     summary = {
-        "task": task_name, "seed": seed, "occluders": occluders, "valid": plan.valid, "reason": plan.reason,
+        "task": task_name, "seed": seed, "occluders": occluders,
+        "sensor_noise": None if renderer.sensor is None else dataclasses.asdict(renderer.sensor), "valid": plan.valid, "reason": plan.reason,
         "observer": plan.observer, "actor": plan.actor, "task_observer": state.observer,
         "timings_s": plan.timings, "compute_s": plan.compute_seconds, "exploration_sim_s": plan.exploration_sim_s,
         "heldout_psnr_db": plan.heldout_psnr, "feasible_candidates": None if plan.candidates is None

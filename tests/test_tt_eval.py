@@ -18,6 +18,7 @@ import pytest
 from obact_jax.evaluate import tt
 from obact_jax.evaluate.grid import Cell, EpisodeSpec, add_eval_arguments, episode_seed
 from obact_jax.sim import aloha
+from obact_jax.sim.sensor import SensorNoiseConfig
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks import TaskConfig, get_task
 from obact_jax.sim.tasks.base import EXPLORATION_ARMS, exploration_joints
@@ -134,6 +135,24 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
     assert rec["test_view"] == f"exploration{rec['static_view']}"
     assert EXPLORATION_ARMS[rec["static_view"]] == rec["observer"]
     assert set(rec["times"]) >= {"explore", "roles", "view", "match", "pose", "transfer", "execute"}
+
+
+def test_static_episode_with_d405_sensor_noise(perfect):
+    """The same episode with D405-like camera noise on the demo and on every test capture
+    (``tt_episode(sensor=...)``): the demo is its own recording, and the transfer still holds."""
+    calib, exact_demo = perfect
+    sensor = SensorNoiseConfig.d405()
+    demo = tt.record_tt_demo(TASK, calib, sensor=sensor)
+    assert demo is not exact_demo and tt.record_tt_demo(TASK, calib, sensor=sensor) is demo
+    assert np.array_equal(demo.obs.seg, exact_demo.obs.seg)
+    assert not np.array_equal(demo.obs.rgb, exact_demo.obs.rgb)
+    holes = (exact_demo.obs.depth > 0) & (demo.obs.depth == 0)
+    assert 0.01 < holes.sum() / (exact_demo.obs.depth > 0).sum() < 0.2
+    cell = Cell("tt", "static", False, TASK)
+    rec = tt.tt_episode(EpisodeSpec(cell, 1, episode_seed(0, cell, 1)), calib=calib, sensor=sensor)
+    assert rec["pose_valid"] and rec["num_inliers"] >= 6
+    assert rec["key_point_err_m"] < 0.01, rec["key_point_err_m"]
+    assert rec["success"], rec["failure"]
 
 
 def _args(tmp_path, *extra):

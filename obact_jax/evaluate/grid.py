@@ -247,7 +247,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
     --method tt[,bc]  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
     --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
-    --reassign-actor  --roles location|match  --first-episode F  --shard I/N  --report."""
+    --reassign-actor  --roles location|match  --sensor-noise off|d405  --first-episode F  --shard I/N  --report."""
     parser.add_argument("--method", type=_csv(_paper.METHODS), default=["tt"], help="comma list of tt, bc")
     parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
                         help="comma list of static, av")
@@ -273,6 +273,9 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--roles", choices=("location", "match"), default="location",
                         help="observer choice: 'location' (default; the arm nearer to where registration puts the "
                              "demo view, beyond the paper) or 'match' (the paper's aggregated match score)")
+    parser.add_argument("--sensor-noise", choices=("off", "d405"), default="off",
+                        help="wrist-camera noise: 'off' (default; exact renders) or 'd405' (stereo depth noise "
+                             "growing with distance squared, holes at depth edges, colour noise; sim.sensor)")
     parser.add_argument("--first-episode", type=int, default=0,
                         help="run episodes FIRST..EPISODES-1 of every cell only (seeds unchanged; for splitting a "
                              "grid between machines)")

@@ -44,6 +44,7 @@ from obact_jax.imitation.transfer import relative_object_pose, trajectory_to_cam
 from obact_jax.sim import aloha, motion, noise
 from obact_jax.sim.kinematics import fk_ee, fk_ee_base
 from obact_jax.sim.render import SceneRenderer
+from obact_jax.sim.sensor import SensorNoiseConfig, sensor_preset
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, Trajectory, get_task
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import keyframes_feasible, solve_keyframes
@@ -123,19 +124,23 @@ def _camera_key(camera: Camera) -> tuple:
     return tuple(float(v) for v in (camera.fx, camera.fy, camera.cx, camera.cy)) + (camera.width, camera.height)
 
 
-_TOOLS: dict = {}  # TaskScene (hashed by identity; scenes are cached per task and config) -> renderer, checker
-_DEMOS: dict = {}  # (task, seed, camera, calibration fingerprint) -> TTDemo
+_TOOLS: dict = {}  # (TaskScene (hashed by identity; cached per task and config), sensor) -> renderer, checker
+_DEMOS: dict = {}  # (task, seed, camera, calibration fingerprint, verify, sensor) -> TTDemo
 
 
-def scene_tools(ts: TaskScene) -> tuple[SceneRenderer, motion.CollisionChecker]:
-    """One renderer and collision checker per compiled scene (reused across episodes)."""
-    if ts not in _TOOLS:
-        _TOOLS[ts] = (SceneRenderer(ts.scene), motion.CollisionChecker(ts.scene))
-    return _TOOLS[ts]
+def scene_tools(ts: TaskScene, sensor: SensorNoiseConfig | None = None
+                ) -> tuple[SceneRenderer, motion.CollisionChecker]:
+    """One renderer (with ``sensor``'s camera noise; None = exact) and collision checker per compiled scene
+    (reused across episodes)."""
+    key = (ts, None if sensor is None or sensor.is_off else sensor)
+    if key not in _TOOLS:
+        _TOOLS[key] = (SceneRenderer(ts.scene, sensor=key[1]), motion.CollisionChecker(ts.scene))
+    return _TOOLS[key]
 
 
 def record_tt_demo(task: Task | str, calib: noise.Calibration, *, seed: int = DEMO_SEED,
-                   camera: Camera = DEFAULT_CAMERA, max_tries: int = DEMO_MAX_TRIES, verify: bool = True) -> TTDemo:
+                   camera: Camera = DEFAULT_CAMERA, max_tries: int = DEMO_MAX_TRIES, verify: bool = True,
+                   sensor: SensorNoiseConfig | None = None) -> TTDemo:
     """Record (or return the cached) demonstration of ``task`` for this calibration.
 
     Seeds ``seed, seed + 1, ...`` (no occluders) are tried until the observer reaches v*_demo (IK with the
@@ -150,12 +155,13 @@ def record_tt_demo(task: Task | str, calib: noise.Calibration, *, seed: int = DE
         raise ValueError(f"max_tries must be >= 1, got {max_tries}")
     if isinstance(seed, bool) or int(seed) != seed or seed < 0:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    key = (task.name, int(seed), _camera_key(camera), _calib_fingerprint(calib), bool(verify))
+    sensor = None if sensor is None or sensor.is_off else sensor
+    key = (task.name, int(seed), _camera_key(camera), _calib_fingerprint(calib), bool(verify), sensor)
     if key in _DEMOS:
         return _DEMOS[key]
     cfg = TaskConfig()
     ts = task.build(cfg)
-    renderer, _ = scene_tools(ts)
+    renderer, _ = scene_tools(ts, sensor)
     why = []
     for i in range(max_tries):
         s = int(seed) + i
@@ -257,7 +263,7 @@ def _move_static(task, ts, data, calib, expl, observer, actor, view: int, render
 def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None, occlusion: bool | None = None,
                camera: Camera = DEFAULT_CAMERA, demo: TTDemo | None = None, pipeline_config=None,
                num_hypotheses: int = 256, matcher=None, reassign_actor: bool = False,
-               roles_method: str = "location") -> dict:
+               roles_method: str = "location", sensor: SensorNoiseConfig | None = None) -> dict:
     """One trajectory-transfer rollout for ``spec`` (a ``grid.EpisodeSpec``); returns JSON-able diagnostics.
 
     camera_mode: 'static' or 'av' (default ``spec.cell.camera``); occlusion: default ``spec.cell.occlusion``;
@@ -266,7 +272,8 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
     defaults); reassign_actor: when the transferred keyframes are out of the actor's reach (believed IK) but
     within the observer's, the observer drives home and executes instead (not in the paper, which always
     executes on the actor; off by default); roles_method: ``active.roles.exploration_roles``'s method for
-    both camera modes ("location", the default, or the paper's "match"). Keys of the result: success,
+    both camera modes ("location", the default, or the paper's "match"); sensor: the wrist cameras' noise
+    (``sim.sensor``; None = exact renders), for the demo and the test alike. Keys of the result: success,
     progress, stable, failure, observer, roles_method, roles_by (the method that decided: "match" where no
     exploration view registered to the demo), actor, demo_observer, demo_actor, swapped, roles_valid,
     view_scores, static_view, test_view (which view was used), observer_moved, actor_home, av_valid,
@@ -280,7 +287,8 @@ def tt_episode(spec, *, calib: noise.Calibration, camera_mode: str | None = None
     """
     rec, job = _tt_prepare(spec, calib=calib, camera_mode=camera_mode, occlusion=occlusion, camera=camera,
                            demo=demo, pipeline_config=pipeline_config, num_hypotheses=num_hypotheses,
-                           matcher=matcher, reassign_actor=reassign_actor, roles_method=roles_method)
+                           matcher=matcher, reassign_actor=reassign_actor, roles_method=roles_method,
+                           sensor=sensor)
     if job is None:
         return rec
     t0 = time.perf_counter()
@@ -307,7 +315,8 @@ def tt_episodes(specs, *, nthread: int | None = None, **kwargs) -> list[dict]:
 def _tt_prepare(spec, *, calib: noise.Calibration, camera_mode: str | None = None, occlusion: bool | None = None,
                camera: Camera = DEFAULT_CAMERA, demo: TTDemo | None = None, pipeline_config=None,
                num_hypotheses: int = 256, matcher=None, reassign_actor: bool = False,
-               roles_method: str = "location") -> tuple[dict, ExecutionJob | None]:
+               roles_method: str = "location", sensor: SensorNoiseConfig | None = None
+               ) -> tuple[dict, ExecutionJob | None]:
     """``tt_episode`` up to the execution: (the record so far, the execution job), or (the finished record,
     None) when the episode ended before it (no roles, no pose)."""
     t_all = time.perf_counter()
@@ -323,14 +332,14 @@ def _tt_prepare(spec, *, calib: noise.Calibration, camera_mode: str | None = Non
         raise ValueError(f"camera_mode must be 'static' or 'av', got {mode!r}")
     task = get_task(cell.task)
     t0 = time.perf_counter()
-    demo = record_tt_demo(task, calib, camera=camera) if demo is None else demo
+    demo = record_tt_demo(task, calib, camera=camera, sensor=sensor) if demo is None else demo
     clock("demo", t0)
     if demo.task != task.name:
         raise ValueError(f"demo is of task {demo.task!r}, the episode's task is {task.name!r}")
     matcher = SiftMatcher() if matcher is None else matcher
     cfg = TaskConfig(occluders=occ)
     ts = task.build(cfg)
-    renderer, checker = scene_tools(ts)
+    renderer, checker = scene_tools(ts, sensor)
     t0 = time.perf_counter()
     state = task.randomise(spec.seed, cfg)
     data = task.reset(ts, state)
@@ -475,7 +484,8 @@ def run_eval(args: argparse.Namespace) -> int:
     One calibration per run, seeded from ``--seed``, shared by every demo and test episode (one robot).
     Optional attributes read from ``args`` when present: ``perfect_calibration`` (bool),
     ``pipeline_config`` (an ``active.pipeline.PipelineConfig`` for the AV cells), ``reassign_actor``
-    (bool, see ``tt_episode``), ``roles`` ("location" or "match", see ``tt_episode``'s roles_method).
+    (bool, see ``tt_episode``), ``roles`` ("location" or "match", see ``tt_episode``'s roles_method),
+    ``sensor_noise`` ("off" or "d405", ``sim.sensor.sensor_preset``, seeded by ``--seed``).
     ``--batch-size`` > 1 runs batches of one cell through ``tt_episodes`` (the same records; the physics of
     a batch in one rollout), 1 one episode at a time.
     """
@@ -488,8 +498,10 @@ def run_eval(args: argparse.Namespace) -> int:
     pipeline_config = getattr(args, "pipeline_config", None)
     reassign = bool(getattr(args, "reassign_actor", False))
     roles_method = str(getattr(args, "roles", "location"))
+    sensor = sensor_preset(str(getattr(args, "sensor_noise", "off")), seed=int(args.seed))
 
-    kw = dict(calib=calib, pipeline_config=pipeline_config, reassign_actor=reassign, roles_method=roles_method)
+    kw = dict(calib=calib, pipeline_config=pipeline_config, reassign_actor=reassign, roles_method=roles_method,
+              sensor=sensor)
 
     def episode_fn(spec):
         return tt_episode(spec, **kw)

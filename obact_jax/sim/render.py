@@ -6,7 +6,8 @@ by writing its OpenCV pose and pinhole intrinsics straight into MuJoCo's GL came
 up and the near-plane frustum), so off-centre principal points and any pose work the same way.
 
 Depth is z-depth (distance along the optical axis) in metres, float32; pixels that see nothing get 0
-(the library's "no reading").  Shadows and multisampling are off (DESIGN.md section 6).
+(the library's "no reading").  Shadows and multisampling are off (DESIGN.md section 6).  A renderer made
+with ``sensor=`` (``sim.sensor``) reports what that sensor would: noisy depth with holes, noisy colour.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from obact_jax.geometry.camera import Camera, cv_pose_to_gl, gl_pose_to_cv  # no
 from obact_jax.geometry.se3 import SE3  # noqa: E402
 from obact_jax.sim import aloha  # noqa: E402
 from obact_jax.sim.aloha import AlohaScene  # noqa: E402
+from obact_jax.sim.sensor import SensorNoiseConfig, apply_sensor_noise  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,10 +80,17 @@ def _validate_size(width, height) -> None:
 class SceneRenderer:
     """Renders an ``AlohaScene`` headless.  Holds GL contexts (one per image size) and a scratch MjData;
     not thread-safe.  Use as a context manager or call ``close()``.
+
+    sensor: the cameras' noise (``SensorNoiseConfig``); None or ``off()`` renders exact images.  The noise
+    of a render is seeded by the camera, the image size and the physics state, so rendering the same state
+    twice gives the same image.
     """
 
-    def __init__(self, scene: AlohaScene):
+    def __init__(self, scene: AlohaScene, sensor: SensorNoiseConfig | None = None):
+        if sensor is not None and not isinstance(sensor, SensorNoiseConfig):
+            raise ValueError(f"sensor must be a SensorNoiseConfig or None, got {type(sensor).__name__}")
         self.scene = scene
+        self.sensor = None if sensor is None or sensor.is_off else sensor
         self._data = mujoco.MjData(scene.model)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._option = mujoco.MjvOption()
@@ -206,6 +215,11 @@ class SceneRenderer:
             is_geom = hit & (seg_raw[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM))
             ids = np.where(is_geom, seg_raw[..., 0], 0)
             out_seg = np.where(is_geom, self.scene.geom_label[ids], 0).astype(np.int32)
+        if self.sensor is not None and (rgb or depth):
+            key = (camera.encode() if isinstance(camera, str) else np.asarray(T_world_cam.wxyz_xyz).tobytes())
+            key += np.asarray([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, w, h], np.float32).tobytes()
+            key += np.asarray(d.qpos, np.float64).tobytes()
+            out_rgb, out_depth = apply_sensor_noise(self.sensor, out_rgb, out_depth, key)
 
         T_base_cam = {}
         for a in aloha.ARMS:
