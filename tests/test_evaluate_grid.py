@@ -188,12 +188,36 @@ def test_eval_main_tiny_grid_writes_all_outputs(tmp_path, capsys):
     args = _parse(["--tasks", "pick_mug", "--episodes", "3", "--out", str(out), "--no-progress"])
     assert eval_main(args, fake_episode) == 0
     names = sorted(os.listdir(out))
-    assert names == ["episodes.jsonl", "success.png", "summary.json", "table.md"]
+    assert names == ["episodes.jsonl", "run.json", "success.png", "summary.json", "table.md"]
     assert len(open(out / "episodes.jsonl").read().splitlines()) == 2 * 2 * 3
     summary = json.load(open(out / "summary.json"))
     assert sum(c["episodes"] for c in summary["cells"]) == 12
     assert "| TT AV |" in open(out / "table.md").read()
     assert "TT AV" in capsys.readouterr().out
+
+
+def test_rerun_with_other_settings_is_refused_and_the_same_settings_resume(tmp_path):
+    out = tmp_path / "eval"
+    base = ["--tasks", "pick_mug", "--episodes", "2", "--out", str(out), "--no-progress", "--camera", "av"]
+    eval_main(_parse(base), fake_episode)
+    lines = open(out / "episodes.jsonl").read().splitlines()
+    assert json.load(open(out / "run.json"))["sensor_noise"] == "off"
+    for extra, name in ((["--sensor-noise", "d405"], "sensor_noise"), (["--roles", "match"], "roles"),
+                        (["--unpaired"], "paired"), (["--reassign-actor"], "reassign_actor")):
+        with pytest.raises(ValueError, match=name):
+            eval_main(_parse(base + extra), lambda s: pytest.fail("ran an episode under other settings"))
+    assert open(out / "episodes.jsonl").read().splitlines() == lines, "nothing appended"
+    # the same settings with more episodes extend the store
+    eval_main(_parse(base[:3] + ["3"] + base[4:]), fake_episode)
+    assert len(open(out / "episodes.jsonl").read().splitlines()) == len(lines) + 2
+    # a store from before run.json is adopted, with a warning
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    (legacy / "episodes.jsonl").write_text(open(out / "episodes.jsonl").read())
+    with pytest.warns(RuntimeWarning, match="no run.json"):
+        eval_main(_parse(["--tasks", "pick_mug", "--episodes", "3", "--out", str(legacy), "--no-progress",
+                          "--camera", "av"]), lambda s: pytest.fail("resumed episodes rerun"))
+    assert (legacy / "run.json").exists()
 
 
 def test_report_writes_tables_from_a_partial_store_without_running(tmp_path):

@@ -16,6 +16,7 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from typing import Callable, Iterable, Mapping, Sequence
 
 from obact_jax.evaluate import paper as _paper
@@ -300,6 +301,39 @@ def _shard(text: str) -> tuple[int, int]:
 
 OUTPUT_FILES = {"episodes": "episodes.jsonl", "table": "table.md", "chart": "success.png",
                 "summary": "summary.json"}
+RUN_FILE = "run.json"
+# Options that change what an episode does (not which episodes run), with their defaults; a store's
+# episodes are only resumed under the same values.
+RUN_SETTINGS = {"seed": 0, "paired": True, "perfect_calibration": False, "reassign_actor": False,
+                "roles": "location", "sensor_noise": "off", "pipeline_config": "None"}
+
+
+def run_settings(args: argparse.Namespace) -> dict:
+    """The ``RUN_SETTINGS`` of parsed ``obact eval`` options (``pipeline_config`` as its repr)."""
+    got = {"seed": int(args.seed), "paired": not getattr(args, "unpaired", False),
+           "pipeline_config": repr(getattr(args, "pipeline_config", None))}
+    for k in ("perfect_calibration", "reassign_actor", "roles", "sensor_noise"):
+        got[k] = type(RUN_SETTINGS[k])(getattr(args, k, RUN_SETTINGS[k]))
+    return got
+
+
+def check_run_settings(out: str, settings: Mapping, store: EpisodeStore) -> None:
+    """Refuse to add episodes to ``out`` under settings other than those its episodes ran with
+    (``out``/run.json, written on the first run); a store from before run.json existed is adopted."""
+    path = os.path.join(out, RUN_FILE)
+    if os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        diff = [k for k in RUN_SETTINGS if old.get(k, RUN_SETTINGS[k]) != settings[k]]
+        if diff:
+            said = "; ".join(f"{k}: {old.get(k, RUN_SETTINGS[k])!r} there, {settings[k]!r} now" for k in diff)
+            raise ValueError(f"--out {out} holds episodes run with other settings ({said}): use another --out, "
+                             f"or the same settings to resume")
+        return
+    if len(store):
+        warnings.warn(f"{out} has episodes but no {RUN_FILE}: assuming they ran with the current settings",
+                      RuntimeWarning, stacklevel=3)
+    atomic_write_bytes(path, (json.dumps(dict(settings), indent=1) + "\n").encode())
 
 
 def eval_main(args: argparse.Namespace, episode_fn: Callable[[EpisodeSpec], Mapping] | None = None, *,
@@ -308,7 +342,9 @@ def eval_main(args: argparse.Namespace, episode_fn: Callable[[EpisodeSpec], Mapp
 
     Writes into ``args.out``: episodes.jsonl (every episode, appended as it finishes; a rerun resumes),
     table.md (Table I shape, Wilson 95 % intervals, paper values), success.png (grouped bar chart) and
-    summary.json (per-cell successes, episodes, rate, Wilson interval); the last three atomically.
+    summary.json (per-cell successes, episodes, rate, Wilson interval); the last three atomically; and
+    run.json, the settings the episodes run with (``RUN_SETTINGS``): a rerun with other settings into the
+    same folder raises instead of mixing episodes of two setups.
     """
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
@@ -327,6 +363,7 @@ def eval_main(args: argparse.Namespace, episode_fn: Callable[[EpisodeSpec], Mapp
         if not recs:
             raise ValueError(f"--report: {store.path} holds no episode of this grid")
     else:
+        check_run_settings(out, run_settings(args), store)
         recs = run_grid(episode_fn, cells, args.episodes, args.seed, store, progress=not args.no_progress,
                         batch_episode_fn=batch_episode_fn, batch_size=args.batch_size, paired=not args.unpaired,
                         shard=tuple(getattr(args, "shard", (0, 1))),
@@ -360,5 +397,6 @@ def write_outputs(out: str | os.PathLike, records: Sequence[Mapping], *, methods
     return text
 
 
-__all__ = ["Cell", "EpisodeSpec", "OCCLUSION_NAMES", "OUTPUT_FILES", "REQUIRED_FIELDS", "add_eval_arguments",
-           "episode_seed", "episode_specs", "eval_main", "expand_grid", "run_grid", "write_outputs"]
+__all__ = ["Cell", "EpisodeSpec", "OCCLUSION_NAMES", "OUTPUT_FILES", "REQUIRED_FIELDS", "RUN_FILE", "RUN_SETTINGS",
+           "add_eval_arguments", "check_run_settings", "episode_seed", "episode_specs", "eval_main", "expand_grid",
+           "run_grid", "run_settings", "write_outputs"]
