@@ -1,4 +1,5 @@
-"""Simulator throughput: env-steps/s (CPU MuJoCo via mujoco.rollout vs MJX), render fps, IK solves/s.
+"""Simulator throughput: env-steps/s (CPU MuJoCo via mujoco.rollout vs MJX), render fps (exact and with the
+D405 sensor model), IK solves/s.
 
     .venv/bin/python benchmarks/bench_sim.py [--batches 1 16 64 256] [--skip-mjx]
 
@@ -26,6 +27,7 @@ from obact_jax.sim import aloha, ik  # noqa: E402
 from obact_jax.sim import kinematics as K  # noqa: E402
 from obact_jax.sim.batch import AlohaEnv, ResetConfig  # noqa: E402
 from obact_jax.sim.render import SceneRenderer  # noqa: E402
+from obact_jax.sim.sensor import SensorNoiseConfig  # noqa: E402
 
 HOME_ACTION = np.concatenate([aloha.HOME_JOINTS, [1.0]] * 2)
 
@@ -55,18 +57,25 @@ def bench_stepping(bench: Bench, scene, batches, skip_mjx: bool) -> dict:
 
 
 def bench_render(bench: Bench, scene) -> dict:
+    """Render rates, and the cost of the D405 sensor model (``sim.sensor``) on a full capture beside it."""
     summary = {}
-    with SceneRenderer(scene) as r:
+    with SceneRenderer(scene) as r, SceneRenderer(scene, sensor=SensorNoiseConfig.d405()) as rn:
         q = scene.home_qpos()
         for w, h in ((128, 128), (320, 240)):
             rgb = lambda: r.render(q, "left/wrist", width=w, height=h, depth=False, seg=False)
             full = lambda: r.render(q, "left/wrist", width=w, height=h)
+            noisy = lambda: rn.render(q, "left/wrist", width=w, height=h)
             t1 = time_fn(rgb, repeats=20, min_time_s=1.0)
             t2 = time_fn(full, repeats=20, min_time_s=1.0)
+            t3 = time_fn(noisy, repeats=20, min_time_s=1.0)
             bench.add("render_rgb", t1, size=f"{w}x{h}", fps=round(1 / t1.median_s, 1))
             bench.add("render_rgb_depth_seg", t2, size=f"{w}x{h}", fps=round(1 / t2.median_s, 1))
+            bench.add("render_rgb_depth_seg_d405", t3, size=f"{w}x{h}", fps=round(1 / t3.median_s, 1))
+            bench.ratio("render_rgb_depth_seg_d405", "render_rgb_depth_seg", label="cost of the D405 sensor model",
+                        size=f"{w}x{h}")
             summary[f"rgb/{w}x{h}"] = 1 / t1.median_s
             summary[f"rgb_depth_seg/{w}x{h}"] = 1 / t2.median_s
+            summary[f"rgb_depth_seg_d405/{w}x{h}"] = 1 / t3.median_s
     return summary
 
 

@@ -88,7 +88,7 @@ def sensor_preset(name: str, seed: int = 0) -> SensorNoiseConfig:
 def depth_edges(depth: np.ndarray, jump_m: float) -> np.ndarray:
     """(H, W) bool: pixels with a valid 4-neighbour whose depth differs by more than ``jump_m``, or a
     valid pixel next to one with no reading (both sides of every edge)."""
-    d = np.asarray(depth, np.float64)
+    d = np.asarray(depth, np.float32)
     out = np.zeros(d.shape, bool)
     for ax in (0, 1):
         a = np.take(d, np.arange(d.shape[ax] - 1), axis=ax)
@@ -127,18 +127,18 @@ def apply_sensor_noise(config: SensorNoiseConfig, rgb: np.ndarray | None, depth:
     out_rgb = out_depth = None
     if depth is not None:
         rng = np.random.default_rng([config.seed, h, 0])
-        d = depth.astype(np.float64)
+        d = depth.astype(np.float32)
         valid = np.isfinite(d) & (d > 0)
-        d = np.where(valid, d, 0.0)
-        noisy = d + rng.standard_normal(d.shape) * config.depth_sigma(d)
-        drop = rng.random(d.shape) < config.random_dropout
+        d = np.where(valid, d, np.float32(0.0))
+        noisy = d + rng.standard_normal(d.shape, dtype=np.float32) * config.depth_sigma(d).astype(np.float32)
+        drop = rng.random(d.shape, dtype=np.float32) < config.random_dropout
         if config.edge_dropout > 0:
-            drop |= depth_edges(d, config.edge_jump_m) & (rng.random(d.shape) < config.edge_dropout)
+            drop |= depth_edges(d, config.edge_jump_m) & (rng.random(d.shape, dtype=np.float32) < config.edge_dropout)
         # a reading is never <= 0 (that means "none"): noise that large (only many metres away) is clamped
         keep = valid & ~drop
         out_depth = np.where(keep, np.maximum(noisy, 1e-4), 0.0).astype(depth.dtype)
     if rgb is not None:
         rng = np.random.default_rng([config.seed, h, 1])
-        noisy = rgb.astype(np.float64) + rng.standard_normal(rgb.shape) * config.rgb_sigma
+        noisy = rgb.astype(np.float32) + rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(config.rgb_sigma)
         out_rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
     return out_rgb, out_depth
