@@ -89,6 +89,35 @@ def test_fit_lowers_the_loss_and_aligns_to_the_robot_frame(views):
     assert float(psnr(fitted.rgb, imgs[1])) > float(psnr(init.rgb, imgs[1])) + 1.0
 
 
+def test_masked_pixels_lift_nothing_and_do_not_pull_the_fit(views):
+    """A transient thing in one view (a red square 10 cm in front of the floor, like an arm passing through)
+    is left out by ``masks``: no Gaussian is lifted from it and the fit renders the floor behind it."""
+    cam, T, imgs, deps = views
+    imgs, deps = np.array(imgs), np.array(deps)
+    clean = imgs[0].copy()
+    sq = (slice(10, 22), slice(16, 30))
+    imgs[0][sq] = (1.0, 0.0, 0.0)
+    deps[0][sq] -= 0.1
+    masks = np.ones(deps.shape, bool)
+    masks[0][sq] = False
+    config = FitConfig(num_gaussians=1200, steps=25, tile_capacity=2048)
+    # lifted floor pixels lie within 3.5 cm of z = 0 (blended depth at the disc edges); the square at ~7 cm
+    above = lambda res: int(np.sum(np.asarray(res.gaussians.means)[:, 2] > 0.05))  # noqa: E731
+    unmasked = fit_gaussians(jax.random.key(0), imgs, deps, T, cam, config=config)
+    assert above(unmasked) > 20, "the control: without masks the square is lifted"
+    res = fit_gaussians(jax.random.key(0), imgs, deps, T, cam, config=config, masks=masks)
+    assert bool(res.valid) and above(res) == 0
+    out = render(res.gaussians, cam, T[0].inverse(), tile_capacity=2048)
+    ctrl = render(unmasked.gaussians, cam, T[0].inverse(), tile_capacity=2048)
+    m = jnp.asarray(~masks[0])
+    p_masked, p_ctrl = float(psnr(out.rgb, clean, m)), float(psnr(ctrl.rgb, clean, m))
+    # measured: 17.8 dB masked, 7.3 dB unmasked (red)
+    assert p_masked > 15.0 and p_masked > p_ctrl + 5.0, (p_masked, p_ctrl)
+    assert float(jnp.mean(out.rgb[sq][..., 0] - out.rgb[sq][..., 1])) < 0.2, "no red where the square was"
+    with pytest.raises(ValueError, match="masks"):
+        fit_gaussians(jax.random.key(0), imgs, deps, T, cam, config=config, masks=masks[:2])
+
+
 def test_align_to_robot_recovers_a_similarity_and_flags_collinear(x64):
     rng = np.random.default_rng(3)
     s = Sim3.from_scale_rotation_translation(1.3, SO3.exp(jnp.asarray(rng.normal(size=3))), rng.normal(size=3))
@@ -143,5 +172,16 @@ def test_align_heldout_pose_recovers_a_perturbed_view_with_the_scene_frozen():
     p0 = float(heldout_psnr(fit, cam, img, T_noisy, tile_capacity=TILE_CAPACITY))
     p1 = float(heldout_psnr(fit, cam, img, T_al, tile_capacity=TILE_CAPACITY))
     assert p1 > p0 + 5.0 and np.isfinite(p1)
+    # a thing the scene does not hold (an arm passing in front) covers a quarter of the image: left out by
+    # ``mask``, the alignment still lands on the truth
+    bad_img, bad_dep = img.copy(), dep.copy()
+    bad_img[:32, :32], bad_dep[:32, :32] = (0.05, 0.05, 0.05), 0.1
+    keep = np.ones(dep.shape, bool)
+    keep[:32, :32] = False
+    T_m, _ = align_heldout_pose(fit, cam, bad_img, bad_dep, T_noisy, steps=80, learning_rate=1e-3,
+                                tile_capacity=TILE_CAPACITY, mask=keep)
+    assert err(T_m) < 0.003, err(T_m)
     with pytest.raises(ValueError, match="depth"):
         align_heldout_pose(fit, cam, img, dep[:10], T_noisy)
+    with pytest.raises(ValueError, match="mask"):
+        align_heldout_pose(fit, cam, img, dep, T_noisy, mask=keep[:10])

@@ -205,18 +205,21 @@ def _quat_z_to(n: Array) -> Array:
     return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def _view_loss(g: Gaussians, camera: Camera, T_world_cam: SE3, image, depth, config: FitConfig):
+def _view_loss(g: Gaussians, camera: Camera, T_world_cam: SE3, image, depth, mask, config: FitConfig):
     out = render(g, camera, T_world_cam.inverse(), background=jnp.asarray(config.background, jnp.float32),
                  tile_capacity=config.tile_capacity)
     rgb = out.rgb
-    photo = (1 - config.lambda_dssim) * l1(rgb, image) + config.lambda_dssim * (1 - ssim(rgb, image))
+    # masked-out pixels (e.g. a robot arm, which moves between views) take the render's own value, so the
+    # SSIM windows around them see no foreign colour, and weigh nothing
+    target = jnp.where(mask[..., None], image, jax.lax.stop_gradient(rgb))
+    photo = (1 - config.lambda_dssim) * l1(rgb, target, mask) + config.lambda_dssim * (1 - ssim(rgb, target, mask))
     has_depth = jnp.isfinite(depth) & (depth > 0) & (out.alpha > 0.5)
     d_loss = l1(out.depth, jnp.where(has_depth, depth, 0.0), has_depth)
     return photo + config.lambda_depth * d_loss, out.num_overflow
 
 
 @partial(jax.jit, static_argnames=("config",))
-def _fit(g0: Gaussians, images, depths, T_reported: SE3, camera: Camera, config: FitConfig):
+def _fit(g0: Gaussians, images, depths, masks, T_reported: SE3, camera: Camera, config: FitConfig):
     v = images.shape[0]
     params = {"g": g0, "delta": jnp.zeros((v, 6), jnp.float32)}
     lr = dict(means=config.lr_means, log_scales=config.lr_log_scales, quats=config.lr_quats,
@@ -232,8 +235,8 @@ def _fit(g0: Gaussians, images, depths, T_reported: SE3, camera: Camera, config:
         T = T_reported @ SE3.exp(p["delta"] * pose_mask)
         # lax.map, not vmap, on the CPU: vmap turns the compositor's per-tile early exit into
         # computing every chunk (measured 2.4 s vs ~0.5 s per step for 3 views of 96 x 72)
-        per_view = lambda args: _view_loss(p["g"], args[3], args[0], args[1], args[2], config)  # noqa: E731
-        views = (T, images, depths, camera)
+        per_view = lambda args: _view_loss(p["g"], args[3], args[0], args[1], args[2], args[4], config)  # noqa: E731
+        views = (T, images, depths, camera, masks)
         if jax.default_backend() == "cpu":
             losses, overflow = jax.lax.map(per_view, views)
         else:
@@ -301,6 +304,7 @@ def fit_gaussians(
     config: FitConfig = FitConfig(),
     *,
     T_world_cam_reported: SE3 | None = None,
+    masks: Array | None = None,
 ) -> FitResult:
     """Reconstruct a scene from V (typically 3) RGB-D views.
 
@@ -308,7 +312,9 @@ def fit_gaussians(
     poses in the robot frame to place the Gaussians with: the reported (noisy) ones, or ones corrected
     before, e.g. by ``geometry.register_views``; then pass the reported ones as ``T_world_cam_reported``.
     camera: one Camera for every view, or a batch with (V,) leaves (e.g. a crop window per view,
-    ``Camera.crop``); labels: optional (V, H, W, C) channels.
+    ``Camera.crop``); labels: optional (V, H, W, C) channels; masks: optional (V, H, W) bool, True where a
+    pixel shows the static scene: pixels outside (e.g. the robot's arms, which move between the views)
+    lift no Gaussian and weigh nothing in the loss or the alignment.
 
     When the poses differ from the reported ones (corrected before, or ``config.refine_poses``), the
     reconstruction frame is aligned to the reported poses (the paper's "Frame Alignment"), rigidly (metric
@@ -326,10 +332,16 @@ def fit_gaussians(
         check_finite("T_world_cam_reported", T_world_cam_reported.wxyz_xyz)
     imgs = _as_float_image(images)
     depths = jnp.asarray(depths, jnp.float32)
+    if masks is None:
+        masks = jnp.ones(depths.shape, bool)
+    else:
+        check_shape("masks", masks, depths.shape)
+        masks = jnp.asarray(masks, bool)
+        depths = jnp.where(masks, depths, 0.0)
     g0 = init_from_rgbd(key, imgs, depths, T_world_cam, camera, labels, num_gaussians=config.num_gaussians,
                         init_opacity=config.init_opacity, scale_factor=config.scale_factor,
                         surfels=config.surfels)
-    g, T_refined, losses, overflow = _fit(g0, imgs, depths, T_world_cam, batch_cameras(camera, v), config)
+    g, T_refined, losses, overflow = _fit(g0, imgs, depths, masks, T_world_cam, batch_cameras(camera, v), config)
     reported = T_world_cam if T_world_cam_reported is None else T_world_cam_reported
     if not (config.refine_poses or T_world_cam_reported is not None):
         # the poses were not moved: the reconstruction frame is the robot frame, exactly (any V)
@@ -349,14 +361,14 @@ def render_in_robot_frame(result: FitResult, camera: Camera, T_robot_cam: SE3, *
 
 
 @partial(jax.jit, static_argnames=("steps", "tile_capacity"))
-def _align_view(g: Gaussians, camera: Camera, image, depth, T_recon_cam: SE3, background, steps: int, lr,
+def _align_view(g: Gaussians, camera: Camera, image, depth, mask, T_recon_cam: SE3, background, steps: int, lr,
                 lambda_depth, tile_capacity: int):
     opt = optim.adam(lr)
 
     def loss_fn(delta):
         out = render(g, camera, (T_recon_cam @ SE3.exp(delta)).inverse(), background=background,
                      tile_capacity=tile_capacity)
-        drawn = out.alpha > 0.5
+        drawn = (out.alpha > 0.5) & mask
         has_d = drawn & jnp.isfinite(depth) & (depth > 0)
         return l1(out.rgb, image, drawn) + lambda_depth * l1(out.depth, jnp.where(has_d, depth, 0.0), has_d)
 
@@ -373,12 +385,14 @@ def _align_view(g: Gaussians, camera: Camera, image, depth, T_recon_cam: SE3, ba
 
 def align_heldout_pose(result: FitResult, camera: Camera, image: Array, depth: Array, T_robot_cam: SE3, *,
                        steps: int = 60, learning_rate: float = 5e-4, lambda_depth: float = 1.0,
-                       background=(0.0, 0.0, 0.0), tile_capacity: int = 256) -> tuple[SE3, Array]:
+                       background=(0.0, 0.0, 0.0), tile_capacity: int = 256,
+                       mask: Array | None = None) -> tuple[SE3, Array]:
     """Test-time pose alignment of a held-out view with the Gaussians frozen (the usual protocol of sparse-view
     novel-view evaluation with noisy poses, e.g. InstantSplat's): Adam on the SE(3) tangent of the view,
     masked L1 + depth L1 where the scene is drawn.
 
-    image: (H, W, 3); depth: (H, W) metres (0 = none); T_robot_cam: SE3 () the reported pose (robot frame).
+    image: (H, W, 3); depth: (H, W) metres (0 = none); T_robot_cam: SE3 () the reported pose (robot frame);
+    mask: optional (H, W) bool, the pixels to align on (e.g. not the robot's arms; default all).
     Returns the aligned pose (robot frame) and the loss per step (steps,).  Every reported pose carries the
     calibration error of its arm, so without this a held-out PSNR on textured surfaces mostly measures the
     misregistration between the two arms, not the reconstruction.
@@ -389,8 +403,10 @@ def align_heldout_pose(result: FitResult, camera: Camera, image: Array, depth: A
     check_shape("depth", dep, (camera.height, camera.width))
     if steps < 1 or not learning_rate > 0:
         raise ValueError(f"steps must be >= 1 and learning_rate > 0, got {steps}, {learning_rate}")
+    m = jnp.ones(dep.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    check_shape("mask", m, dep.shape)
     T_recon_cam = result.T_robot_recon.inverse().transform_pose(T_robot_cam)
-    T_al, losses = _align_view(result.gaussians, camera, img, dep, T_recon_cam, jnp.asarray(background, jnp.float32),
+    T_al, losses = _align_view(result.gaussians, camera, img, dep, m, T_recon_cam, jnp.asarray(background, jnp.float32),
                                int(steps), jnp.float32(learning_rate), jnp.float32(lambda_depth), int(tile_capacity))
     return result.T_robot_recon.transform_pose(T_al), losses
 
