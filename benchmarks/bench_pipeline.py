@@ -15,9 +15,10 @@ medians are over the rest.  Measured besides time, from the simulator's truth:
 - roles: whether the observer is the arm whose exploration cameras are nearer to v*_demo;
 - scenes are seeds whose v*_demo the observer can reach (the demonstration is captured there); the
   seeds passed over are listed (``skipped_seeds_demo_unreachable``);
-- held-out PSNR at the actor's view nearest the observer: at its reported pose, and after test-time pose
-  alignment with the Gaussians frozen (``splat.fit.align_heldout_pose``; not part of the timed stages); each
-  also on the surface the fit's views saw (``heldout_psnrs``);
+- held-out PSNR at the actor's view nearest the observer (``active.pipeline.heldout_metrics``, the arms'
+  pixels left out): at its reported pose, and after test-time pose alignment with the Gaussians frozen (the
+  plan's ``heldout_psnr``; not part of the timed stages); each also on the surface the fit's views saw
+  (``heldout_psnrs``);
 - the observer views' poses relative to the first, reported vs as fitted (``PipelineConfig.register_views``):
   rate of scenes where every fitted view is nearer the truth, and the median errors.
 Every scene's record is kept in the JSON (``scenes``).
@@ -40,7 +41,8 @@ import numpy as np  # noqa: E402
 from harness import RESULTS_DIR, Bench, Timing, write_json  # noqa: E402
 
 from obact_jax.active import robot  # noqa: E402
-from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, object_window, plan_view  # noqa: E402
+from obact_jax.active.pipeline import (  # noqa: E402
+    PAPER_TABLE_III, STAGES, PipelineConfig, object_window, plan_view, static_mask)
 from obact_jax.demo import CAPTURE, record_demo_view  # noqa: E402
 from obact_jax.geometry import Camera  # noqa: E402
 from obact_jax.sim import motion, noise  # noqa: E402
@@ -49,7 +51,7 @@ from obact_jax.sim.sensor import sensor_preset  # noqa: E402
 from obact_jax.sim.tasks import get_task  # noqa: E402
 from obact_jax.evaluate.views import demo_view_error, fit_pose_errors, nearer_arm, observed_surface_mask  # noqa: E402
 from obact_jax.sim.tasks.base import TaskConfig  # noqa: E402
-from obact_jax.splat.fit import align_heldout_pose, heldout_psnr, render_in_robot_frame  # noqa: E402
+from obact_jax.splat.fit import heldout_psnr, render_in_robot_frame  # noqa: E402
 
 
 def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, renderer, checker) -> dict:
@@ -65,7 +67,8 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
            "observer": plan.observer, "nearer_arm": nearer_arm(task, state), "roles_method": plan.roles.method,
            "timings_s": dict(plan.timings),
            "compute_s": plan.compute_seconds, "wall_s": wall, "exploration_sim_s": plan.exploration_sim_s,
-           "heldout_psnr_db": plan.heldout_psnr, "goal_source": plan.goal_source}
+           "heldout_psnr_reported_db": plan.heldout_psnr_reported, "heldout_psnr_aligned_db": plan.heldout_psnr,
+           "goal_source": plan.goal_source}
     if plan.candidates is not None:
         rec["feasible_candidates"] = plan.candidates.num_feasible
     if plan.scores is not None:
@@ -119,14 +122,13 @@ def demo_reachable_seeds(task, config: TaskConfig, n: int, first: int, skipped: 
 
 
 def heldout_psnrs(plan, config: PipelineConfig) -> dict:
-    """Held-out PSNRs (dB) beside the plan's own (reported pose, every covered pixel):
-    - ``heldout_psnr_aligned_db``: after test-time pose alignment (Gaussians frozen), inside the region the
-      scene covers at the aligned pose: the reconstruction without the two arms' calibration mismatch (the
-      ~1 cm between the actor's reported pose and the observer's frame);
-    - ``heldout_psnr_observed_db`` / ``heldout_psnr_aligned_observed_db``: the same two, on the covered pixels
-      whose surface one of the fit's windows saw (``evaluate.views.observed_surface_mask``, true poses): how well
-      the observed surface renders from the new view, apart from surface no view saw;
-    - ``heldout_observed_fraction``: the share of the held-out window that is observed surface."""
+    """Held-out PSNRs (dB) beside the plan's own two (``heldout_metrics``: covered static pixels, at the
+    reported pose and after test-time pose alignment):
+    - ``heldout_psnr_reported_observed_db`` / ``heldout_psnr_aligned_observed_db``: the same two, on the covered
+      pixels whose surface one of the fit's windows saw (``evaluate.views.observed_surface_mask``, true poses):
+      how well the observed surface renders from the new view, apart from surface no view saw;
+    - ``heldout_observed_fraction``: the share of the held-out window that is observed surface.
+    Like the plan's, every region leaves out the arms' pixels where ``config.mask_arms``."""
     v = plan.exploration.views[plan.heldout_view]
     x0, y0 = object_window(v.obj_mask, config.window)
     cam = v.camera.crop(x0, y0, *config.window)
@@ -139,18 +141,16 @@ def heldout_psnrs(plan, config: PipelineConfig) -> dict:
         window_depth = o.depth[oy:oy + config.window[1], ox:ox + config.window[0]]
         seeing.append((window_depth, o.camera.crop(ox, oy, *config.window), o.T_world_cam_true))
     observed = observed_surface_mask(dep, cam, v.T_world_cam_true, seeing)
-    T_rep = robot.to_se3(v.T_world_cam_reported)
-    T_al, _ = align_heldout_pose(plan.fit, cam, img, dep, T_rep, tile_capacity=config.tile_capacity)
+    static = static_mask(v, config)[y0:y0 + config.window[1], x0:x0 + config.window[0]]
     out = {"heldout_observed_fraction": float(observed.mean())}
-    for name, T in (("", T_rep), ("aligned_", T_al)):
-        covered = np.asarray(render_in_robot_frame(plan.fit, cam, T, tile_capacity=config.tile_capacity).alpha) > 0.5
-        if name:
-            out["heldout_psnr_aligned_db"] = float(heldout_psnr(plan.fit, cam, img, T, mask=jax.numpy.asarray(covered),
-                                                                tile_capacity=config.tile_capacity))
-        both = covered & observed
-        out[f"heldout_psnr_{name}observed_db"] = (
-            float(heldout_psnr(plan.fit, cam, img, T, mask=jax.numpy.asarray(both), tile_capacity=config.tile_capacity))
-            if both.any() else float("nan"))
+    for name, T in (("reported", robot.to_se3(v.T_world_cam_reported)),
+                    ("aligned", robot.to_se3(plan.T_world_cam_heldout_aligned))):
+        covered = static & (np.asarray(render_in_robot_frame(plan.fit, cam, T, tile_capacity=config.tile_capacity)
+                                       .alpha) > 0.5)
+        both = jax.numpy.asarray(covered & observed)
+        out[f"heldout_psnr_{name}_observed_db"] = (
+            float(heldout_psnr(plan.fit, cam, img, T, mask=both, tile_capacity=config.tile_capacity))
+            if bool(both.any()) else float("nan"))
     return out
 
 
@@ -201,11 +201,12 @@ def summarise(scenes: list, skipped: list, name: str, meta: dict, out_dir: str) 
             for k in ("reported", "fitted")},
         "refine_lowered_loss_rate": _rate(r["refine_loss_final"] <= r["refine_loss_init"] for r in scenes
                                           if "refine_loss_init" in r),
-        "heldout_psnr_db_median": float(np.nanmedian([r["heldout_psnr_db"] for r in scenes])) if scenes else None,
         **{f"{k}_median": (float(np.nanmedian([r[k] for r in scenes if k in r])) if any(k in r for r in scenes)
                            else None)
-           for k in ("heldout_psnr_aligned_db", "heldout_psnr_observed_db", "heldout_psnr_aligned_observed_db",
-                     "heldout_observed_fraction")},
+           for k in ("heldout_psnr_reported_db", "heldout_psnr_aligned_db", "heldout_psnr_reported_observed_db",
+                     "heldout_psnr_aligned_observed_db", "heldout_observed_fraction")},
+        "heldout_psnr_aligned_at_least_20db_rate": _rate(r["heldout_psnr_aligned_db"] >= 20.0 for r in scenes
+                                                         if r.get("heldout_psnr_aligned_db") is not None),
         "candidate_renders_per_s_median": float(np.median([r["candidate_renders_per_s"] for r in scenes
                                                            if "candidate_renders_per_s" in r] or [np.nan])),
         "paper_over_ours": ratios,
@@ -222,6 +223,8 @@ def main() -> None:
     ap.add_argument("--fast", action="store_true", help="PipelineConfig.fast()")
     ap.add_argument("--roles", choices=("match", "location"), default="location", help="PipelineConfig.roles")
     ap.add_argument("--sensor-noise", choices=("off", "d405"), default="off", help="wrist-camera noise (sim.sensor)")
+    ap.add_argument("--no-mask-arms", action="store_true", help="PipelineConfig.mask_arms=False (the arms' pixels "
+                    "in the fit and in the held-out PSNR)")
     ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="pipeline")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
@@ -229,7 +232,7 @@ def main() -> None:
     args = ap.parse_args()
     os.makedirs(args.out_dir, exist_ok=True)
     config = PipelineConfig.fast() if args.fast else PipelineConfig()
-    config = dataclasses.replace(config, roles=args.roles)
+    config = dataclasses.replace(config, roles=args.roles, mask_arms=not args.no_mask_arms)
     task = get_task(args.task)
     scenes, skipped = [], []
     meta = {"task": args.task, "fast": args.fast, "roles": args.roles, "sensor_noise": args.sensor_noise,

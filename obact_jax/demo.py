@@ -137,7 +137,8 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
         "sensor_noise": None if renderer.sensor is None else dataclasses.asdict(renderer.sensor), "valid": plan.valid, "reason": plan.reason,
         "observer": plan.observer, "actor": plan.actor, "task_observer": state.observer,
         "timings_s": plan.timings, "compute_s": plan.compute_seconds, "exploration_sim_s": plan.exploration_sim_s,
-        "heldout_psnr_db": plan.heldout_psnr, "feasible_candidates": None if plan.candidates is None
+        "heldout_psnr_db": plan.heldout_psnr, "heldout_psnr_reported_db": plan.heldout_psnr_reported,
+        "feasible_candidates": None if plan.candidates is None
         else plan.candidates.num_feasible, "candidates": None if plan.candidates is None else plan.candidates.count,
         "refine_initial_losses": None if plan.refine is None else plan.refine.initial_losses.tolist(),
         "refine_final_losses": None if plan.refine is None else plan.refine.final_losses.tolist(),
@@ -156,5 +157,6 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
     print(f"key-part visibility: best exploration view (#{best}, by match score) {fmt(vis_best)}, "
           f"reached view {fmt(vis_reached)} (best of the observer's three: {fmt(vis_max)}); visible key-part pixels "
           f"(128 x 96) {px_best} -> {px_reached}")
-    print(f"held-out PSNR {plan.heldout_psnr:.1f} dB; outputs in {os.path.abspath(out)}")
+    print(f"held-out PSNR {plan.heldout_psnr:.1f} dB after test-time pose alignment ({plan.heldout_psnr_reported:.1f} dB "
+          f"at the reported pose); outputs in {os.path.abspath(out)}")
     return summary

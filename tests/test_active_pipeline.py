@@ -129,7 +129,10 @@ def test_plan_view_end_to_end_on_pick_mug(mug_plan):
     assert plan.valid, plan.reason
     assert plan.moved and plan.reached is not None
     assert plan.refine.loss <= plan.refine.initial_losses[plan.refine.start] + 1e-6
-    assert np.isfinite(plan.heldout_psnr) and plan.heldout_psnr > 10.0
+    # issue 6's reconstruction criterion, on the actor's view nearest the observer's (a novel view 60 deg from
+    # the nearest training view), the arms' pixels left out; measured 21.6 dB aligned, 21.1 at the reported pose
+    assert plan.heldout_psnr >= 20.0 and np.isfinite(plan.heldout_psnr_reported), plan.heldout_psnr
+    assert plan.heldout_psnr >= plan.heldout_psnr_reported - 0.5  # with perfect calibration there is little to align
     assert np.all(np.isfinite(plan.T_world_cam_goal))
     assert plan.reached.key_visibility > 0.3 and plan.reached.key_pixels > 0
     assert set(plan.timings) >= {"exploration", "roles", "reconstruction", "initialisation", "refinement", "move"}
@@ -180,18 +183,19 @@ def _run_scenes(occluders: bool, n: int):
         plan = plan_view(task, ts, data, calib, demo, renderer=renderer, checker=checker, seed=seed)
         err = (demo_view_error(task, task.object_pose(ts, data), plan.reached.T_world_cam_true)
                if plan.reached is not None else (np.inf, np.inf))
+        best = plan.exploration.views[plan.best_exploration_view()]
         out.append(dict(plan=plan, nearer=nearer_arm(task, state), err=err,
-                        vis_best=plan.exploration.views[plan.best_exploration_view()].key_visibility,
-                        vis_reached=plan.reached.key_visibility if plan.reached is not None else 0.0))
+                        px_best=best.key_pixels, px_reached=plan.reached.key_pixels if plan.reached is not None else 0))
     return out
 
 
 @pytest.mark.slow
 def test_acceptance_occluded_reached_view_shows_more_of_the_key_part():
-    """Issue 6: with occluders, the reached view shows more of the key part than the best exploration
-    view in >= 80 % of 20 scenes; refinement never raises the loss; roles pick the nearer arm >= 90 %."""
+    """Issue 6: with occluders, the reached view shows more of the key part (visible key-part pixels) than the
+    best exploration view in >= 80 % of 20 scenes; refinement never raises the loss; roles pick the nearer arm
+    >= 90 %.  (``bench_pipeline`` measures the same scenes: 20/20 at ee3fd22.)"""
     res = _run_scenes(True, 20)
-    gain = np.mean([r["vis_reached"] > r["vis_best"] for r in res])
+    gain = np.mean([r["px_reached"] > r["px_best"] for r in res])
     roles = np.mean([r["plan"].observer == r["nearer"] for r in res])
     lowered = [r["plan"].refine.loss <= r["plan"].refine.initial_losses[r["plan"].refine.start] + 1e-6
                for r in res if r["plan"].refine is not None]
@@ -204,8 +208,10 @@ def test_acceptance_occluded_reached_view_shows_more_of_the_key_part():
 def test_acceptance_unoccluded_reached_view_near_the_demo_view():
     """Issue 6: without occluders the reached view is within 10 cm / 20 deg of v*_demo in >= 80 % of 20; the
     reconstruction's poses are nearer the truth than the reported ones (relative to the first view: the arm's
-    common offset is unobservable) in every scene."""
+    common offset is unobservable) in every scene; held-out PSNR (``heldout_metrics``) >= 20 dB in >= 80 %."""
     res = _run_scenes(False, 20)
+    psnr = np.array([r["plan"].heldout_psnr for r in res])
+    assert np.mean(psnr >= 20.0) >= 0.8 and np.median(psnr) >= 20.0, np.round(psnr, 1)
     for r in res:
         if len(set(r["plan"].fit_views)) >= 2:
             rep, fitted = fit_pose_errors(r["plan"])

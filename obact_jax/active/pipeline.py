@@ -48,11 +48,12 @@ from obact_jax.active.register import Registration, register_to_demo
 from obact_jax.active.roles import ROLE_METHODS, RoleAssignment, exploration_roles
 from obact_jax.active.score import CandidateScores, score_candidates
 from obact_jax.geometry import SE3, Camera, register_views
-from obact_jax.sim import ik, motion, noise
+from obact_jax.sim import aloha, ik, motion, noise
 from obact_jax.sim.render import SceneRenderer, gripper_mask
 from obact_jax.sim.tasks.base import CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG, Task, TaskScene
 from obact_jax.splat import render
-from obact_jax.splat.fit import FitConfig, FitResult, fit_gaussians, heldout_psnr
+from obact_jax.splat.fit import (FitConfig, FitResult, align_heldout_pose, fit_gaussians, heldout_psnr,
+                                 render_in_robot_frame)
 from obact_jax.vision import SiftMatcher, match_scores
 
 STAGES = ("exploration", "roles", "reconstruction", "centre", "candidates", "initialisation", "refinement", "move")
@@ -81,6 +82,12 @@ class PipelineConfig:
     candidate (beyond the paper).  Render match scores are a weak ranking with the SIFT stand-in: in one
     Insert Coin scene the best candidate was 15 cm / 58 deg from v*_demo with score 2.0, and the candidate
     nearest to it (5 cm / 5 deg) ranked 51st with 0.6.
+    mask_arms: leave the arms' pixels (segmentation) out of the reconstruction and of the held-out PSNR:
+    the arms move between captures (a static-scene fit lifted them as floaters, and the actor's own
+    fingers and the other arm in the held-out image are not scene the fit could know).
+    heldout_align_steps: test-time pose alignment of the held-out view before its PSNR (the protocol of
+    pose-free sparse-view evaluation, e.g. InstantSplat's: the actor's reported pose carries its own
+    calibration error relative to the observer's); 0 = at the reported pose only.
     """
 
     window: tuple[int, int] = (112, 84)
@@ -104,6 +111,8 @@ class PipelineConfig:
     roles: str = "location"
     register_views: bool = True
     start_from_location: bool = False
+    mask_arms: bool = True
+    heldout_align_steps: int = 60
 
     def __post_init__(self):
         w, h = self.window
@@ -111,6 +120,8 @@ class PipelineConfig:
             raise ValueError(f"window must be two ints >= 16, got {self.window}")
         if self.top_k < 1 or self.render_batch < 1 or self.max_features < 8 or self.register_top < 0:
             raise ValueError("top_k and render_batch must be >= 1, max_features >= 8 and register_top >= 0")
+        if not isinstance(self.heldout_align_steps, int) or self.heldout_align_steps < 0:
+            raise ValueError(f"heldout_align_steps must be an int >= 0, got {self.heldout_align_steps!r}")
         if self.roles not in ROLE_METHODS:
             raise ValueError(f"roles must be one of {ROLE_METHODS}, got {self.roles!r}")
 
@@ -132,10 +143,10 @@ class ViewPlan:
 
     valid / reason: whether a view was reached, else why not ('' when valid); observer / actor: arms;
     exploration, roles: stages 1-2; fit: FitResult (None if not reached); fit_views: the exploration
-    indices of its views, in order (a repeated one stands in for a missing view); heldout_psnr: dB on the actor's
-    exploration view nearest the observer's, inside the reconstructed region (alpha > 0.5; nan if none), at its
-    reported pose (``splat.fit.align_heldout_pose`` gives the pose-aligned one); heldout_view: that view's
-    index (-1 if none); centre: (3,) object centre; candidates,
+    indices of its views, in order (a repeated one stands in for a missing view); heldout_psnr /
+    heldout_psnr_reported: dB on the actor's exploration view nearest the observer's, after test-time pose
+    alignment / at its reported pose (``heldout_metrics``; nan if none); heldout_view: that view's index (-1
+    if none); T_world_cam_heldout_aligned: its aligned pose (4, 4); centre: (3,) object centre; candidates,
     scores: stages 5-6; registration: the best candidates registered to the demo (None when off);
     init_source: 'candidate<i>', 'registered<i>' or 'located' (the start of refinement); refine: RefineResult;
     T_world_cam_init / _refined / _goal: the initialisation,
@@ -157,7 +168,9 @@ class ViewPlan:
     fit: FitResult | None = None
     fit_views: tuple = ()
     heldout_psnr: float = float("nan")
+    heldout_psnr_reported: float = float("nan")
     heldout_view: int = -1
+    T_world_cam_heldout_aligned: np.ndarray | None = None
     centre: np.ndarray | None = None
     candidates: Candidates | None = None
     scores: CandidateScores | None = None
@@ -229,26 +242,72 @@ def demo_window(demo: robot.Observation, size: tuple[int, int]):
 
 
 # ---------------------------------------------------------------------------------------------- stages
+def static_mask(obs, config: PipelineConfig) -> np.ndarray:
+    """(H, W) bool: the pixels of ``obs`` (a robot.Observation) that show the static scene: all of them, or
+    with ``config.mask_arms`` all but the arms' (segmentation), which move between captures."""
+    if not config.mask_arms:
+        return np.ones(obs.seg.shape, bool)
+    return ~np.isin(obs.seg, aloha.ARM_LABEL_IDS)
+
+
 def reconstruct(key, views: list, config: PipelineConfig) -> FitResult:
     """Stage 3: the sparse-view fit on object windows of ``views`` (robot.Observations, V >= 1);
-    the object label (channel 0) comes from the segmentation.  With ``config.register_views`` the poses
-    are first made consistent by ICP of the full frames (``geometry.register_views``) and the fit is
-    aligned back to where the reported poses put the observed surface (``FitResult.T_robot_recon``)."""
-    imgs, deps, labs, cams = [], [], [], []
+    the object label (channel 0) comes from the segmentation; with ``config.mask_arms`` the arms' pixels
+    are left out (``static_mask``).  With ``config.register_views`` the poses are first made consistent by
+    ICP of the full frames (``geometry.register_views``) and the fit is aligned back to where the reported
+    poses put the observed surface (``FitResult.T_robot_recon``)."""
+    imgs, deps, labs, cams, masks = [], [], [], [], []
     for v in views:
         x0, y0 = object_window(v.obj_mask, config.window)
         imgs.append(_cut(v.rgb, x0, y0, config.window))
         deps.append(_cut(v.depth, x0, y0, config.window))
         labs.append(_cut(v.obj_mask, x0, y0, config.window).astype(np.float32)[..., None])
         cams.append(v.camera.crop(x0, y0, *config.window))
+        masks.append(_cut(static_mask(v, config), x0, y0, config.window))
     T = robot.to_se3(np.stack([v.T_world_cam_reported for v in views]))
     distinct = len({id(v) for v in views})  # a repeated view stands in for a missing one
     if not config.register_views or distinct < 2:
-        return fit_gaussians(key, np.stack(imgs), np.stack(deps), T, _stack_cameras(cams), np.stack(labs), config.fit)
-    # full frames: an object window alone (table and object) registers less reliably
+        return fit_gaussians(key, np.stack(imgs), np.stack(deps), T, _stack_cameras(cams), np.stack(labs), config.fit,
+                             masks=np.stack(masks))
+    # full frames: an object window alone (table and object) registers less reliably.  The arms stay in: ICP
+    # trims them as outliers, and masking them moved exact poses by up to 5 mm (a different point sample)
     reg = register_views(key, np.stack([v.depth for v in views]), T, _stack_cameras([v.camera for v in views]))
     return fit_gaussians(key, np.stack(imgs), np.stack(deps), reg.T_world_cam, _stack_cameras(cams), np.stack(labs),
-                         config.fit, T_world_cam_reported=T)
+                         config.fit, T_world_cam_reported=T, masks=np.stack(masks))
+
+
+def heldout_metrics(fit: FitResult, exploration: Exploration, observer_views: list, actor: str,
+                    config: PipelineConfig) -> dict:
+    """The reconstruction's held-out PSNR (``ViewPlan.heldout_psnr`` and ``heldout_psnr_reported``) on the
+    actor's exploration view nearest the observer's: a novel view whose object side the observer saw at
+    least partly (60 deg from its nearest one).  Pixels: the static scene the fit could draw (covered,
+    alpha > 0.5, less the arms' pixels with ``config.mask_arms``), inside the object window.  Returns keys
+    heldout_view, heldout_psnr (after ``config.heldout_align_steps`` of test-time pose alignment, the Gaussians
+    frozen; = the reported-pose value when 0), heldout_psnr_reported, T_world_cam_heldout_aligned; {} when
+    the actor saw the object in none of its views."""
+    held = [i for i in exploration.of_arm(actor) if exploration.reached[i] and exploration.views[i].obj_mask.any()]
+    if not held:
+        return {}
+    obs_c = np.stack([exploration.views[i].T_world_cam_reported[:3, 3] for i in observer_views])
+    near = min(held, key=lambda i: np.min(np.linalg.norm(obs_c - exploration.views[i].T_world_cam_reported[:3, 3],
+                                                         axis=1)))
+    v = exploration.views[near]
+    x0, y0 = object_window(v.obj_mask, config.window)
+    cam = v.camera.crop(x0, y0, *config.window)
+    img, static = _cut(v.rgb, x0, y0, config.window), _cut(static_mask(v, config), x0, y0, config.window)
+    T_rep = robot.to_se3(v.T_world_cam_reported)
+    T_al = T_rep
+    if config.heldout_align_steps > 0:
+        T_al, _ = align_heldout_pose(fit, cam, img, _cut(v.depth, x0, y0, config.window), T_rep,
+                                     steps=config.heldout_align_steps, tile_capacity=config.tile_capacity,
+                                     mask=static)
+    out = {"heldout_view": int(near), "T_world_cam_heldout_aligned": robot.to_matrix(T_al)}
+    for key, T in (("heldout_psnr_reported", T_rep), ("heldout_psnr", T_al)):
+        covered = static & (np.asarray(render_in_robot_frame(fit, cam, T, tile_capacity=config.tile_capacity).alpha)
+                            > 0.5)
+        out[key] = (float(heldout_psnr(fit, cam, img, T, mask=jnp.asarray(covered), tile_capacity=config.tile_capacity))
+                    if covered.any() else float("nan"))
+    return out
 
 
 def object_centre(fit: FitResult, min_opacity: float = 0.3):
@@ -356,27 +415,11 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     jax.block_until_ready(fit.losses)
     clock("reconstruction", t0)
     base.update(fit=fit, fit_views=fit_views)
-    psnr = float("nan")
-    held = [i for i in exploration.of_arm(actor) if exploration.reached[i] and exploration.views[i].obj_mask.any()]
-    if held:
-        # the actor's view nearest the observer's (60 deg from its nearest one): a novel view whose
-        # object side the observer saw at least partly
-        obs_c = np.stack([exploration.views[i].T_world_cam_reported[:3, 3] for i in idx])
-        near = min(held, key=lambda i: np.min(np.linalg.norm(obs_c - exploration.views[i].T_world_cam_reported[:3, 3],
-                                                             axis=1)))
-        v = exploration.views[near]
-        x0, y0 = object_window(v.obj_mask, config.window)
-        cam = v.camera.crop(x0, y0, *config.window)
-        out = render(fit.gaussians, cam, _to_recon(fit, v.T_world_cam_reported).inverse(),
-                     tile_capacity=config.tile_capacity)
-        covered = np.asarray(out.alpha) > 0.5
-        if covered.any():
-            psnr = float(heldout_psnr(fit, cam, _cut(v.rgb, x0, y0, config.window),
-                                      robot.to_se3(v.T_world_cam_reported), mask=jnp.asarray(covered),
-                                      tile_capacity=config.tile_capacity))
-        base["heldout_view"] = int(near)
-    base["heldout_psnr"] = psnr
-    if not bool(fit.valid):
+    if bool(fit.valid):
+        t0 = time.perf_counter()
+        base.update(heldout_metrics(fit, exploration, idx, actor, config))
+        timings["heldout_eval"] = time.perf_counter() - t0  # an evaluation, not a stage: not in compute_seconds
+    else:
         return ViewPlan(False, "the reconstruction failed (non-finite loss or ill-posed alignment)", **base)
     # 4. centre
     t0 = time.perf_counter()

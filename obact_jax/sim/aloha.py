@@ -406,6 +406,8 @@ def scene_mjcf(config: SceneConfig = SceneConfig(), objects: Sequence[ObjectSpec
 # Segmentation labels of the robot and table; task objects append their own.
 ROBOT_LABELS: tuple[str, ...] = ("background", "table", "left/arm", "left/gripper", "left/camera",
                                  "right/arm", "right/gripper", "right/camera")
+# Label ids of the two arms' parts in every scene (the robot's labels come first, objects after).
+ARM_LABEL_IDS: tuple[int, ...] = tuple(i for i, name in enumerate(ROBOT_LABELS) if "/" in name)
 
 
 def _geom_robot_label(name: str) -> str:
