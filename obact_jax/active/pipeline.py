@@ -301,6 +301,8 @@ def heldout_metrics(fit: FitResult, exploration: Exploration, observer_views: li
         T_al, _ = align_heldout_pose(fit, cam, img, _cut(v.depth, x0, y0, config.window), T_rep,
                                      steps=config.heldout_align_steps, tile_capacity=config.tile_capacity,
                                      mask=static)
+        if not np.all(np.isfinite(np.asarray(T_al.wxyz_xyz))):
+            T_al = T_rep  # a diverged alignment (nothing drawn to align on): the reported pose, never NaN
     out = {"heldout_view": int(near), "T_world_cam_heldout_aligned": robot.to_matrix(T_al)}
     for key, T in (("heldout_psnr_reported", T_rep), ("heldout_psnr", T_al)):
         covered = static & (np.asarray(render_in_robot_frame(fit, cam, T, tile_capacity=config.tile_capacity).alpha)
