@@ -134,7 +134,8 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
     px_reached = plan.reached.key_pixels if plan.reached is not None else None
     summary = {
         "task": task_name, "seed": seed, "occluders": occluders,
-        "sensor_noise": None if renderer.sensor is None else dataclasses.asdict(renderer.sensor), "valid": plan.valid, "reason": plan.reason,
+        "sensor_noise": None if renderer.sensor is None else dataclasses.asdict(renderer.sensor),
+        "valid": plan.valid, "reason": plan.reason,
         "observer": plan.observer, "actor": plan.actor, "task_observer": state.observer,
         "timings_s": plan.timings, "compute_s": plan.compute_seconds, "exploration_sim_s": plan.exploration_sim_s,
         "heldout_psnr_db": plan.heldout_psnr, "heldout_psnr_reported_db": plan.heldout_psnr_reported,
