@@ -44,7 +44,7 @@ from obact_jax.imitation.transfer import relative_object_pose, trajectory_to_cam
 from obact_jax.sim import aloha, motion, noise
 from obact_jax.sim.kinematics import fk_ee, fk_ee_base
 from obact_jax.sim.render import SceneRenderer
-from obact_jax.sim.sensor import SensorNoiseConfig, sensor_preset
+from obact_jax.sim.sensor import SensorNoiseConfig, active, sensor_preset
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, Trajectory, get_task
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import keyframes_feasible, solve_keyframes
@@ -132,7 +132,7 @@ def scene_tools(ts: TaskScene, sensor: SensorNoiseConfig | None = None
                 ) -> tuple[SceneRenderer, motion.CollisionChecker]:
     """One renderer (with ``sensor``'s camera noise; None = exact) and collision checker per compiled scene
     (reused across episodes)."""
-    key = (ts, None if sensor is None or sensor.is_off else sensor)
+    key = (ts, active(sensor))
     if key not in _TOOLS:
         _TOOLS[key] = (SceneRenderer(ts.scene, sensor=key[1]), motion.CollisionChecker(ts.scene))
     return _TOOLS[key]
@@ -155,7 +155,7 @@ def record_tt_demo(task: Task | str, calib: noise.Calibration, *, seed: int = DE
         raise ValueError(f"max_tries must be >= 1, got {max_tries}")
     if isinstance(seed, bool) or int(seed) != seed or seed < 0:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    sensor = None if sensor is None or sensor.is_off else sensor
+    sensor = active(sensor)
     key = (task.name, int(seed), _camera_key(camera), _calib_fingerprint(calib), bool(verify), sensor)
     if key in _DEMOS:
         return _DEMOS[key]

@@ -28,7 +28,7 @@ from obact_jax.geometry.camera import Camera, cv_pose_to_gl, gl_pose_to_cv  # no
 from obact_jax.geometry.se3 import SE3  # noqa: E402
 from obact_jax.sim import aloha  # noqa: E402
 from obact_jax.sim.aloha import AlohaScene  # noqa: E402
-from obact_jax.sim.sensor import SensorNoiseConfig, apply_sensor_noise  # noqa: E402
+from obact_jax.sim.sensor import SensorNoiseConfig, active, apply_sensor_noise  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,7 +90,7 @@ class SceneRenderer:
         if sensor is not None and not isinstance(sensor, SensorNoiseConfig):
             raise ValueError(f"sensor must be a SensorNoiseConfig or None, got {type(sensor).__name__}")
         self.scene = scene
-        self.sensor = None if sensor is None or sensor.is_off else sensor
+        self.sensor = active(sensor)
         self._data = mujoco.MjData(scene.model)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._option = mujoco.MjvOption()

@@ -90,16 +90,18 @@ def depth_edges(depth: np.ndarray, jump_m: float) -> np.ndarray:
     valid pixel next to one with no reading (both sides of every edge)."""
     d = np.asarray(depth, np.float32)
     out = np.zeros(d.shape, bool)
-    for ax in (0, 1):
-        a = np.take(d, np.arange(d.shape[ax] - 1), axis=ax)
-        b = np.take(d, np.arange(1, d.shape[ax]), axis=ax)
-        jump = (np.abs(a - b) > jump_m) & ((a > 0) | (b > 0))
-        lo = [slice(None)] * 2
-        hi = [slice(None)] * 2
-        lo[ax], hi[ax] = slice(0, -1), slice(1, None)
-        out[tuple(lo)] |= jump
-        out[tuple(hi)] |= jump
+    jump = lambda a, b: (np.abs(a - b) > jump_m) & ((a > 0) | (b > 0))  # noqa: E731
+    rows, cols = jump(d[:-1], d[1:]), jump(d[:, :-1], d[:, 1:])  # vertical / horizontal neighbour pairs
+    out[:-1] |= rows
+    out[1:] |= rows
+    out[:, :-1] |= cols
+    out[:, 1:] |= cols
     return out & (d > 0)
+
+
+def active(sensor: "SensorNoiseConfig | None") -> "SensorNoiseConfig | None":
+    """``sensor``, or None where it adds no noise (None or ``off()``): one form for caches and renderers."""
+    return None if sensor is None or sensor.is_off else sensor
 
 
 def apply_sensor_noise(config: SensorNoiseConfig, rgb: np.ndarray | None, depth: np.ndarray | None,
