@@ -42,7 +42,7 @@ from harness import RESULTS_DIR, Bench, Timing, write_json  # noqa: E402
 
 from obact_jax.active import robot  # noqa: E402
 from obact_jax.active.pipeline import (  # noqa: E402
-    PAPER_TABLE_III, STAGES, PipelineConfig, object_window, plan_view, static_mask)
+    PAPER_TABLE_III, STAGES, PipelineConfig, heldout_window, object_window, plan_view)
 from obact_jax.demo import CAPTURE, record_demo_view  # noqa: E402
 from obact_jax.geometry import Camera  # noqa: E402
 from obact_jax.sim import motion, noise  # noqa: E402
@@ -130,10 +130,7 @@ def heldout_psnrs(plan, config: PipelineConfig) -> dict:
     - ``heldout_observed_fraction``: the share of the held-out window that is observed surface.
     Like the plan's, every region leaves out the arms' pixels where ``config.mask_arms``."""
     v = plan.exploration.views[plan.heldout_view]
-    x0, y0 = object_window(v.obj_mask, config.window)
-    cam = v.camera.crop(x0, y0, *config.window)
-    img = v.rgb[y0:y0 + config.window[1], x0:x0 + config.window[0]]
-    dep = v.depth[y0:y0 + config.window[1], x0:x0 + config.window[0]]
+    cam, img, dep, static = heldout_window(v, config)
     seeing = []
     for i in dict.fromkeys(plan.fit_views):
         o = plan.exploration.views[i]
@@ -141,7 +138,6 @@ def heldout_psnrs(plan, config: PipelineConfig) -> dict:
         window_depth = o.depth[oy:oy + config.window[1], ox:ox + config.window[0]]
         seeing.append((window_depth, o.camera.crop(ox, oy, *config.window), o.T_world_cam_true))
     observed = observed_surface_mask(dep, cam, v.T_world_cam_true, seeing)
-    static = static_mask(v, config)[y0:y0 + config.window[1], x0:x0 + config.window[0]]
     out = {"heldout_observed_fraction": float(observed.mean())}
     for name, T in (("reported", robot.to_se3(v.T_world_cam_reported)),
                     ("aligned", robot.to_se3(plan.T_world_cam_heldout_aligned))):

@@ -276,6 +276,14 @@ def reconstruct(key, views: list, config: PipelineConfig) -> FitResult:
                          config.fit, T_world_cam_reported=T, masks=np.stack(masks))
 
 
+def heldout_window(obs, config: PipelineConfig):
+    """The object window of a held-out capture ``obs`` (robot.Observation): its camera, rgb (h, w, 3), depth
+    (h, w) and static-scene mask (h, w) (``static_mask``), for (w, h) = ``config.window``."""
+    x0, y0 = object_window(obs.obj_mask, config.window)
+    return (obs.camera.crop(x0, y0, *config.window), _cut(obs.rgb, x0, y0, config.window),
+            _cut(obs.depth, x0, y0, config.window), _cut(static_mask(obs, config), x0, y0, config.window))
+
+
 def heldout_metrics(fit: FitResult, exploration: Exploration, observer_views: list, actor: str,
                     config: PipelineConfig) -> dict:
     """The reconstruction's held-out PSNR (``ViewPlan.heldout_psnr`` and ``heldout_psnr_reported``) on the
@@ -292,13 +300,11 @@ def heldout_metrics(fit: FitResult, exploration: Exploration, observer_views: li
     near = min(held, key=lambda i: np.min(np.linalg.norm(obs_c - exploration.views[i].T_world_cam_reported[:3, 3],
                                                          axis=1)))
     v = exploration.views[near]
-    x0, y0 = object_window(v.obj_mask, config.window)
-    cam = v.camera.crop(x0, y0, *config.window)
-    img, static = _cut(v.rgb, x0, y0, config.window), _cut(static_mask(v, config), x0, y0, config.window)
+    cam, img, depth, static = heldout_window(v, config)
     T_rep = robot.to_se3(v.T_world_cam_reported)
     T_al = T_rep
     if config.heldout_align_steps > 0:
-        T_al, _ = align_heldout_pose(fit, cam, img, _cut(v.depth, x0, y0, config.window), T_rep,
+        T_al, _ = align_heldout_pose(fit, cam, img, depth, T_rep,
                                      steps=config.heldout_align_steps, tile_capacity=config.tile_capacity,
                                      mask=static)
         if not np.all(np.isfinite(np.asarray(T_al.wxyz_xyz))):
