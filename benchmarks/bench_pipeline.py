@@ -40,7 +40,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from harness import RESULTS_DIR, Bench, Timing, write_json  # noqa: E402
 
-from obact_jax.active import robot  # noqa: E402
+from obact_jax.geometry import host
 from obact_jax.active.pipeline import (  # noqa: E402
     PAPER_TABLE_III, STAGES, PipelineConfig, heldout_window, object_window, plan_view)
 from obact_jax.demo import CAPTURE, record_demo_view  # noqa: E402
@@ -83,7 +83,7 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
         rec["fit_views_relative_error_fitted"] = fitted.tolist()
     T_obj = task.object_pose(ts, data)
     if plan.scores is not None and plan.scores.valid:
-        T_cand = robot.to_matrix(plan.candidates.T_world_cam)[plan.scores.top_k(1)[0]]
+        T_cand = host.to_matrix(plan.candidates.T_world_cam)[plan.scores.top_k(1)[0]]
         rec["best_candidate_error_m"], rec["best_candidate_error_deg"] = demo_view_error(task, T_obj, T_cand)
     if plan.T_world_cam_init is not None:
         # believed robot frame vs the true object: includes the calibration error (about 1 cm)
@@ -139,8 +139,8 @@ def heldout_psnrs(plan, config: PipelineConfig) -> dict:
         seeing.append((window_depth, o.camera.crop(ox, oy, *config.window), o.T_world_cam_true))
     observed = observed_surface_mask(dep, cam, v.T_world_cam_true, seeing)
     out = {"heldout_observed_fraction": float(observed.mean())}
-    for name, T in (("reported", robot.to_se3(v.T_world_cam_reported)),
-                    ("aligned", robot.to_se3(plan.T_world_cam_heldout_aligned))):
+    for name, T in (("reported", host.to_se3(v.T_world_cam_reported)),
+                    ("aligned", host.to_se3(plan.T_world_cam_heldout_aligned))):
         covered = static & (np.asarray(render_in_robot_frame(plan.fit, cam, T, tile_capacity=config.tile_capacity)
                                        .alpha) > 0.5)
         both = jax.numpy.asarray(covered & observed)

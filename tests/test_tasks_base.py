@@ -8,10 +8,10 @@ import mujoco
 import numpy as np
 import pytest
 
+from obact_jax.geometry import host
 from obact_jax.geometry import look_at
 from obact_jax.sim import aloha
 from obact_jax.sim.tasks import TASKS, TaskConfig, Trajectory, exploration_poses, get_task
-from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import exploration_joints, interpolate
 
 
@@ -85,7 +85,7 @@ def test_look_at_numpy_matches_geometry_look_at():
     rng = np.random.default_rng(0)
     for _ in range(5):
         eye, tgt = rng.normal(size=3), rng.normal(size=3)
-        a = C.look_at_np(eye, tgt)
+        a = host.look_at_np(eye, tgt)
         b = np.asarray(look_at(jnp.asarray(eye, jnp.float32), jnp.asarray(tgt, jnp.float32)).as_matrix())
         np.testing.assert_allclose(a, b, atol=1e-5)
 
@@ -94,15 +94,15 @@ def test_pose_helpers_round_trip():
     rng = np.random.default_rng(1)
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
-    T = C.pose(C.quat_to_mat(q), rng.normal(size=3))
-    np.testing.assert_allclose(C.inv(T) @ T, np.eye(4), atol=1e-12)
-    np.testing.assert_allclose(C.wxyz_xyz_to_pose(C.pose_to_wxyz_xyz(T)), T, atol=1e-12)
+    T = host.pose(host.quat_to_mat(q), rng.normal(size=3))
+    np.testing.assert_allclose(host.inv(T) @ T, np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(host.wxyz_xyz_to_pose(host.pose_to_wxyz_xyz(T)), T, atol=1e-12)
 
 
 def test_interpolate_hits_keyframes_and_is_continuous():
-    T0 = C.pose(None, (0.3, 0.0, 0.2))
-    T1 = C.pose(C.rot_z(1.0), (0.4, 0.1, 0.1))
-    T2 = C.pose(C.rot_z(-0.5), (0.35, -0.1, 0.15))
+    T0 = host.pose(None, (0.3, 0.0, 0.2))
+    T1 = host.pose(host.rot_z(1.0), (0.4, 0.1, 0.1))
+    T2 = host.pose(host.rot_z(-0.5), (0.35, -0.1, 0.15))
     traj = Trajectory(np.array([1.0, 2.0]), np.stack([T1, T2]), np.array([0.0, 1.0]), np.array([True, False]))
     t, T, g, weld, _ = interpolate(traj, T0, 1.0)
     assert len(t) == 100 and np.allclose(np.diff(t), 0.02)

@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from obact_jax.geometry import host
 from obact_jax.evaluate import tt
 from obact_jax.evaluate.grid import Cell, EpisodeSpec, add_eval_arguments, episode_seed
 from obact_jax.sim import aloha
@@ -43,7 +44,7 @@ def test_demo_record_is_consistent_and_cached(perfect):
     # with zero calibration error the reported camera pose is the true (MuJoCo) one
     assert max(_pose_err(demo.obs.T_world_cam_reported, demo.obs.T_world_cam_true)) < 1e-4
     # the camera-frame trajectory is the true keyframes seen from the true demo camera
-    want = C.inv(demo.obs.T_world_cam_true)[None] @ demo.T_world_EA_true
+    want = host.inv(demo.obs.T_world_cam_true)[None] @ demo.T_world_EA_true
     dt, dr = _pose_err(demo.T_C_EA, want)
     assert dt < 1e-4 and dr < 0.02, (dt, dr)
     assert tt.record_tt_demo(TASK, calib) is demo  # cached per (task, calibration)
@@ -71,7 +72,7 @@ def test_frame_chain_matches_simulator_truth_for_both_role_assignments(perfect, 
     qn, _ = exploration_joints()
     view = 1 if observer == "left" else 4
     task.place_arm(ts, d, observer, qn[view])
-    T_cam = tt.robot.to_matrix(renderer.camera_pose(d, f"{observer}/wrist"))
+    T_cam = tt.host.to_matrix(renderer.camera_pose(d, f"{observer}/wrist"))
     T_obj = task.object_pose(ts, d)
     delta = tt.true_delta_cam(demo.obs.T_world_cam_true, demo.T_world_obj, T_cam, T_obj)
     T_A_EA, T_world_EA = tt.transferred_in_world(calib, demo, delta, observer, actor, qn[view])
@@ -82,9 +83,9 @@ def test_frame_chain_matches_simulator_truth_for_both_role_assignments(perfect, 
         d2.qpos[sc.arm_qpos_adr[demo.actor]] = q
         mujoco.mj_kinematics(ts.model, d2)
         ee_demo.append(C.ee_pose_world(sc, d2, demo.actor))
-    want_world = T_obj @ C.inv(demo.T_world_obj) @ np.stack(ee_demo)
+    want_world = T_obj @ host.inv(demo.T_world_obj) @ np.stack(ee_demo)
     base = C.body_pose(sc, d, ts.model.body(f"{actor}/base_link").id)
-    want_base = C.inv(base)[None] @ want_world
+    want_base = host.inv(base)[None] @ want_world
     dt, dr = _pose_err(T_A_EA, want_base)
     assert dt < 2e-4 and dr < 0.03, (observer, dt, dr)
     dt, dr = _pose_err(T_world_EA, want_world)

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.active import robot
 from obact_jax.active.candidates import CandidateConfig, Candidates, filter_feasible, hemisphere_candidates
 from obact_jax.active.explore import Exploration, explore
@@ -264,7 +265,7 @@ def reconstruct(key, views: list, config: PipelineConfig) -> FitResult:
         labs.append(_cut(v.obj_mask, x0, y0, config.window).astype(np.float32)[..., None])
         cams.append(v.camera.crop(x0, y0, *config.window))
         masks.append(_cut(static_mask(v, config), x0, y0, config.window))
-    T = robot.to_se3(np.stack([v.T_world_cam_reported for v in views]))
+    T = host.to_se3(np.stack([v.T_world_cam_reported for v in views]))
     distinct = len({id(v) for v in views})  # a repeated view stands in for a missing one
     if not config.register_views or distinct < 2:
         return fit_gaussians(key, np.stack(imgs), np.stack(deps), T, _stack_cameras(cams), np.stack(labs), config.fit,
@@ -301,7 +302,7 @@ def heldout_metrics(fit: FitResult, exploration: Exploration, observer_views: li
                                                          axis=1)))
     v = exploration.views[near]
     cam, img, depth, static = heldout_window(v, config)
-    T_rep = robot.to_se3(v.T_world_cam_reported)
+    T_rep = host.to_se3(v.T_world_cam_reported)
     T_al = T_rep
     if config.heldout_align_steps > 0:
         T_al, _ = align_heldout_pose(fit, cam, img, depth, T_rep,
@@ -309,7 +310,7 @@ def heldout_metrics(fit: FitResult, exploration: Exploration, observer_views: li
                                      mask=static)
         if not np.all(np.isfinite(np.asarray(T_al.wxyz_xyz))):
             T_al = T_rep  # a diverged alignment (nothing drawn to align on): the reported pose, never NaN
-    out = {"heldout_view": int(near), "T_world_cam_heldout_aligned": robot.to_matrix(T_al)}
+    out = {"heldout_view": int(near), "T_world_cam_heldout_aligned": host.to_matrix(T_al)}
     for key, T in (("heldout_psnr_reported", T_rep), ("heldout_psnr", T_al)):
         covered = static & (np.asarray(render_in_robot_frame(fit, cam, T, tile_capacity=config.tile_capacity).alpha)
                             > 0.5)
@@ -332,7 +333,7 @@ def object_centre(fit: FitResult, min_opacity: float = 0.3):
 
 
 def _to_recon(fit: FitResult, T_robot_cam: np.ndarray) -> SE3:
-    return fit.T_robot_recon.inverse().transform_pose(robot.to_se3(T_robot_cam))
+    return fit.T_robot_recon.inverse().transform_pose(host.to_se3(T_robot_cam))
 
 
 def _render_view(fit: FitResult, camera: Camera, T_robot_cam: np.ndarray, tile_capacity: int):
@@ -356,7 +357,7 @@ def _feasible_fn(calib, arm, checker, data, config: PipelineConfig):
     adr = checker.scene.arm_qpos_adr[arm]
 
     def fn(T: SE3):
-        M = robot.to_matrix(T)
+        M = host.to_matrix(T)
         q, ok, _, _ = robot.camera_ik(calib, arm, M, config=config.candidate_ik)
         qt = robot.true_joints(calib, arm, q)
         out = np.zeros(len(M), bool)
@@ -453,7 +454,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     base.update(work_camera=work, demo_window=d_rgb, demo_window_mask=d_mask, grip_mask=grip)
     say(f"rendering and scoring {cands.num_feasible} feasible candidates")
     t0 = time.perf_counter()
-    cands_recon = dataclasses.replace(cands, T_world_cam=_to_recon(fit, robot.to_matrix(cands.T_world_cam)))
+    cands_recon = dataclasses.replace(cands, T_world_cam=_to_recon(fit, host.to_matrix(cands.T_world_cam)))
     scores = score_candidates(fit.gaussians, work, cands_recon, d_rgb, d_mask,
                               matcher=SiftMatcher(max_features=config.max_features), batch_size=config.render_batch,
                               tile_capacity=config.tile_capacity)
@@ -462,7 +463,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
         clock("initialisation", t0)
         return ViewPlan(False, scores.reason, **base)
     top = scores.top_k(config.top_k)
-    allc = robot.to_matrix(cands.T_world_cam)
+    allc = host.to_matrix(cands.T_world_cam)
     starts_world = allc[top]
     init_source = f"candidate{int(top[0])}"
     if config.register_top > 0:
@@ -471,13 +472,13 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
         say(f"registering the best {config.register_top} candidates to the demonstration")
         top_r = scores.top_k(config.register_top)
         reg = register_to_demo(jax.random.fold_in(key, 1), fit.gaussians, work,
-                               robot.to_matrix(_to_recon(fit, allc[top_r])), d_rgb, d_depth, d_mask, d_cam,
+                               host.to_matrix(_to_recon(fit, allc[top_r])), d_rgb, d_depth, d_mask, d_cam,
                                SiftMatcher(max_features=config.max_features), tile_capacity=config.tile_capacity)
         base["registration"] = reg
-        T_reg = robot.to_matrix(fit.T_robot_recon.transform_pose(robot.to_se3(reg.T_recon_cam)))  # robot frame
+        T_reg = host.to_matrix(fit.T_robot_recon.transform_pose(host.to_se3(reg.T_recon_cam)))  # robot frame
         ok = np.nonzero(reg.valid)[0]
         if ok.size:
-            ok = ok[np.asarray(feasible(robot.to_se3(T_reg[ok])), bool)]
+            ok = ok[np.asarray(feasible(host.to_se3(T_reg[ok])), bool)]
         if ok.size:
             # score each registered view on a window around its object, as the demo window is around the
             # demo's: a registered view need not centre the object, and the centre window would cut it
@@ -492,7 +493,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     loc = roles.location
     if config.start_from_location and loc is not None and loc.valid:
         T_loc = np.asarray(loc.T_world_cam, np.float64)
-        if bool(np.asarray(feasible(robot.to_se3(T_loc[None])), bool)[0]):
+        if bool(np.asarray(feasible(host.to_se3(T_loc[None])), bool)[0]):
             starts_world = np.concatenate([T_loc[None], starts_world[:-1]])
             init_source = "located"
     clock("initialisation", t0)
@@ -509,7 +510,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     ref = refine_views(fit.gaussians, work, starts, d_rgb, d_mask, grip, config=config.refine,
                        feasible_fn=feasible_recon)
     clock("refinement", t0)
-    T_ref = robot.to_matrix(fit.T_robot_recon.transform_pose(ref.pose))
+    T_ref = host.to_matrix(fit.T_robot_recon.transform_pose(ref.pose))
     base.update(refine=ref, T_world_cam_refined=T_ref)
     base["renders"] = {"initial": _render_view(fit, work, T_init, config.tile_capacity),
                        "refined": _render_view(fit, work, T_ref, config.tile_capacity)}
@@ -518,7 +519,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     say("moving the observer")
     t0 = time.perf_counter()
     goals = [("refined", T_ref)] if ref.valid else []
-    fin = robot.to_matrix(fit.T_robot_recon.transform_pose(ref.final_poses))
+    fin = host.to_matrix(fit.T_robot_recon.transform_pose(ref.final_poses))
     for k in np.argsort(ref.final_losses):
         if int(k) != ref.start:
             goals.append((f"refined-start{int(k)}", fin[int(k)]))

@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from obact_jax.geometry import SE3, Camera
+from obact_jax.geometry import host
+from obact_jax.geometry import Camera
 from obact_jax.sim import aloha, ik, motion, noise
 from obact_jax.sim.render import SceneRenderer
 from obact_jax.sim.tasks import _common as C
@@ -45,21 +46,6 @@ class Observation:
     q_true: np.ndarray
     key_visibility: float
     key_pixels: int = -1
-
-
-def to_se3(T: np.ndarray) -> SE3:
-    """(..., 4, 4) numpy pose(s) -> SE3 float32."""
-    T = np.asarray(T, np.float64)
-    flat = T.reshape(-1, 4, 4)
-    q = np.stack([C.pose_to_wxyz_xyz(t) for t in flat]).reshape(*T.shape[:-2], 7)
-    return SE3(jnp.asarray(q, jnp.float32))
-
-
-def to_matrix(T: SE3) -> np.ndarray:
-    """SE3 (...,) -> (..., 4, 4) float64 numpy."""
-    q = np.asarray(T.wxyz_xyz, np.float64)
-    flat = q.reshape(-1, 7)
-    return np.stack([C.wxyz_xyz_to_pose(v) for v in flat]).reshape(*q.shape[:-1], 4, 4)
 
 
 def object_label_ids(task: Task, ts: TaskScene) -> np.ndarray:
@@ -96,7 +82,7 @@ def camera_ik(calib: noise.Calibration, arm: str, T_world_cam: np.ndarray, seed:
 
 
 def _camera_ik(calib, arm, T, seed, q_init, config):
-    r = ik.solve_ik(jax.random.PRNGKey(seed), to_se3(T), calib.believed[arm], frame="camera", q_init=q_init,
+    r = ik.solve_ik(jax.random.PRNGKey(seed), host.to_se3(T), calib.believed[arm], frame="camera", q_init=q_init,
                     config=config)
     pe, re = np.asarray(r.pos_err, np.float64), np.degrees(np.asarray(r.rot_err, np.float64))
     return np.asarray(r.q, np.float64), (pe <= CAMERA_POS_TOL) & (re <= CAMERA_ROT_TOL_DEG), pe, re
@@ -112,11 +98,11 @@ def true_joints(calib: noise.Calibration, arm: str, q_command: np.ndarray) -> np
 
 def reported_camera_pose(calib: noise.Calibration, arm: str, q_true: np.ndarray) -> np.ndarray:
     """The camera pose the robot reports for true joints q_true (6,): (4, 4)."""
-    return to_matrix(noise.believed_camera_pose(calib, arm, jnp.asarray(q_true, jnp.float32)))
+    return host.to_matrix(noise.believed_camera_pose(calib, arm, jnp.asarray(q_true, jnp.float32)))
 
 
 def true_camera_pose(calib: noise.Calibration, arm: str, q_true: np.ndarray) -> np.ndarray:
-    return to_matrix(noise.true_camera_pose(calib, arm, jnp.asarray(q_true, jnp.float32)))
+    return host.to_matrix(noise.true_camera_pose(calib, arm, jnp.asarray(q_true, jnp.float32)))
 
 
 def plan_moves(checker: motion.CollisionChecker, data: mujoco.MjData, goals: dict) -> dict:
@@ -181,6 +167,6 @@ def capture(renderer: SceneRenderer, task: Task, ts: TaskScene, data: mujoco.MjD
     return Observation(
         arm=arm, rgb=res.rgb, depth=res.depth, seg=res.seg, obj_mask=obj, camera=camera,
         T_world_cam_reported=reported_camera_pose(calib, arm, q_true),
-        T_world_cam_true=to_matrix(renderer.camera_pose(data, f"{arm}/wrist")), q_true=q_true,
+        T_world_cam_true=host.to_matrix(renderer.camera_pose(data, f"{arm}/wrist")), q_true=q_true,
         key_visibility=float(frac), key_pixels=int(pixels),
     )

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.active import robot
 from obact_jax.active.explore import explore
 from obact_jax.active.roles import exploration_roles
@@ -46,7 +47,6 @@ from obact_jax.sim.kinematics import fk_ee, fk_ee_base
 from obact_jax.sim.render import SceneRenderer
 from obact_jax.sim.sensor import SensorNoiseConfig, active, sensor_preset
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, Trajectory, get_task
-from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import keyframes_feasible, solve_keyframes
 from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many
 from obact_jax.evaluate.views import pose_error
@@ -98,7 +98,7 @@ class TTDemo:
     tries: int = 0
 
     def T_C_EA_se3(self) -> SE3:
-        return robot.to_se3(self.T_C_EA)
+        return host.to_se3(self.T_C_EA)
 
 
 def believed_base_to_base(calib: noise.Calibration, observer: str, actor: str) -> SE3:
@@ -198,8 +198,8 @@ def record_tt_demo(task: Task | str, calib: noise.Calibration, *, seed: int = DE
         T_O_EO = believed_ee_base(calib, obs_arm, obs.q_true)
         T_C_EA = trajectory_to_camera(T_A_EA, T_O_EO, calib.believed[obs_arm].T_ee_cam,
                                       believed_base_to_base(calib, obs_arm, act_arm))
-        T_world_EA_true = robot.to_matrix(fk_ee(jnp.asarray(qk, jnp.float32), calib.true[act_arm]))
-        demo = TTDemo(task.name, s, obs_arm, act_arm, bool(state.demo_mirror), obs, robot.to_matrix(T_C_EA),
+        T_world_EA_true = host.to_matrix(fk_ee(jnp.asarray(qk, jnp.float32), calib.true[act_arm]))
+        demo = TTDemo(task.name, s, obs_arm, act_arm, bool(state.demo_mirror), obs, host.to_matrix(T_C_EA),
                       np.asarray(traj.times, float), np.asarray(traj.gripper, float), np.asarray(traj.weld, bool),
                       T_world_obj, T_world_EA_true, np.asarray(qk, float), (float(pe[0]), float(re[0])), ok_demo,
                       i)
@@ -212,7 +212,7 @@ def record_tt_demo(task: Task | str, calib: noise.Calibration, *, seed: int = DE
 def true_delta_cam(demo_cam_true: np.ndarray, demo_obj: np.ndarray, test_cam_true: np.ndarray,
                    test_obj: np.ndarray) -> np.ndarray:
     """Delta^C T_obj from simulator truth: T_Ct_obj(test) T_Cd_obj(demo)^-1, (4, 4)."""
-    return C.inv(test_cam_true) @ test_obj @ C.inv(C.inv(demo_cam_true) @ demo_obj)
+    return host.inv(test_cam_true) @ test_obj @ host.inv(host.inv(demo_cam_true) @ demo_obj)
 
 
 def transferred_in_world(calib: noise.Calibration, demo: TTDemo, delta_C: np.ndarray, observer: str, actor: str,
@@ -220,10 +220,10 @@ def transferred_in_world(calib: noise.Calibration, demo: TTDemo, delta_C: np.nda
     """The transfer chain with believed poses: (T_A_EA (K, 4, 4) in the actor's base as the robot believes
     it, and where those poses really are in the world (K, 4, 4), via the actor's true base)."""
     T_A_EA = transfer_trajectory_ambidextrous(
-        demo.T_C_EA_se3(), robot.to_se3(delta_C), believed_ee_base(calib, observer, q_observer_true),
+        demo.T_C_EA_se3(), host.to_se3(delta_C), believed_ee_base(calib, observer, q_observer_true),
         calib.believed[observer].T_ee_cam, believed_base_to_base(calib, observer, actor))
-    T_A = robot.to_matrix(T_A_EA)
-    return T_A, robot.to_matrix(calib.true[actor].T_world_base)[None] @ T_A
+    T_A = host.to_matrix(T_A_EA)
+    return T_A, host.to_matrix(calib.true[actor].T_world_base)[None] @ T_A
 
 
 def _failure(rec: dict) -> str:
@@ -401,8 +401,8 @@ def _tt_prepare(spec, *, calib: noise.Calibration, camera_mode: str | None = Non
     clock("view", t0)
     T_world_obj_test = task.object_pose(ts, data)
     # how far the test camera is from the demo camera, both in their object frames (truth)
-    view_err = pose_error(C.inv(T_world_obj_test) @ test.T_world_cam_true,
-                          C.inv(demo.T_world_obj) @ demo.obs.T_world_cam_true)
+    view_err = pose_error(host.inv(T_world_obj_test) @ test.T_world_cam_true,
+                          host.inv(demo.T_world_obj) @ demo.obs.T_world_cam_true)
     rec.update(view_err_m=view_err[0], view_err_deg=view_err[1])
     rec.update(av_valid=av_valid, av_reason=av_reason, av_fallback=av_fallback,
                key_visibility=float(test.key_visibility), object_pixels=int(test.obj_mask.sum()),
@@ -418,10 +418,10 @@ def _tt_prepare(spec, *, calib: noise.Calibration, camera_mode: str | None = Non
                                test.camera, num_hypotheses=num_hypotheses, inlier_threshold=INLIER_THRESHOLD)
     jax.block_until_ready(rel.valid)
     clock("pose", t0)
-    delta_est = robot.to_matrix(rel.delta_T_cam_obj)
+    delta_est = host.to_matrix(rel.delta_T_cam_obj)
     delta_true = true_delta_cam(demo.obs.T_world_cam_true, demo.T_world_obj, test.T_world_cam_true, T_world_obj_test)
     de_m, de_deg = pose_error(delta_est, delta_true)
-    key_d = C.inv(demo.obs.T_world_cam_true) @ demo.T_world_obj @ np.append(task.key_centre_obj(), 1.0)
+    key_d = host.inv(demo.obs.T_world_cam_true) @ demo.T_world_obj @ np.append(task.key_centre_obj(), 1.0)
     rec.update(num_matches=int(matches.count), num_lifted=int(rel.num_lifted), num_inliers=int(rel.num_inliers),
                rmse_m=float(rel.rmse), pose_valid=bool(rel.valid), delta_err_m=de_m, delta_err_deg=de_deg,
                key_point_err_m=float(np.linalg.norm((delta_est @ key_d - delta_true @ key_d)[:3])))
@@ -433,7 +433,7 @@ def _tt_prepare(spec, *, calib: noise.Calibration, camera_mode: str | None = Non
     t0 = time.perf_counter()
     T_A_EA, T_world_EA = transferred_in_world(calib, demo, delta_est, observer, actor, test.q_true)
     _, T_world_EA_td = transferred_in_world(calib, demo, delta_true, observer, actor, test.q_true)
-    ideal = T_world_obj_test @ C.inv(demo.T_world_obj) @ demo.T_world_EA_true
+    ideal = T_world_obj_test @ host.inv(demo.T_world_obj) @ demo.T_world_EA_true
     te = pose_error(T_world_EA, ideal)
     ted = pose_error(T_world_EA_td, ideal)
     _, kf_ok = keyframes_feasible(T_A_EA)  # believed reachability of the transferred keyframes

@@ -5,16 +5,16 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.geometry.camera import Camera, pixel_grid, project, unproject
-from obact_jax.geometry.se3 import pose_error
-from obact_jax.sim.tasks import _common as C
+from obact_jax.geometry.host import pose_error
 from obact_jax.sim.tasks.base import Task, TaskState, exploration_poses
 
 
 def demo_view_error(task: Task, T_world_obj: np.ndarray, T_world_cam: np.ndarray) -> tuple[float, float]:
     """(metres, degrees) from an OpenCV camera pose (4, 4) to the nearer of the two mirror v*_demo views,
     measured in the object frame (T_world_obj (4, 4), the object's true pose)."""
-    T_obj_cam = C.inv(np.asarray(T_world_obj, float)) @ np.asarray(T_world_cam, float)
+    T_obj_cam = host.inv(np.asarray(T_world_obj, float)) @ np.asarray(T_world_cam, float)
     errs = [pose_error(T_obj_cam, task.demo_view(mirror)) for mirror in (False, True)]
     return min(errs, key=lambda e: e[0] + e[1] / 200.0)  # 1 cm ~ 2 deg
 
@@ -34,7 +34,7 @@ def relative_pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
     (T_est, T_true: (V, 4, 4)).  Gauge-free: a common offset of all views (e.g. an arm's base error, which
     no registration among the views can observe) does not count."""
     T_est, T_true = np.asarray(T_est, float), np.asarray(T_true, float)
-    return np.array([pose_error(C.inv(T_est[0]) @ T_est[i], C.inv(T_true[0]) @ T_true[i])
+    return np.array([pose_error(host.inv(T_est[0]) @ T_est[i], host.inv(T_true[0]) @ T_true[i])
                      for i in range(1, len(T_est))]).reshape(-1, 2)
 
 
@@ -68,7 +68,7 @@ def observed_surface_mask(depth: np.ndarray, camera: Camera, T_world_cam: np.nda
     seen = np.zeros((H, W), bool)
     for d_o, cam_o, T_o in seen_by:
         d_o = np.asarray(d_o, np.float64)
-        T_o_world = C.inv(np.asarray(T_o, np.float64))
+        T_o_world = host.inv(np.asarray(T_o, np.float64))
         uv, z, front = (np.asarray(a) for a in project(cam_o, jnp.asarray(
             p_world @ T_o_world[:3, :3].T + T_o_world[:3, 3], jnp.float32), near=1e-3))
         col, row = np.floor(uv[..., 0]).astype(np.int64), np.floor(uv[..., 1]).astype(np.int64)

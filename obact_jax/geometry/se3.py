@@ -18,7 +18,6 @@ from typing import Union
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from obact_jax._validate import check_finite, check_shape, check_unit_quaternion
 
@@ -496,16 +495,3 @@ def look_at(eye: Array, target: Array, up: Array = (0.0, 0.0, 1.0)) -> SE3:
     rot = jnp.stack([x, y, z], axis=-1)  # columns are the camera axes in world
     eye_b = jnp.broadcast_to(eye, rot.shape[:-1])
     return SE3.from_rotation_translation(SO3(_matrix_to_quat(rot)), eye_b)
-
-
-def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    """Translation (m) and rotation (deg) between two (..., 4, 4) NumPy poses; the max over a batch.
-    Host-side (not jittable), for records and acceptance checks."""
-    T_a, T_b = np.asarray(T_a, float).reshape(-1, 4, 4), np.asarray(T_b, float).reshape(-1, 4, 4)
-    dt = np.linalg.norm(T_a[:, :3, 3] - T_b[:, :3, 3], axis=-1)
-    R = np.einsum("nji,njk->nik", T_a[:, :3, :3], T_b[:, :3, :3])
-    # atan2(sin, cos) keeps precision near identity (arccos of the trace does not)
-    cos = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
-    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
-    sin = 0.5 * np.linalg.norm(w, axis=-1)
-    return float(dt.max()), float(np.degrees(np.arctan2(sin, cos)).max())

@@ -31,6 +31,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.sim import textures
 
 ARMS: tuple[str, ...] = ("left", "right")
@@ -84,12 +85,6 @@ def T_ee_cam_matrix() -> np.ndarray:
     m[:3, :3] = _cam_rotation_ee()
     m[:3, 3] = CAM_POS_EE
     return m
-
-
-def _mat_to_quat(m: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(m, dtype=np.float64).reshape(9))
-    return q
 
 
 def _fmt(v) -> str:
@@ -222,7 +217,7 @@ def _arm_mjcf(arm: str) -> str:
     p = arm + "/"
     cam_m = T_ee_cam_matrix()
     # MuJoCo cameras look down -z with y up: R_gl = R_cv diag(1, -1, -1).  Mount on the gripper link.
-    cam_quat = _mat_to_quat(cam_m[:3, :3] @ np.diag([1.0, -1.0, -1.0]))
+    cam_quat = host.mat_to_quat(cam_m[:3, :3] @ np.diag([1.0, -1.0, -1.0]))
     cam_pos_g = cam_m[:3, 3] + np.array([EE_OFFSET, 0.0, 0.0])
     arm_rgba = "0.25 0.25 0.27 1"
     grip_rgba = "0.12 0.12 0.12 1"
@@ -251,7 +246,7 @@ def _arm_mjcf(arm: str) -> str:
               <joint name="{p}wrist_rotate" axis="1 0 0" range="{_fmt(lim[5])}" armature="{ARMATURE[5]}"/>
               <geom name="{p}palm" type="box" size="0.02 0.048 0.02" pos="0.045 0 0" rgba="{grip_rgba}" class="arm"/>
               <geom name="{p}camera_body" type="box" size="0.0115 0.021 0.012" pos="{_fmt(cam_pos_g - [0.0115, 0, 0])}"
-                    quat="{_fmt(_mat_to_quat(_rot_y(math.radians(CAM_TILT_DEG))))}" rgba="0.6 0.6 0.62 1" class="arm"/>
+                    quat="{_fmt(host.mat_to_quat(host.rot_y(math.radians(CAM_TILT_DEG))))}" rgba="0.6 0.6 0.62 1" class="arm"/>
               <site name="{p}ee" pos="{EE_OFFSET} 0 0" size="0.004" rgba="1 0 0 0.5" group="4"/>
               <camera name="{p}wrist" pos="{_fmt(cam_pos_g)}" quat="{_fmt(cam_quat)}" fovy="58"/>
               <body name="{p}left_finger_link" pos="0.065 0 0" gravcomp="1">
@@ -271,11 +266,6 @@ def _arm_mjcf(arm: str) -> str:
     </body>
   </body>
 </body>"""
-
-
-def _rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
 def _arm_actuators(arm: str) -> str:

@@ -24,6 +24,7 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from obact_jax.geometry import host  # noqa: E402
 from obact_jax.geometry.camera import Camera, cv_pose_to_gl, gl_pose_to_cv  # noqa: E402
 from obact_jax.geometry.se3 import SE3  # noqa: E402
 from obact_jax.sim import aloha  # noqa: E402
@@ -56,17 +57,6 @@ class RenderResult:
         if label not in self.labels:
             raise ValueError(f"label must be one of {self.labels}, got {label!r}")
         return self.seg == self.labels.index(label)
-
-
-def _se3_from_rt(R: np.ndarray, t: np.ndarray) -> SE3:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, np.float64).reshape(9))
-    return SE3(jnp.asarray(np.concatenate([q, t]), jnp.float32))
-
-
-def _pose_np(T: SE3) -> tuple[np.ndarray, np.ndarray]:
-    m = np.asarray(T.as_matrix(), np.float64)
-    return m[:3, :3], m[:3, 3]
 
 
 def _validate_size(width, height) -> None:
@@ -148,7 +138,7 @@ class SceneRenderer:
             raise ValueError(f"camera must be one of {tuple(self.scene.camera_id)} or an SE3 pose, got {camera!r}")
         d = self._set_state(state)
         cid = self.scene.camera_id[camera]
-        T_world_gl = _se3_from_rt(d.cam_xmat[cid].reshape(3, 3), d.cam_xpos[cid])
+        T_world_gl = host.to_se3(host.pose(d.cam_xmat[cid].reshape(3, 3), d.cam_xpos[cid]))
         return gl_pose_to_cv(T_world_gl)
 
     # -- rendering ---------------------------------------------------------------------------------
@@ -224,14 +214,15 @@ class SceneRenderer:
         T_base_cam = {}
         for a in aloha.ARMS:
             b = self.scene.base_body_id[a]
-            T_world_base = _se3_from_rt(d.xmat[b].reshape(3, 3), d.xpos[b])
+            T_world_base = host.to_se3(host.pose(d.xmat[b].reshape(3, 3), d.xpos[b]))
             T_base_cam[a] = T_world_base.inverse() @ T_world_cam
         return RenderResult(out_rgb, out_depth, out_seg, intrinsics, T_world_cam, T_base_cam, self.scene.labels)
 
     @staticmethod
     def _write_gl_camera(mjv_scene, T_world_cam: SE3, cam: Camera) -> None:
         """Put an OpenCV pose and pinhole intrinsics into both eyes of MuJoCo's GL camera."""
-        R, t = _pose_np(cv_pose_to_gl(T_world_cam))
+        m = host.to_matrix(cv_pose_to_gl(T_world_cam))
+        R, t = m[:3, :3], m[:3, 3]
         forward, up = -R[:, 2], R[:, 1]  # GL camera looks down -z, y up
         fx, fy, cx, cy = (float(np.asarray(v)) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
         for i in range(2):

@@ -1,4 +1,4 @@
-"""Private helpers shared by the task modules: pose maths (numpy, 4x4), scene extension through
+"""Private helpers shared by the task modules: scene extension through
 ``mujoco.MjSpec`` (slide-jointed child bodies, welds, a movable view camera), stepping with position
 targets, and segmentation/RGB-D rendering with ``mujoco.Renderer``.
 
@@ -12,102 +12,19 @@ other module's business.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from typing import Sequence
 
 import mujoco
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.sim import aloha, textures
 
 VIEW_BODY = "tasks_view"  # mocap body carrying the free view camera
 VIEW_CAMERA = "tasks_view/cam"
 KEY_GROUP = 2  # geom group of key-part geoms (rendered alone for the visibility denominator)
 VIEW_FOVY = 58.0  # D405-like vertical field of view, as the wrist cameras
-
-
-# --------------------------------------------------------------------------------------------------
-# Poses (numpy float64, 4x4 homogeneous; T_a_b maps b -> a)
-# --------------------------------------------------------------------------------------------------
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def pose(R: np.ndarray | None = None, t=(0.0, 0.0, 0.0)) -> np.ndarray:
-    T = np.eye(4)
-    if R is not None:
-        T[:3, :3] = R
-    T[:3, 3] = t
-    return T
-
-
-def inv(T: np.ndarray) -> np.ndarray:
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    out = np.zeros_like(T)
-    out[..., :3, :3] = np.swapaxes(R, -1, -2)
-    out[..., :3, 3] = -np.einsum("...ji,...j->...i", R, t)
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def mat_to_quat(R: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
-    return q
-
-
-def quat_to_mat(q) -> np.ndarray:
-    m = np.zeros(9)
-    mujoco.mju_quat2Mat(m, np.asarray(q, np.float64))
-    return m.reshape(3, 3)
-
-
-def pose_to_wxyz_xyz(T: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) -> (..., 7) [qw, qx, qy, qz, x, y, z] (the SE3 layout)."""
-    T = np.asarray(T, np.float64)
-    flat = T.reshape(-1, 4, 4)
-    out = np.stack([np.concatenate([mat_to_quat(t[:3, :3]), t[:3, 3]]) for t in flat])
-    return out.reshape(*T.shape[:-2], 7)
-
-
-def wxyz_xyz_to_pose(v: np.ndarray) -> np.ndarray:
-    v = np.asarray(v, np.float64)
-    flat = v.reshape(-1, 7)
-    out = np.stack([pose(quat_to_mat(x[:4]), x[4:]) for x in flat])
-    return out.reshape(*v.shape[:-1], 4, 4)
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
-    d = float(np.dot(q0, q1))
-    if d < 0.0:  # shortest arc
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    th = math.acos(min(1.0, d))
-    return (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
-
-
-def look_at_np(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """OpenCV camera pose (z forward, x right, y down) looking from eye to target; numpy twin of
-    ``obact_jax.geometry.look_at`` (tests check they agree) for host-side scene set-up."""
-    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-6:
-        x = np.cross(z, np.array([0.0, 1.0, 0.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return pose(np.stack([x, y, z], axis=1), eye)
 
 
 def top_down_rotation(closing_dir, forward_dir) -> np.ndarray:
@@ -125,7 +42,7 @@ def top_down_rotation(closing_dir, forward_dir) -> np.ndarray:
 
 def base_pose_np(arm: str) -> np.ndarray:
     """T_world_base of an arm (4, 4) from the scene builder's constants."""
-    return pose(quat_to_mat(aloha.BASE_QUAT[arm]), aloha.BASE_POS[arm])
+    return host.pose(host.quat_to_mat(aloha.BASE_QUAT[arm]), aloha.BASE_POS[arm])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -215,11 +132,11 @@ def extend_scene(
         for i, g in enumerate(c.geoms):
             _add_geom(spec, body, f"{c.parent}/{c.name}_g{i}", g, scene.config.textured)
     for obj, T_gl_obj in welds:
-        T_obj_gl = inv(np.asarray(T_gl_obj, float))
+        T_obj_gl = host.inv(np.asarray(T_gl_obj, float))
         for arm in aloha.ARMS:
             data = np.zeros(12)
             data[3:6] = T_obj_gl[:3, 3]
-            data[6:10] = mat_to_quat(T_obj_gl[:3, :3])
+            data[6:10] = host.mat_to_quat(T_obj_gl[:3, :3])
             data[10] = 1.0
             spec.add_equality(name=f"{obj}/weld_{arm}", type=mujoco.mjtEq.mjEQ_WELD, objtype=mujoco.mjtObj.mjOBJ_BODY,
                               name1=obj, name2=f"{arm}/gripper_link", data=data, active=False,
@@ -314,11 +231,11 @@ def control_step(scene: aloha.AlohaScene, data: mujoco.MjData, ctrl: np.ndarray)
 def ee_pose_world(scene: aloha.AlohaScene, data: mujoco.MjData, arm: str) -> np.ndarray:
     """(4, 4) world pose of an arm's ee site (from the last mj_forward / mj_step)."""
     sid = scene.ee_site_id[arm]
-    return pose(data.site_xmat[sid].reshape(3, 3), data.site_xpos[sid])
+    return host.pose(data.site_xmat[sid].reshape(3, 3), data.site_xpos[sid])
 
 
 def body_pose(model_or_scene, data: mujoco.MjData, body_id: int) -> np.ndarray:
-    return pose(data.xmat[body_id].reshape(3, 3), data.xpos[body_id])
+    return host.pose(data.xmat[body_id].reshape(3, 3), data.xpos[body_id])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -347,7 +264,7 @@ def set_view_camera(ext: Extension, data: mujoco.MjData, T_world_cam_cv: np.ndar
     """Place the free view camera at an OpenCV pose (MuJoCo cameras look down -z, y up)."""
     R_gl = T_world_cam_cv[:3, :3] @ np.diag([1.0, -1.0, -1.0])
     data.mocap_pos[ext.view_mocap_id] = T_world_cam_cv[:3, 3]
-    data.mocap_quat[ext.view_mocap_id] = mat_to_quat(R_gl)
+    data.mocap_quat[ext.view_mocap_id] = host.mat_to_quat(R_gl)
 
 
 def render(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width: int, height: int,

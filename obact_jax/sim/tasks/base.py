@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.geometry.se3 import SE3
 from obact_jax.sim import aloha, ik, kinematics
 from obact_jax.sim.tasks import _common as C
@@ -58,7 +59,7 @@ def exploration_poses() -> tuple[np.ndarray, tuple[str, ...]]:
         a = math.radians(az)
         eye = WORKSPACE_CENTRE + np.array([EXPLORATION_RADIUS * math.cos(a), EXPLORATION_RADIUS * math.sin(a),
                                            EXPLORATION_HEIGHT])
-        out.append(C.look_at_np(eye, target))
+        out.append(host.look_at_np(eye, target))
     return np.stack(out), EXPLORATION_ARMS
 
 
@@ -196,10 +197,6 @@ class ExecutionPlan:
 # --------------------------------------------------------------------------------------------------
 # IK of trajectories
 # --------------------------------------------------------------------------------------------------
-def _se3(T: np.ndarray) -> SE3:
-    return SE3(jnp.asarray(C.pose_to_wxyz_xyz(T), jnp.float32))
-
-
 def interpolate(traj: Trajectory, T_base_ee0: np.ndarray, gripper0: float, hz: float = aloha.CONTROL_HZ):
     """Dense 50 Hz targets from keyframes, starting at (T_base_ee0, gripper0) at t = 0.
 
@@ -209,7 +206,7 @@ def interpolate(traj: Trajectory, T_base_ee0: np.ndarray, gripper0: float, hz: f
     times = np.concatenate([[0.0], traj.times])
     Ts = np.concatenate([T_base_ee0[None], traj.T_base_ee])
     grips = np.concatenate([[gripper0], traj.gripper])
-    quats = [C.mat_to_quat(T[:3, :3]) for T in Ts]
+    quats = [host.mat_to_quat(T[:3, :3]) for T in Ts]
     n = int(round(traj.times[-1] * hz))
     t = (np.arange(n) + 1) / hz
     out_T = np.zeros((n, 4, 4))
@@ -219,7 +216,7 @@ def interpolate(traj: Trajectory, T_base_ee0: np.ndarray, gripper0: float, hz: f
         k = min(int(np.searchsorted(times, ti - 1e-9)), len(times) - 1)
         k = max(k, 1)
         s = float(np.clip((ti - times[k - 1]) / (times[k] - times[k - 1]), 0.0, 1.0))
-        out_T[i] = C.pose(C.quat_to_mat(C.slerp(quats[k - 1], quats[k], s)), (1 - s) * Ts[k - 1][:3, 3] + s * Ts[k][:3, 3])
+        out_T[i] = host.pose(host.quat_to_mat(host.slerp(quats[k - 1], quats[k], s)), (1 - s) * Ts[k - 1][:3, 3] + s * Ts[k][:3, 3])
         out_g[i] = (1 - s) * grips[k - 1] + s * grips[k]
         seg[i] = k - 1
     weld = traj.weld[seg]
@@ -233,7 +230,7 @@ def solve_keyframes(arm: str, T_base_ee: np.ndarray, q0: np.ndarray, seed: int =
     qs, oks = [], []
     q = np.asarray(q0, np.float32)
     for i, T in enumerate(T_base_ee):
-        r = ik.solve_ik(jax.random.fold_in(key, i), _se3(T[None]), params, q_init=q[None], config=IK_KEY)
+        r = ik.solve_ik(jax.random.fold_in(key, i), host.to_se3(T[None]), params, q_init=q[None], config=IK_KEY)
         q = np.asarray(r.q[0])
         qs.append(q)
         oks.append(bool(r.feasible[0]))
@@ -251,7 +248,7 @@ def solve_dense(T_base_ee: np.ndarray, q_init: np.ndarray) -> tuple[np.ndarray, 
         if m < IK_CHUNK:  # pad with the last target so the jitted shape stays fixed
             Tc = np.concatenate([Tc, np.repeat(Tc[-1:], IK_CHUNK - m, 0)])
             qc = np.concatenate([qc, np.repeat(qc[-1:], IK_CHUNK - m, 0)])
-        r = ik.solve_ik(jax.random.PRNGKey(0), _se3(Tc), params, q_init=qc, config=IK_DENSE)
+        r = ik.solve_ik(jax.random.PRNGKey(0), host.to_se3(Tc), params, q_init=qc, config=IK_DENSE)
         qs.append(np.asarray(r.q)[:m])
         oks.append(np.asarray(r.feasible)[:m])
     return np.concatenate(qs), np.concatenate(oks)
@@ -262,7 +259,7 @@ def trajectory_joints(arm: str, traj: Trajectory, q_start: np.ndarray, gripper0:
 
     Returns t (T,), q (T, 6), gripper (T,), weld (T,), ik_ok (T,).
     """
-    T0 = np.asarray(SE3_to_np(kinematics.fk_ee_base(jnp.asarray(q_start, jnp.float32))))
+    T0 = np.asarray(host.to_matrix(kinematics.fk_ee_base(jnp.asarray(q_start, jnp.float32))))
     t, Td, g, weld, seg = interpolate(traj, T0, gripper0)
     qk, _ = solve_keyframes(arm, traj.T_base_ee, q_start)
     qk = np.concatenate([np.asarray(q_start, float)[None], qk])
@@ -280,7 +277,7 @@ def keyframes_feasible(T_base_ee: np.ndarray, pad: int = 32) -> tuple[np.ndarray
     n = len(T_base_ee)
     m = -(-n // pad) * pad
     T = np.concatenate([T_base_ee, np.repeat(T_base_ee[-1:], m - n, 0)])
-    r = ik.solve_ik(jax.random.PRNGKey(0), _se3(T), params, q_init=aloha.HOME_JOINTS, config=IK_KEY)
+    r = ik.solve_ik(jax.random.PRNGKey(0), host.to_se3(T), params, q_init=aloha.HOME_JOINTS, config=IK_KEY)
     return np.asarray(r.q)[:n], np.asarray(r.feasible)[:n]
 
 
@@ -291,7 +288,7 @@ def plan_travel(q: np.ndarray) -> float:
 
 def camera_ik_batch(arm: str, T_world_cam: np.ndarray, seed: int = 0):
     """camera_ik for (N, 4, 4) poses in one call -> q (N, 6), reachable (N,), pos_err (N,) m, rot_err (N,) deg."""
-    r = ik.solve_ik(jax.random.PRNGKey(seed), _se3(np.asarray(T_world_cam)), kinematics.arm_params(arm),
+    r = ik.solve_ik(jax.random.PRNGKey(seed), host.to_se3(np.asarray(T_world_cam)), kinematics.arm_params(arm),
                     frame="camera", config=IK_CAMERA)
     pe, re = np.asarray(r.pos_err, np.float64), np.degrees(np.asarray(r.rot_err, np.float64))
     return np.asarray(r.q, np.float64), (pe <= CAMERA_POS_TOL) & (re <= CAMERA_ROT_TOL_DEG), pe, re
@@ -313,10 +310,6 @@ def exploration_joints() -> tuple[np.ndarray, np.ndarray]:
     poses, arms = exploration_poses()
     out = [camera_ik(a, T, seed=i) for i, (T, a) in enumerate(zip(poses, arms))]
     return np.stack([o[0] for o in out]), np.array([o[1] for o in out])
-
-
-def SE3_to_np(T: SE3) -> np.ndarray:
-    return C.wxyz_xyz_to_pose(np.asarray(T.wxyz_xyz, np.float64))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -419,7 +412,7 @@ class Task(abc.ABC):
         y = rng.uniform(*config.y_range)
         yaw = self.nominal_yaw + math.radians(rng.uniform(-config.max_yaw_deg, config.max_yaw_deg))
         yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
-        return C.pose(C.rot_z(yaw), (x, y, 0.0)), yaw
+        return host.pose(host.rot_z(yaw), (x, y, 0.0)), yaw
 
     def assign_roles(self, T_world_obj: np.ndarray, actor: str | None) -> tuple[str, bool]:
         """(actor, demo mirror flag).
@@ -524,7 +517,7 @@ class Task(abc.ABC):
         tgt = np.asarray(self.demo_target, float) + np.asarray(target_offset, float)
         a, e = math.radians(az_deg), math.radians(el_deg)
         eye = tgt + dist * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
-        return C.look_at_np(eye, tgt)
+        return host.look_at_np(eye, tgt)
 
     def demo_views(self, n: int, seed: int = 0, mirror: bool = False) -> np.ndarray:
         """n varied demonstration views around v*_demo (n, 4, 4) in the object frame: azimuth +-20 deg,
@@ -667,7 +660,7 @@ class Task(abc.ABC):
     @staticmethod
     def to_base(arm: str, T_world: np.ndarray) -> np.ndarray:
         """World pose(s) -> the arm's base frame."""
-        return C.inv(C.base_pose_np(arm)) @ T_world
+        return host.inv(C.base_pose_np(arm)) @ T_world
 
     @staticmethod
     def forward_dir(arm: str, p_world: np.ndarray) -> np.ndarray:
@@ -679,7 +672,7 @@ class Task(abc.ABC):
 def _set_free(scene: aloha.AlohaScene, d: mujoco.MjData, name: str, T: np.ndarray) -> None:
     adr = scene.object_qpos_adr[name]
     d.qpos[adr:adr + 3] = T[:3, 3]
-    d.qpos[adr + 3:adr + 7] = C.mat_to_quat(T[:3, :3])
+    d.qpos[adr + 3:adr + 7] = host.mat_to_quat(T[:3, :3])
 
 
 def _rng(seed) -> tuple[int, np.random.Generator]:

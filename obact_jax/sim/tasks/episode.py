@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax._io import atomic_write
 from obact_jax.sim import aloha
 from obact_jax.sim.tasks import _common as C
@@ -91,7 +92,7 @@ def intrinsics(width: int, height: int, fovy_deg: float = C.VIEW_FOVY) -> np.nda
 
 
 def _cam_pose_cv(model, data, cam_id) -> np.ndarray:
-    return C.pose(data.cam_xmat[cam_id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]), data.cam_xpos[cam_id])
+    return host.pose(data.cam_xmat[cam_id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]), data.cam_xpos[cam_id])
 
 
 def record_episode(

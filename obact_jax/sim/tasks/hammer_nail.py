@@ -13,6 +13,7 @@ import numpy as np
 
 import mujoco
 
+from obact_jax.geometry import host
 from obact_jax.sim import aloha
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import Task, TaskConfig, TaskScene, TaskState, Trajectory
@@ -70,7 +71,7 @@ class HammerNail(Task):
     def T_gripper_welded(self) -> np.ndarray:
         # Handle along the ee z axis, striking face towards the approach axis (ee x), grip at the ee site.
         R = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
-        return C.pose(R, (aloha.EE_OFFSET, 0.0, 0.0))
+        return host.pose(R, (aloha.EE_OFFSET, 0.0, 0.0))
 
     def key_centre_obj(self):
         return np.array([0.0, 0.0, 2 * BLOCK_HALF[2] + NAIL_OUT - 0.004])
@@ -90,7 +91,7 @@ class HammerNail(Task):
 
         keys = [(1.6, 0.08), (2.0, 0.08), (2.35, -0.012), (2.8, 0.06), (3.2, 0.06), (3.5, -0.03), (3.9, -0.03),
                 (4.4, 0.08)]
-        Tw = np.stack([C.pose(R, ee_for(h)) for _, h in keys])
+        Tw = np.stack([host.pose(R, ee_for(h)) for _, h in keys])
         n = len(keys)
         return Trajectory(np.array([k[0] for k in keys]), self.to_base(arm, Tw), np.full(n, self.weld_gripper),
                           np.ones(n, bool))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.sim import aloha
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import Task, TaskConfig, TaskScene, TaskState, Trajectory
@@ -73,14 +74,14 @@ class InsertCoin(Task):
     def T_gripper_welded(self) -> np.ndarray:
         # Disc axis along the closing axis (ee y); centre COIN_IN_EE beyond the ee site along the approach.
         R = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
-        return C.pose(R, (aloha.EE_OFFSET + COIN_IN_EE, 0.0, 0.0))
+        return host.pose(R, (aloha.EE_OFFSET + COIN_IN_EE, 0.0, 0.0))
 
     def key_centre_obj(self):
         return np.array([0.0, 0.0, LID_Z + 2 * LID_HALF])
 
     def _coin_in_box(self, ts: TaskScene, data: mujoco.MjData) -> np.ndarray:
         T = self.object_pose(ts, data)
-        return C.inv(T)[:3, :3] @ data.xpos[ts.scene.object_body_id["coin"]] + C.inv(T)[:3, 3]
+        return host.inv(T)[:3, :3] @ data.xpos[ts.scene.object_body_id["coin"]] + host.inv(T)[:3, 3]
 
     def oracle(self, ts: TaskScene, state: TaskState) -> Trajectory:
         arm, T = state.actor, state.T_world_obj
@@ -89,7 +90,7 @@ class InsertCoin(Task):
         low = COIN_IN_EE + COIN_R  # coin's lowest point below the ee site
 
         def at(h):  # coin's lowest point h above the lid top
-            return C.pose(R, top + np.array([0.0, 0.0, low + h]))
+            return host.pose(R, top + np.array([0.0, 0.0, low + h]))
 
         g = self.weld_gripper
         keys = [(1.6, 0.08, g, True), (2.0, 0.08, g, True), (2.8, -INSERT, g, True), (3.1, -INSERT, g, True),

@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.sim import aloha
-from obact_jax.sim.tasks import _common as C
 
 OCC_HALF = (0.05, 0.012, 0.14)  # half sizes (m): 10 cm wide, 28 cm tall
 OCC_MASS = 0.4
@@ -87,7 +87,7 @@ def _segment_hits_box(a, b, T_world_box, half, margin: float) -> bool:
 def _occluder_pose(c: np.ndarray, eye: np.ndarray) -> np.ndarray:
     d = eye[:2] - c
     yaw = math.atan2(d[1], d[0]) + math.pi / 2  # wide face (box x) across the line of sight
-    return C.pose(C.rot_z(yaw), (c[0], c[1], OCC_HALF[2]))
+    return host.pose(host.rot_z(yaw), (c[0], c[1], OCC_HALF[2]))
 
 
 def place_occluders(rng: np.random.Generator, T_world_obj: np.ndarray, footprint: float, key_c: np.ndarray,
@@ -150,7 +150,7 @@ def place_occluders(rng: np.random.Generator, T_world_obj: np.ndarray, footprint
         if len(chosen) == k:
             break
     for i in range(len(chosen), k):  # no admissible view left: park it on a far table corner
-        poses.append(C.pose(None, (PARK_X[i % 2], PARK_Y, OCC_HALF[2])))
+        poses.append(host.pose(None, (PARK_X[i % 2], PARK_Y, OCC_HALF[2])))
         chosen.append(-1)
     return np.stack(poses), np.array(chosen, np.int64)
 
@@ -170,5 +170,5 @@ def place_distractors(rng: np.random.Generator, T_world_obj: np.ndarray, footpri
                 break
         others.append(c)
         z = 0.022 if i % 2 == 0 else 0.02
-        out.append(C.pose(C.rot_z(rng.uniform(-math.pi, math.pi)), (c[0], c[1], z)))
+        out.append(host.pose(host.rot_z(rng.uniform(-math.pi, math.pi)), (c[0], c[1], z)))
     return np.stack(out) if out else np.zeros((0, 4, 4))

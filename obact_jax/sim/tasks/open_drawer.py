@@ -14,6 +14,7 @@ import math
 import mujoco
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.sim import aloha
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import (
@@ -121,11 +122,11 @@ class OpenDrawer(Task):
         plans, levels = [], []
         for level, turns in enumerate(((0.0,), (25.0, -25.0), (45.0, -45.0))):
             for turn in turns:
-                x = C.rot_z(math.radians(turn)) @ -xo
+                x = host.rot_z(math.radians(turn)) @ -xo
                 for sgn in (1.0, -1.0):
                     y = sgn * zo
                     R = np.stack([x, y, np.cross(x, y)], axis=1)
-                    plans.append(self.to_base(arm, np.stack([C.pose(R, p + d * xo + h * zo)
+                    plans.append(self.to_base(arm, np.stack([host.pose(R, p + d * xo + h * zo)
                                                              for _, d, h, _ in self._KEYS])))
                     levels.append(level)
         k = len(self._KEYS)

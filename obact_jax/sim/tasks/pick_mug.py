@@ -12,6 +12,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.sim import aloha
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import Task, TaskConfig, TaskScene, TaskState, Trajectory
@@ -62,7 +63,7 @@ class PickMug(Task):
             (5.2, p + LIFT * up, 0.0),
             (5.6, p + LIFT * up, 0.0),
         ]
-        Tw = np.stack([C.pose(R, k[1]) for k in keys])
+        Tw = np.stack([host.pose(R, k[1]) for k in keys])
         return Trajectory(np.array([k[0] for k in keys]), self.to_base(arm, Tw), np.array([k[2] for k in keys]),
                           np.zeros(len(keys), bool))
 

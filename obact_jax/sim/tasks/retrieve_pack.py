@@ -10,6 +10,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from obact_jax.geometry import host
 from obact_jax.sim import aloha
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks.base import Task, TaskConfig, TaskScene, TaskState, Trajectory
@@ -55,7 +56,7 @@ class RetrievePack(Task):
         return (box, pkg)
 
     def T_obj_part(self, name: str) -> np.ndarray:
-        return C.pose(None, (0.0, 0.0, PKG_Z))
+        return host.pose(None, (0.0, 0.0, PKG_Z))
 
     def key_centre_obj(self):
         return np.array([0.0, 0.0, PKG_Z])
@@ -67,7 +68,7 @@ class RetrievePack(Task):
         arm, T = state.actor, state.T_world_obj
         c = T[:3, 3]
         R = C.top_down_rotation(T[:3, 1], self.forward_dir(arm, c))
-        at = lambda z: C.pose(R, (c[0], c[1], z))  # noqa: E731
+        at = lambda z: host.pose(R, (c[0], c[1], z))  # noqa: E731
         keys = [(1.6, RIM + 0.15, 1.0), (2.0, RIM + 0.15, 1.0), (3.0, GRASP_Z, 1.0), (3.6, GRASP_Z, 0.0),
                 (4.0, GRASP_Z, 0.0), (5.6, LIFT_Z, 0.0), (6.0, LIFT_Z, 0.0)]
         Tw = np.stack([at(z) for _, z, _ in keys])
