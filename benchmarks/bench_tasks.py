@@ -23,7 +23,6 @@ import numpy as np  # noqa: E402
 from harness import RESULTS_DIR, Bench, Timing  # noqa: E402
 
 from obact_jax.sim.tasks import TASKS, TaskConfig, get_task  # noqa: E402
-from obact_jax.sim.tasks import _common as C  # noqa: E402
 
 
 def _timing(times: list[float], compile_s: float) -> Timing:
@@ -112,8 +111,7 @@ def save_pngs(names, folder: str, log) -> None:
             q, ok, _, _ = task.observer_joints(st)
             d = task.reset(ts, st)
             task.place_arm(ts, d, st.observer, q)
-            rgb = C.render(ts.model, d, ts.scene.camera_id[f"{st.observer}/wrist"], 320, 240, depth=False,
-                           seg=False)["rgb"]
+            rgb = ts.renderer.render(d, f"{st.observer}/wrist", width=320, height=240, depth=False, seg=False).rgb
             path = os.path.join(folder, f"{name}_{'occ' if occluders else 'clean'}_demo_view.png")
             cv2.imwrite(path + ".tmp.png", rgb[..., ::-1])
             os.replace(path + ".tmp.png", path)

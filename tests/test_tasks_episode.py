@@ -44,10 +44,11 @@ def test_episode_content_is_consistent(episode):
     # Key part seen at the first frame; depth positive where something was rendered.
     assert e.key_mask[0].sum() > 10
     assert (e.depth[0][e.seg[0] > 0] > 0).all()
-    # Intrinsics follow the vertical field of view (58 deg) at the render size.
+    # Intrinsics are the wrist camera's (the captures' frustum) at the render size: 87 deg across.
     fx, fy, cx, cy = e.intrinsics
+    cam = aloha.wrist_camera(64, 48)
     assert fx == pytest.approx(fy) and cx == 32 and cy == 24
-    assert fy == pytest.approx(24 / np.tan(np.radians(29.0)))
+    assert fx == pytest.approx(float(cam.fx)) and fx == pytest.approx(32 / np.tan(np.radians(43.5)))
 
 
 def test_episode_round_trips(episode, tmp_path):

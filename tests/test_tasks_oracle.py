@@ -9,9 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from obact_jax.sim import aloha
+from obact_jax.sim import aloha, control
 from obact_jax.sim.tasks import TASKS, TaskConfig, get_task
-from obact_jax.sim.tasks import _common as C
 
 NAMES = sorted(TASKS)
 
@@ -48,7 +47,7 @@ def test_zero_action_rollout_stays_finite_and_still(name):
     ctrl = d.ctrl.copy()
     T0 = task.object_pose(ts, d)
     for _ in range(int(20 * aloha.CONTROL_HZ)):
-        C.control_step(ts.scene, d, ctrl)
+        control.control_step(ts.scene, d, ctrl)
     assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
     T1 = task.object_pose(ts, d)
     assert np.linalg.norm(T1[:3, 3] - T0[:3, 3]) < 0.01, "the object should rest where it was reset"

@@ -18,9 +18,8 @@ import pytest
 from obact_jax.geometry import host
 from obact_jax.evaluate import tt
 from obact_jax.evaluate.grid import Cell, EpisodeSpec, add_eval_arguments, episode_seed
-from obact_jax.sim import aloha
+from obact_jax.sim import aloha, control
 from obact_jax.sim.sensor import SensorNoiseConfig
-from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks import TaskConfig, get_task
 from obact_jax.sim.tasks.base import EXPLORATION_ARMS, exploration_joints
 
@@ -82,9 +81,9 @@ def test_frame_chain_matches_simulator_truth_for_both_role_assignments(perfect, 
     for q in demo.q_actor_keyframes:
         d2.qpos[sc.arm_qpos_adr[demo.actor]] = q
         mujoco.mj_kinematics(ts.model, d2)
-        ee_demo.append(C.ee_pose_world(sc, d2, demo.actor))
+        ee_demo.append(control.ee_pose_world(sc, d2, demo.actor))
     want_world = T_obj @ host.inv(demo.T_world_obj) @ np.stack(ee_demo)
-    base = C.body_pose(sc, d, ts.model.body(f"{actor}/base_link").id)
+    base = control.body_pose(d, ts.model.body(f"{actor}/base_link").id)
     want_base = host.inv(base)[None] @ want_world
     dt, dr = _pose_err(T_A_EA, want_base)
     assert dt < 2e-4 and dr < 0.03, (observer, dt, dr)

@@ -22,7 +22,7 @@ from obact_jax.geometry import host
 from obact_jax.geometry import Camera
 from obact_jax.sim import aloha, ik, motion, noise
 from obact_jax.sim.render import SceneRenderer
-from obact_jax.sim.tasks import _common as C
+from obact_jax.sim import control
 from obact_jax.sim.tasks.base import IK_CAMERA, CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG, Task, TaskScene
 
 
@@ -152,7 +152,7 @@ def drive(task: Task, ts: TaskScene, data: mujoco.MjData, paths: dict, *, max_jo
     for i in range(steps):
         for arm, tr in retimed.items():
             ctrl[sc.arm_ctrl_adr[arm][:6]] = tr[min(i, len(tr) - 1)]
-        C.control_step(sc, data, ctrl)
+        control.control_step(sc, data, ctrl)
     return steps * dt
 
 

@@ -210,3 +210,20 @@ def gl_pose_to_cv(T_world_gl: SE3) -> SE3:
 def cv_pose_to_gl(T_world_cv: SE3) -> SE3:
     """World pose of an OpenCV camera -> world pose of the same camera in OpenGL/MuJoCo axes."""
     return T_world_cv @ T_cv_gl()
+
+
+def _check_pose_matrix(name: str, T) -> np.ndarray:
+    T = np.asarray(T, np.float64)
+    if T.shape[-2:] != (4, 4):
+        raise ValueError(f"{name} must have shape (..., 4, 4), got {T.shape}")
+    return T
+
+
+def gl_pose_to_cv_np(T_world_gl) -> np.ndarray:
+    """``gl_pose_to_cv`` on host NumPy matrices: (..., 4, 4) float64 -> (..., 4, 4) float64."""
+    return _check_pose_matrix("T_world_gl", T_world_gl) @ T_CV_GL_MATRIX  # the flip is its own inverse
+
+
+def cv_pose_to_gl_np(T_world_cv) -> np.ndarray:
+    """``cv_pose_to_gl`` on host NumPy matrices: (..., 4, 4) float64 -> (..., 4, 4) float64."""
+    return _check_pose_matrix("T_world_cv", T_world_cv) @ T_CV_GL_MATRIX

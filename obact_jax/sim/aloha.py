@@ -9,7 +9,8 @@ Conventions:
 - End-effector frame ``<arm>/ee``: a site on the gripper link at ``EE_OFFSET`` along its x axis, between
   the finger pads.  Axes as the gripper link: x = approach, y = finger opening direction, z = "up" at home.
 - Wrist camera ``<arm>/wrist``: fixed on the gripper link, pose ``T_EE_CAM`` (OpenCV axes) in the ee frame,
-  above the palm and tilted down so the finger tips are in view (the paper's M_grip).
+  above the palm and tilted down so the finger tips are in view (the paper's M_grip).  Its intrinsics are
+  ``wrist_camera(width, height)``, the one definition; the MJCF camera's ``fovy`` is derived from it.
 - Robot geoms have contype 2 and world/object geoms contype 1, see ``SceneConfig.robot_self_collision``.
 - Every collision geom is a primitive (box, capsule, sphere, cylinder) because MJX compiles mesh
   collisions for minutes (DESIGN.md section 6).  The same geoms are drawn.
@@ -32,6 +33,7 @@ import mujoco
 import numpy as np
 
 from obact_jax.geometry import host
+from obact_jax.geometry.camera import Camera, cv_pose_to_gl_np
 from obact_jax.sim import textures
 
 ARMS: tuple[str, ...] = ("left", "right")
@@ -85,6 +87,30 @@ def T_ee_cam_matrix() -> np.ndarray:
     m[:3, :3] = _cam_rotation_ee()
     m[:3, 3] = CAM_POS_EE
     return m
+
+
+CAPTURE_SIZE = (320, 240)  # the wrist camera's capture size (width, height); the MJCF camera is 4:3 at it
+
+
+def wrist_camera(width: int = CAPTURE_SIZE[0], height: int = CAPTURE_SIZE[1]) -> Camera:
+    """The wrist camera's pinhole intrinsics at width x height: the one definition of the wrist camera,
+    used by the captures, key-part visibility, recorded episodes and the MJCF camera's ``fovy``.
+
+    The D405 model (``Camera.d405``): 87 deg horizontal field of view at every size, square pixels, the
+    principal point at the image centre, so the vertical field of view follows from the aspect ratio
+    (56.2 deg at 16:9, 70.9 deg at 4:3 such as 320 x 240).  A real D405 in a 4:3 mode is a crop of its
+    16:9 sensor instead: the vertical field stays (56.2 deg) and the horizontal one narrows (to 70.9 deg).
+    This model keeps the horizontal field because the method's captures, and the numbers the benchmarks
+    recorded, were taken with it; the crop rule (or any other for non-16:9 sizes) would be one edit here.
+    Raises ValueError for non-positive or non-int sizes.
+    """
+    return Camera.d405(width, height)
+
+
+def wrist_fovy_deg() -> float:
+    """Vertical field of view (deg) of ``wrist_camera()`` at ``CAPTURE_SIZE``: the MJCF wrist camera's
+    ``fovy``.  MuJoCo's own camera at any 4:3 size then has exactly ``wrist_camera``'s frustum."""
+    return float(wrist_camera().fovy_deg)
 
 
 def _fmt(v) -> str:
@@ -216,8 +242,8 @@ def objects_to_mjcf(objects: Sequence[ObjectSpec], textured: bool = False) -> tu
 def _arm_mjcf(arm: str) -> str:
     p = arm + "/"
     cam_m = T_ee_cam_matrix()
-    # MuJoCo cameras look down -z with y up: R_gl = R_cv diag(1, -1, -1).  Mount on the gripper link.
-    cam_quat = host.mat_to_quat(cam_m[:3, :3] @ np.diag([1.0, -1.0, -1.0]))
+    # MuJoCo cameras look down -z with y up (OpenGL axes).  Mount on the gripper link.
+    cam_quat = host.mat_to_quat(cv_pose_to_gl_np(cam_m)[:3, :3])
     cam_pos_g = cam_m[:3, 3] + np.array([EE_OFFSET, 0.0, 0.0])
     arm_rgba = "0.25 0.25 0.27 1"
     grip_rgba = "0.12 0.12 0.12 1"
@@ -248,7 +274,7 @@ def _arm_mjcf(arm: str) -> str:
               <geom name="{p}camera_body" type="box" size="0.0115 0.021 0.012" pos="{_fmt(cam_pos_g - [0.0115, 0, 0])}"
                     quat="{_fmt(host.mat_to_quat(host.rot_y(math.radians(CAM_TILT_DEG))))}" rgba="0.6 0.6 0.62 1" class="arm"/>
               <site name="{p}ee" pos="{EE_OFFSET} 0 0" size="0.004" rgba="1 0 0 0.5" group="4"/>
-              <camera name="{p}wrist" pos="{_fmt(cam_pos_g)}" quat="{_fmt(cam_quat)}" fovy="58"/>
+              <camera name="{p}wrist" pos="{_fmt(cam_pos_g)}" quat="{_fmt(cam_quat)}" fovy="{wrist_fovy_deg():.10g}"/>
               <body name="{p}left_finger_link" pos="0.065 0 0" gravcomp="1">
                 <joint name="{p}left_finger" type="slide" axis="0 1 0" range="{_fmt(FINGER_RANGE)}" armature="0.01"/>
                 <geom name="{p}left_pad" type="box" size="0.0375 0.006 0.012" pos="0.0375 {-(FINGER_PAD_INSET - 0.006):.6f} 0"

@@ -8,6 +8,10 @@ up and the near-plane frustum), so off-centre principal points and any pose work
 Depth is z-depth (distance along the optical axis) in metres, float32; pixels that see nothing get 0
 (the library's "no reading").  Shadows and multisampling are off (DESIGN.md section 6).  A renderer made
 with ``sensor=`` (``sim.sensor``) reports what that sensor would: noisy depth with holes, noisy colour.
+Without explicit intrinsics a view is taken with the wrist camera's (``aloha.wrist_camera``).
+
+``SceneRenderer`` is the simulator's one renderer: captures, recorded episodes and key-part visibility
+(``SceneRenderer.geom_visibility``, two passes: the full scene and one geom group alone) all go through it.
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ class RenderResult:
     seg: (H, W) int32 label ids into ``labels`` (0 = background).  camera: the intrinsics used.
     T_world_cam: SE3 () OpenCV camera pose in the world.  T_base_cam: {'left': SE3, 'right': SE3}, the
     same pose in each arm's base frame (true poses: calibration noise lives in ``sim.noise``).
+    geom: (H, W) int32 MuJoCo geom id per pixel (-1 = no geom), with ``seg``; None without it.
     """
 
     rgb: np.ndarray | None
@@ -49,6 +54,7 @@ class RenderResult:
     T_world_cam: SE3
     T_base_cam: dict
     labels: tuple[str, ...]
+    geom: np.ndarray | None = None
 
     def mask(self, label: str) -> np.ndarray:
         """(H, W) bool: pixels of the named label."""
@@ -85,6 +91,7 @@ class SceneRenderer:
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._option = mujoco.MjvOption()
         mujoco.mjv_defaultOption(self._option)
+        self._group_options: dict[int, mujoco.MjvOption] = {}
         # Free the GL contexts before interpreter teardown (MuJoCo's own __del__ fails that late).
         self._finalizer = weakref.finalize(self, SceneRenderer._close_all, self._renderers)
 
@@ -141,6 +148,21 @@ class SceneRenderer:
         T_world_gl = host.to_se3(host.pose(d.cam_xmat[cid].reshape(3, 3), d.cam_xpos[cid]))
         return gl_pose_to_cv(T_world_gl)
 
+    def _scene_option(self, only_group: int | None) -> mujoco.MjvOption:
+        if only_group is None:
+            return self._option
+        if not isinstance(only_group, (int, np.integer)) or isinstance(only_group, bool) or not (
+                0 <= only_group < mujoco.mjNGROUP):
+            raise ValueError(f"only_group must be None or an int in [0, {mujoco.mjNGROUP}), got {only_group!r}")
+        g = int(only_group)
+        if g not in self._group_options:
+            opt = mujoco.MjvOption()
+            mujoco.mjv_defaultOption(opt)
+            opt.geomgroup[:] = 0
+            opt.geomgroup[g] = 1
+            self._group_options[g] = opt
+        return self._group_options[g]
+
     # -- rendering ---------------------------------------------------------------------------------
     def render(
         self,
@@ -153,17 +175,20 @@ class SceneRenderer:
         rgb: bool = True,
         depth: bool = True,
         seg: bool = True,
+        only_group: int | None = None,
     ) -> RenderResult:
         """Render one view.
 
         state: qpos (nq,) float64 or an MjData whose kinematics are current.
         camera: a wrist camera name ('left/wrist', 'right/wrist') or an SE3 () T_world_cam (OpenCV axes)
         for a free virtual camera.  intrinsics: a ``Camera`` (its width/height set the image size);
-        default ``Camera.d405(width, height)``.
+        default ``aloha.wrist_camera(width, height)``.  only_group: draw only the geoms of that MuJoCo
+        geom group (e.g. a key part alone); None draws the default groups (0-2).
         """
+        option = self._scene_option(only_group)
         if intrinsics is None:
             _validate_size(width, height)
-            intrinsics = Camera.d405(int(width), int(height))
+            intrinsics = aloha.wrist_camera(int(width), int(height))
         elif not isinstance(intrinsics, Camera):
             raise ValueError(f"intrinsics must be a Camera, got {type(intrinsics).__name__}")
         w, h = intrinsics.width, intrinsics.height
@@ -184,10 +209,10 @@ class SceneRenderer:
             raise ValueError(f"camera must be a wrist camera name or an SE3 pose, got {type(camera).__name__}")
 
         r = self._renderer(w, h)
-        r.update_scene(d, camera=-1, scene_option=self._option)
+        r.update_scene(d, camera=-1, scene_option=option)
         self._write_gl_camera(r.scene, T_world_cam, intrinsics)
 
-        out_rgb = out_depth = out_seg = None
+        out_rgb = out_depth = out_seg = out_geom = None
         if rgb:
             out_rgb = r.render().copy()
         seg_raw = None
@@ -205,6 +230,7 @@ class SceneRenderer:
             is_geom = hit & (seg_raw[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM))
             ids = np.where(is_geom, seg_raw[..., 0], 0)
             out_seg = np.where(is_geom, self.scene.geom_label[ids], 0).astype(np.int32)
+            out_geom = np.where(is_geom, seg_raw[..., 0], -1).astype(np.int32)
         if self.sensor is not None and (rgb or depth):
             key = (camera.encode() if isinstance(camera, str) else np.asarray(T_world_cam.wxyz_xyz).tobytes())
             key += np.asarray([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, w, h], np.float32).tobytes()
@@ -216,7 +242,34 @@ class SceneRenderer:
             b = self.scene.base_body_id[a]
             T_world_base = host.to_se3(host.pose(d.xmat[b].reshape(3, 3), d.xpos[b]))
             T_base_cam[a] = T_world_base.inverse() @ T_world_cam
-        return RenderResult(out_rgb, out_depth, out_seg, intrinsics, T_world_cam, T_base_cam, self.scene.labels)
+        return RenderResult(out_rgb, out_depth, out_seg, intrinsics, T_world_cam, T_base_cam, self.scene.labels,
+                            out_geom)
+
+    def geom_visibility(self, state, camera: str | SE3, geom_ids, group: int, *, width: int = 128,
+                        height: int = 96, intrinsics: Camera | None = None) -> tuple[float, int]:
+        """How much of a set of geoms (a key part) a view shows: (fraction visible, pixels alone).
+
+        The geoms ``geom_ids`` (k,) int, all in MuJoCo geom group ``group``, are rendered alone (that group
+        only) and in the full scene; the fraction is the pixels where the full render shows them over
+        the pixels they cover alone, so 1 = nothing hides them, and (0.0, 0) when they are outside the
+        image.  state, camera, width, height, intrinsics: as ``render`` (default the wrist camera's
+        intrinsics, i.e. the capture frustum at that size).
+        """
+        ids = np.asarray(geom_ids)
+        if ids.ndim != 1 or ids.size == 0 or not np.issubdtype(ids.dtype, np.integer):
+            raise ValueError(f"geom_ids must be a non-empty 1-D int array, got {geom_ids!r}")
+        if np.any((ids < 0) | (ids >= self.scene.model.ngeom)):
+            raise ValueError(f"geom_ids must be geom ids in [0, {self.scene.model.ngeom}), got {ids}")
+        if np.any(self.scene.model.geom_group[ids] != group):
+            raise ValueError(f"geom_ids must all be in geom group {group}, got groups "
+                             f"{self.scene.model.geom_group[ids]}")
+        kw = dict(width=width, height=height, intrinsics=intrinsics, rgb=False, depth=False, seg=True)
+        alone = np.isin(self.render(state, camera, only_group=group, **kw).geom, ids)
+        n_alone = int(alone.sum())
+        if n_alone == 0:
+            return 0.0, 0
+        full = np.isin(self.render(state, camera, **kw).geom, ids)
+        return int((full & alone).sum()) / n_alone, n_alone
 
     @staticmethod
     def _write_gl_camera(mjv_scene, T_world_cam: SE3, cam: Camera) -> None:
@@ -253,7 +306,7 @@ def gripper_mask(renderer: SceneRenderer, arm: str, *, width: int = 320, height:
         raise ValueError(f"arm must be one of {aloha.ARMS}, got {arm!r}")
     if intrinsics is None:
         _validate_size(width, height)
-        intrinsics = Camera.d405(int(width), int(height))
+        intrinsics = aloha.wrist_camera(int(width), int(height))
     if supersample < 1:
         raise ValueError(f"supersample must be >= 1, got {supersample}")
     big = intrinsics.scaled(float(supersample))

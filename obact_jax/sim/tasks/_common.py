@@ -1,18 +1,18 @@
-"""Private helpers shared by the task modules: scene extension through
-``mujoco.MjSpec`` (slide-jointed child bodies, welds, a movable view camera), stepping with position
-targets, and segmentation/RGB-D rendering with ``mujoco.Renderer``.
+"""Private helpers shared by the task modules: scene extension through ``mujoco.MjSpec`` (slide-jointed
+child bodies, welds, the key part's geom group) and the top-down grasp and arm-base poses the oracles use.
 
 Why these exist here: ``aloha.build_scene`` inserts free or world-fixed primitive bodies only; the drawers
 and the nail need slide joints under a free parent, the hammer and coin need a weld to the actor's gripper,
-and the visibility tests need a camera at an arbitrary pose.  Everything is added *after* ``build_scene``,
+and the key-part visibility needs the key part in its own geom group (``KEY_GROUP``) so that
+``render.SceneRenderer.geom_visibility`` can draw it alone.  Everything is added *after* ``build_scene``,
 on a copy of its MJCF, and the scene's index tables are recomputed by name, so the robot model stays the
-other module's business.
+other module's business.  Stepping and pose reads are public in ``sim.control``; rendering is
+``sim.render``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
 from typing import Sequence
 
 import mujoco
@@ -21,10 +21,7 @@ import numpy as np
 from obact_jax.geometry import host
 from obact_jax.sim import aloha, textures
 
-VIEW_BODY = "tasks_view"  # mocap body carrying the free view camera
-VIEW_CAMERA = "tasks_view/cam"
 KEY_GROUP = 2  # geom group of key-part geoms (rendered alone for the visibility denominator)
-VIEW_FOVY = 58.0  # D405-like vertical field of view, as the wrist cameras
 
 
 def top_down_rotation(closing_dir, forward_dir) -> np.ndarray:
@@ -98,10 +95,8 @@ def _add_geom(spec, body, name: str, g: aloha.GeomSpec, textured: bool) -> None:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Extension:
-    """What ``extend_scene`` added: view camera and mocap ids, weld equality ids per (object, arm)."""
+    """What ``extend_scene`` added: weld equality ids per (object, arm), slide-joint qpos addresses."""
 
-    view_camera_id: int
-    view_mocap_id: int
     weld_ids: dict
     joint_qpos_adr: dict  # child name -> qpos address of its slide joint
 
@@ -112,7 +107,7 @@ def extend_scene(
     welds: Sequence[tuple[str, np.ndarray]] = (),
     key_geoms: Sequence[str] = (),
 ) -> tuple[aloha.AlohaScene, Extension]:
-    """A new AlohaScene with child bodies, inactive welds and a mocap view camera added.
+    """A new AlohaScene with child bodies and inactive welds added, and the key part in ``KEY_GROUP``.
 
     welds: (object name, T_gripperlink_object (4, 4)) -- one inactive weld per arm is added for each, so
     the actor (chosen per episode) activates its own through ``data.eq_active``; contacts between the
@@ -148,8 +143,6 @@ def extend_scene(
         if g is None:
             raise ValueError(f"key_geoms: geom {name!r} is not in the scene")
         g.group = KEY_GROUP
-    vb = spec.worldbody.add_body(name=VIEW_BODY, mocap=True, pos=[0.0, 0.0, 2.0])
-    vb.add_camera(name=VIEW_CAMERA, fovy=VIEW_FOVY)
     model = spec.compile()
     xml = spec.to_xml()
 
@@ -198,109 +191,5 @@ def extend_scene(
     for c in children:
         if c.axis is not None:
             jadr[c.name] = int(model.jnt_qposadr[nid(J, f"{c.parent}/{c.name}/slide")])
-    ext = Extension(
-        view_camera_id=nid(mujoco.mjtObj.mjOBJ_CAMERA, VIEW_CAMERA),
-        view_mocap_id=int(model.body_mocapid[nid(B, VIEW_BODY)]),
-        weld_ids=weld_ids, joint_qpos_adr=jadr,
-    )
-    return new, ext
+    return new, Extension(weld_ids=weld_ids, joint_qpos_adr=jadr)
 
-
-# --------------------------------------------------------------------------------------------------
-# Stepping
-# --------------------------------------------------------------------------------------------------
-def gripper_target(opening) -> np.ndarray:
-    """Normalised gripper command (0 closed .. 1 open) -> finger joint target (m) in aloha.FINGER_RANGE."""
-    o = np.clip(np.asarray(opening, np.float64), 0.0, 1.0)
-    lo, hi = aloha.FINGER_RANGE
-    return lo + o * (hi - lo)
-
-
-def gripper_opening(target) -> np.ndarray:
-    """Inverse of ``gripper_target``."""
-    lo, hi = aloha.FINGER_RANGE
-    return (np.asarray(target, np.float64) - lo) / (hi - lo)
-
-
-def control_step(scene: aloha.AlohaScene, data: mujoco.MjData, ctrl: np.ndarray) -> None:
-    """One 50 Hz control step: hold the position targets ``ctrl`` (nu,) for n_substeps physics steps."""
-    data.ctrl[:] = ctrl
-    mujoco.mj_step(scene.model, data, nstep=scene.config.n_substeps)
-
-
-def ee_pose_world(scene: aloha.AlohaScene, data: mujoco.MjData, arm: str) -> np.ndarray:
-    """(4, 4) world pose of an arm's ee site (from the last mj_forward / mj_step)."""
-    sid = scene.ee_site_id[arm]
-    return host.pose(data.site_xmat[sid].reshape(3, 3), data.site_xpos[sid])
-
-
-def body_pose(model_or_scene, data: mujoco.MjData, body_id: int) -> np.ndarray:
-    return host.pose(data.xmat[body_id].reshape(3, 3), data.xpos[body_id])
-
-
-# --------------------------------------------------------------------------------------------------
-# Rendering (mujoco.Renderer, EGL headless)
-# --------------------------------------------------------------------------------------------------
-_RENDERERS: dict = {}
-
-
-def _renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
-    """One cached renderer per (model, size); the cache holds the model so its id stays unique."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    key = (id(model), width, height)
-    hit = _RENDERERS.get(key)
-    if hit is not None and hit[1] is model:
-        return hit[0]
-    if len(_RENDERERS) >= 8:
-        for r, _ in _RENDERERS.values():
-            r.close()
-        _RENDERERS.clear()
-    r = mujoco.Renderer(model, height=height, width=width)
-    _RENDERERS[key] = (r, model)
-    return r
-
-
-def set_view_camera(ext: Extension, data: mujoco.MjData, T_world_cam_cv: np.ndarray) -> None:
-    """Place the free view camera at an OpenCV pose (MuJoCo cameras look down -z, y up)."""
-    R_gl = T_world_cam_cv[:3, :3] @ np.diag([1.0, -1.0, -1.0])
-    data.mocap_pos[ext.view_mocap_id] = T_world_cam_cv[:3, 3]
-    data.mocap_quat[ext.view_mocap_id] = host.mat_to_quat(R_gl)
-
-
-def render(model: mujoco.MjModel, data: mujoco.MjData, camera: int, width: int, height: int,
-           rgb: bool = True, depth: bool = True, seg: bool = True, only_group: int | None = None) -> dict:
-    """Render from camera id: rgb (H, W, 3) uint8, depth (H, W) float32 metres, seg (H, W) int32 geom id
-    (-1 background).  only_group: draw only that geom group (key part alone)."""
-    r = _renderer(model, width, height)
-    opt = mujoco.MjvOption()
-    if only_group is not None:
-        opt.geomgroup[:] = 0
-        opt.geomgroup[only_group] = 1
-    out = {}
-    r.update_scene(data, camera=camera, scene_option=opt)
-    if rgb:
-        out["rgb"] = r.render().copy()
-    if depth:
-        r.enable_depth_rendering()
-        out["depth"] = r.render().astype(np.float32)
-        r.disable_depth_rendering()
-    if seg:
-        r.enable_segmentation_rendering()
-        s = r.render()
-        r.disable_segmentation_rendering()
-        ids = s[..., 0].astype(np.int32)
-        ids[s[..., 1] != int(mujoco.mjtObj.mjOBJ_GEOM)] = -1
-        out["seg"] = ids
-    return out
-
-
-def key_visibility(model, data, camera: int, key_ids: np.ndarray, width: int = 128, height: int = 96) -> tuple[float, int]:
-    """Fraction of the key part's pixels that are visible from ``camera``: pixels of key geoms in the full
-    render over pixels of the key geoms rendered alone.  Returns (fraction, alone pixel count)."""
-    full = render(model, data, camera, width, height, rgb=False, depth=False)["seg"]
-    alone = render(model, data, camera, width, height, rgb=False, depth=False, only_group=KEY_GROUP)["seg"]
-    n_alone = int(np.isin(alone, key_ids).sum())
-    if n_alone == 0:
-        return 0.0, 0
-    n_vis = int((np.isin(full, key_ids) & np.isin(alone, key_ids)).sum())
-    return n_vis / n_alone, n_alone

@@ -10,7 +10,7 @@ Conventions: poses are numpy (4, 4) float64 here (host-side physics set-up; the 
 the differentiable parts).  Object frames: origin on the table under the object, z up, +x towards the key
 part.  ``nominal_yaw`` turns +x to face the front of the table (-y world), between the two arms; the
 randomised yaw is nominal + U(-max_yaw_deg, max_yaw_deg).  Gripper commands are normalised openings
-(0 closed .. 1 open, ``_common.gripper_target``).
+(0 closed .. 1 open, ``sim.control.gripper_target``).
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ import numpy as np
 
 from obact_jax.geometry import host
 from obact_jax.geometry.se3 import SE3
-from obact_jax.sim import aloha, ik, kinematics
+from obact_jax.sim import aloha, control, ik, kinematics
+from obact_jax.sim.render import SceneRenderer
 from obact_jax.sim.tasks import _common as C
 from obact_jax.sim.tasks import occluders as occ
 
@@ -144,7 +145,10 @@ class Trajectory:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class TaskScene:
-    """A compiled task scene: the AlohaScene plus the task's index tables (host-side, hashed by identity)."""
+    """A compiled task scene: the AlohaScene plus the task's index tables (host-side, hashed by identity).
+
+    renderer: the scene's exact (noise-free) ``SceneRenderer``, which owns its GL contexts (made on first
+    use, one per image size, freed with the TaskScene): key-part visibility and recorded episodes use it."""
 
     task: str
     config: TaskConfig
@@ -154,6 +158,7 @@ class TaskScene:
     object_body_id: int
     occluder_names: tuple[str, ...]
     distractor_names: tuple[str, ...]
+    renderer: SceneRenderer
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -382,6 +387,7 @@ class Task(abc.ABC):
             object_body_id=scene.object_body_id[self.object_name],
             occluder_names=tuple(o.name for o in objs if o.name.startswith("occluder")),
             distractor_names=tuple(o.name for o in objs if o.name.startswith("distractor")),
+            renderer=SceneRenderer(scene),
         )
 
     # ---- randomisation and reset --------------------------------------------------------------
@@ -485,10 +491,10 @@ class Task(abc.ABC):
         if self.welded:
             mujoco.mj_kinematics(m, d)
             gl = m.body(f"{state.actor}/gripper_link").id
-            T_w_gl = C.body_pose(sc, d, gl)
+            T_w_gl = control.body_pose(d, gl)
             _set_free(sc, d, self.welded, T_w_gl @ self.T_gripper_welded())
             d.eq_active[ts.ext.weld_ids[(self.welded, state.actor)]] = 1
-            fq = C.gripper_target(self.weld_gripper)
+            fq = control.gripper_target(self.weld_gripper)
             d.qpos[sc.finger_qpos_adr[state.actor]] = fq
             d.ctrl[sc.arm_ctrl_adr[state.actor][6]] = fq
         self.reset_extra(ts, state, d)
@@ -501,7 +507,7 @@ class Task(abc.ABC):
 
     def object_pose(self, ts: TaskScene, data: mujoco.MjData) -> np.ndarray:
         """Current world pose of the object frame (4, 4)."""
-        return C.body_pose(ts.scene, data, ts.object_body_id)
+        return control.body_pose(data, ts.object_body_id)
 
     # ---- views ---------------------------------------------------------------------------------
     def demo_view(self, mirror: bool = False) -> np.ndarray:
@@ -549,15 +555,17 @@ class Task(abc.ABC):
 
     def wrist_visibility(self, ts: TaskScene, data: mujoco.MjData, arm: str, width: int = 128,
                          height: int = 96) -> float:
-        """Fraction (0..1) of the key part's pixels visible in ``arm``'s wrist camera (see key_visibility)."""
+        """Fraction (0..1) of the key part's pixels visible in ``arm``'s wrist camera (see wrist_key_view)."""
         return self.wrist_key_view(ts, data, arm, width, height)[0]
 
     def wrist_key_view(self, ts: TaskScene, data: mujoco.MjData, arm: str, width: int = 128,
                        height: int = 96) -> tuple[float, int]:
-        """(fraction visible, visible key-part pixels at width x height) in ``arm``'s wrist camera: the
-        fraction says how little is hidden, the pixel count how much of the key part the image shows."""
-        frac, alone = C.key_visibility(ts.model, data, ts.scene.camera_id[f"{arm}/wrist"], ts.key_geom_ids, width,
-                                       height)
+        """(fraction visible, visible key-part pixels at width x height) in ``arm``'s wrist camera, seen
+        through the capture frustum (``aloha.wrist_camera(width, height)``): the fraction says how little is
+        hidden (key pixels in the full render / key pixels rendered alone), the pixel count how much of the
+        key part the image shows.  ``data``'s kinematics must be current (after mj_forward)."""
+        frac, alone = ts.renderer.geom_visibility(data, f"{arm}/wrist", ts.key_geom_ids, C.KEY_GROUP,
+                                                  intrinsics=aloha.wrist_camera(width, height))
         return frac, int(round(frac * alone))
 
     def exploration_visibility(self, ts: TaskScene, data: mujoco.MjData, width: int = 128,
@@ -578,13 +586,16 @@ class Task(abc.ABC):
 
     def key_visibility(self, ts: TaskScene, data: mujoco.MjData, T_world_cam: np.ndarray, width: int = 128,
                        height: int = 96) -> float:
-        """Fraction (0..1) of the key part's pixels visible from an OpenCV camera pose (the free view
-        camera, wrist-camera field of view): key pixels in the full render / key pixels rendered alone.
-        0 when the key part is outside the image.  Moves only the view camera (a mocap body)."""
-        C.set_view_camera(ts.ext, data, np.asarray(T_world_cam, float))
+        """Fraction (0..1) of the key part's pixels visible from an OpenCV camera pose T_world_cam (4, 4)
+        through the wrist camera's frustum (``aloha.wrist_camera(width, height)``): key pixels in the full
+        render / key pixels rendered alone.  0 when the key part is outside the image.  Updates ``data``'s
+        kinematics (mj_kinematics), nothing else."""
+        T = np.asarray(T_world_cam, np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"T_world_cam must be a finite (4, 4) pose, got shape {T.shape}")
         mujoco.mj_kinematics(ts.model, data)
-        mujoco.mj_camlight(ts.model, data)
-        frac, _ = C.key_visibility(ts.model, data, ts.ext.view_camera_id, ts.key_geom_ids, width, height)
+        frac, _ = ts.renderer.geom_visibility(data, host.to_se3(T), ts.key_geom_ids, C.KEY_GROUP,
+                                              intrinsics=aloha.wrist_camera(width, height))
         return frac
 
     # ---- oracle execution ---------------------------------------------------------------------
@@ -619,7 +630,7 @@ class Task(abc.ABC):
             if before_step is not None:
                 j = min(i, len(plan.t) - 1)
                 before_step(i, i / aloha.CONTROL_HZ, data, np.concatenate([plan.q[j], [plan.gripper[j]]]))
-            C.control_step(ts.scene, data, plan.ctrl[i])
+            control.control_step(ts.scene, data, plan.ctrl[i])
 
     def plan_execution(self, ts: TaskScene, state: TaskState, traj: Trajectory, data: mujoco.MjData,
                        encoder_offset: np.ndarray | None = None) -> "ExecutionPlan":
@@ -629,13 +640,13 @@ class Task(abc.ABC):
         arm = state.actor
         off = np.zeros(6) if encoder_offset is None else np.asarray(encoder_offset, np.float64).reshape(6)
         q0 = data.qpos[sc.arm_qpos_adr[arm]].copy() + off
-        g0 = C.gripper_opening(data.ctrl[sc.arm_ctrl_adr[arm][6]])
+        g0 = control.gripper_opening(data.ctrl[sc.arm_ctrl_adr[arm][6]])
         t, q, g, weld, ok = trajectory_joints(arm, traj, q0, float(g0))
         n = len(t) + int(round(self.settle_s * aloha.CONTROL_HZ))
         j = np.minimum(np.arange(n), len(t) - 1)  # the last target is held while the scene settles
         ctrl = np.repeat(data.ctrl[None].astype(np.float64), n, axis=0)
         ctrl[:, sc.arm_ctrl_adr[arm][:6]] = q[j] - off
-        ctrl[:, sc.arm_ctrl_adr[arm][6]] = C.gripper_target(g[j])
+        ctrl[:, sc.arm_ctrl_adr[arm][6]] = control.gripper_target(g[j])
         eq = np.repeat(data.eq_active[None].copy(), n, axis=0)
         weld_id = ts.ext.weld_ids.get((self.welded, arm)) if self.welded else None
         if weld_id is not None:

@@ -9,14 +9,13 @@ Frame i is observed at t[i] = i * dt *before* action[i] is applied (ACT's (obs_t
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 
 from obact_jax.geometry import host
+from obact_jax.geometry.camera import gl_pose_to_cv_np
 from obact_jax._io import atomic_write
-from obact_jax.sim import aloha
-from obact_jax.sim.tasks import _common as C
+from obact_jax.sim import aloha, control
 from obact_jax.sim.tasks.base import Task, TaskConfig
 
 _ARRAY_FIELDS = ("t", "rgb", "depth", "seg", "key_mask", "joints", "fingers", "ee_world", "action", "T_world_cam",
@@ -33,7 +32,8 @@ class Episode:
     joints: (T, 2, 6) both arms (``aloha.ARMS`` order) rad; fingers: (T, 2) finger joint m;
     ee_world: (T, 2, 4, 4); action: (T, 7) actor joint targets (rad) + normalised gripper;
     T_world_cam: (T, 4, 4) observer camera (OpenCV); T_world_obj: (T, 4, 4) object frame;
-    intrinsics: (4,) fx, fy, cx, cy (pixels) for width x height; T_obj_cam_demo: (4, 4) the requested view;
+    intrinsics: (4,) fx, fy, cx, cy (pixels) of ``aloha.wrist_camera(width, height)``, the frames' camera;
+    T_obj_cam_demo: (4, 4) the requested view;
     q_observer: (6,) observer joints; camera_err: (pos m, rot deg) of the observer's IK to that view.
     """
 
@@ -85,16 +85,6 @@ class Episode:
         return Episode(**kw)
 
 
-def intrinsics(width: int, height: int, fovy_deg: float = C.VIEW_FOVY) -> np.ndarray:
-    """(4,) fx, fy, cx, cy of the wrist camera at a render size (square pixels, vertical field of view)."""
-    f = 0.5 * height / math.tan(math.radians(fovy_deg) / 2.0)
-    return np.array([f, f, width / 2.0, height / 2.0])
-
-
-def _cam_pose_cv(model, data, cam_id) -> np.ndarray:
-    return host.pose(data.cam_xmat[cam_id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0]), data.cam_xpos[cam_id])
-
-
 def record_episode(
     task: Task,
     seed,
@@ -108,7 +98,8 @@ def record_episode(
 ) -> Episode:
     """Reset ``task`` from ``seed``, put the observer's wrist camera at the demonstration view
     (``T_obj_cam`` in the object frame, default the state's v*_demo), run the oracle on the actor and
-    record every ``stride``-th control step.
+    record every ``stride``-th control step through the wrist camera's intrinsics
+    (``aloha.wrist_camera(width, height)``, the captures' frustum) with ``task.build(config).renderer``.
 
     Raises ValueError when the view is not reachable by the observer and ``require_reachable``.
     """
@@ -123,28 +114,28 @@ def record_episode(
         raise ValueError(f"the demonstration view is not reachable by the observer ({state.observer}) for seed "
                          f"{state.seed}: IK error {err[0] * 1e3:.1f} mm, {err[1]:.1f} deg")
     sc = ts.scene
-    m = sc.model
     d = task.reset(ts, state)
     task.place_arm(ts, d, state.observer, q_obs)
-    cam = sc.camera_id[f"{state.observer}/wrist"]
+    cam_name = f"{state.observer}/wrist"
+    cam = sc.camera_id[cam_name]
+    camera = aloha.wrist_camera(width, height)
     key_ids = ts.key_geom_ids
-    glabel = sc.geom_label
     frames: dict[str, list] = {k: [] for k in ("t", "rgb", "depth", "seg", "key_mask", "joints", "fingers", "ee_world",
                                              "action", "T_world_cam", "T_world_obj")}
 
     def observe(t: float, action: np.ndarray):
-        r = C.render(m, d, cam, width, height)
-        gid = r["seg"]
+        r = ts.renderer.render(d, cam_name, intrinsics=camera)
         frames["t"].append(t)
-        frames["rgb"].append(r["rgb"])
-        frames["depth"].append(np.where(gid >= 0, r["depth"], 0.0).astype(np.float32))
-        frames["seg"].append(np.where(gid >= 0, glabel[np.maximum(gid, 0)], 0).astype(np.int16))
-        frames["key_mask"].append(np.isin(gid, key_ids))
+        frames["rgb"].append(r.rgb)
+        frames["depth"].append(r.depth)
+        frames["seg"].append(r.seg.astype(np.int16))
+        frames["key_mask"].append(np.isin(r.geom, key_ids))
         frames["joints"].append(np.stack([d.qpos[sc.arm_qpos_adr[a]] for a in aloha.ARMS]))
         frames["fingers"].append(np.array([d.qpos[sc.finger_qpos_adr[a][0]] for a in aloha.ARMS]))
-        frames["ee_world"].append(np.stack([C.ee_pose_world(sc, d, a) for a in aloha.ARMS]))
+        frames["ee_world"].append(np.stack([control.ee_pose_world(sc, d, a) for a in aloha.ARMS]))
         frames["action"].append(action)
-        frames["T_world_cam"].append(_cam_pose_cv(m, d, cam))
+        # float64 from the physics (r.T_world_cam is the same pose in float32)
+        frames["T_world_cam"].append(gl_pose_to_cv_np(host.pose(d.cam_xmat[cam].reshape(3, 3), d.cam_xpos[cam])))
         frames["T_world_obj"].append(task.object_pose(ts, d))
 
     def before_step(i, t, data, action):
@@ -156,5 +147,6 @@ def record_episode(
     return Episode(
         task=task.name, seed=state.seed, actor=state.actor, observer=state.observer, dt=stride / aloha.CONTROL_HZ,
         success=res.success, labels=sc.labels, width=width, height=height, camera_err=err,
-        intrinsics=intrinsics(width, height), T_obj_cam_demo=np.asarray(T_obj_cam), q_observer=q_obs, **arr,
+        intrinsics=np.array([float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)]),
+        T_obj_cam_demo=np.asarray(T_obj_cam), q_observer=q_obs, **arr,
     )

@@ -27,7 +27,7 @@ from obact_jax.sim.tasks.base import ExecutionPlan, RolloutResult, Task, TaskSce
 _S = mujoco.mjtState
 FULL = int(_S.mjSTATE_FULLPHYSICS)
 # Inputs set before every physics step: actuator targets and weld activations change over the trajectory;
-# mocap poses (the free view camera) are held at the episode's values, as execute holds them.
+# mocap poses (none in the task scenes today) are held at the episode's values, as execute holds them.
 CONTROL_SPEC = int(_S.mjSTATE_CTRL | _S.mjSTATE_EQ_ACTIVE | _S.mjSTATE_MOCAP_POS | _S.mjSTATE_MOCAP_QUAT)
 
 
