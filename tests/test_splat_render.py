@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 
 from obact_jax.geometry import SE3, Camera, look_at
+from obact_jax.geometry import SO3
 from obact_jax.splat import (
-    Gaussians, Render, available_backends, composite_tiles_jax, project_gaussians, register_backend, render,
-    render_dense,
+    Gaussians, Render, RenderConfig, available_backends, composite_tiles_jax, project_gaussians, quat_to_rotmat,
+    register_backend, render, render_dense,
 )
+from obact_jax.splat.config import PAIR_BUDGET
 
 
 def random_scene(n, seed=0, sh_degree=1, n_feat=2, scale_range=(0.01, 0.08)):
@@ -252,6 +254,71 @@ def test_invalid_inputs_raise_value_error():
     # Inside jit nothing raises on values (NaN flows through, shapes are still checked).
     out = jax.jit(lambda m: render(g.replace(means=m), cam, T, tile_capacity=64).rgb)(g.means)
     assert out.shape == (32, 32, 3)
+
+
+def test_render_config_and_keyword_overrides_are_the_same_render():
+    g = random_scene(300, seed=9)
+    cam = Camera.from_fovy(55.0, 48, 32)
+    T = view()
+    cfg = RenderConfig(tile_capacity=256, mode="antialiased", background=(0.2, 0.3, 0.4))
+    a = render(g, cam, T, config=cfg)
+    b = render(g, cam, T, tile_capacity=256, mode="antialiased", background=jnp.array([0.2, 0.3, 0.4]))
+    np.testing.assert_array_equal(np.asarray(a.rgb), np.asarray(b.rgb))
+    # an override wins over the config's value; the rest of the config stays
+    c = render(g, cam, T, config=cfg, mode="classic")
+    d = render(g, cam, T, tile_capacity=256, background=jnp.array([0.2, 0.3, 0.4]))
+    np.testing.assert_array_equal(np.asarray(c.rgb), np.asarray(d.rgb))
+    assert float(jnp.abs(a.rgb - c.rgb).max()) > 1e-3  # the mode did change
+    np.testing.assert_array_equal(np.asarray(render_dense(g, cam, T, config=cfg).rgb),
+                                  np.asarray(render_dense(g, cam, T, mode="antialiased",
+                                                          background=jnp.array([0.2, 0.3, 0.4])).rgb))
+    with pytest.raises(TypeError, match="tile_capcity"):
+        render(g, cam, T, tile_capcity=256)
+    with pytest.raises(ValueError, match="config"):
+        render(g, cam, T, config={"tile_capacity": 256})
+
+
+def test_render_config_validates_and_resolves_the_platform_policy():
+    norm = RenderConfig(tile_capacity=np.int64(64), near=0, background=np.zeros(3))  # normalised: plain, hashable
+    assert type(norm.tile_capacity) is int and type(norm.near) is float and norm.background == (0.0, 0.0, 0.0)
+    assert type(norm.background) is tuple and {norm: 1}[RenderConfig(tile_capacity=64, near=0.0)] == 1
+    for kw, field in [(dict(tile_capacity=0), "tile_capacity"), (dict(tile_capacity=2.0), "tile_capacity"),
+                      (dict(tile_size=0), "tile_size"), (dict(mode="fancy"), "mode"), (dict(near=-0.1), "near"),
+                      (dict(near=1.0, far=0.5), "far"), (dict(eps2d=-1.0), "eps2d"),
+                      (dict(background=(1.0, 0.0)), "background"), (dict(background=(0, 0, np.nan)), "background"),
+                      (dict(backend=3), "backend"), (dict(tile_batch=0), "tile_batch"), (dict(chunk=-2), "chunk"),
+                      (dict(pose_batching="pmap"), "pose_batching"), (dict(platform="tpu"), "platform")]:
+        with pytest.raises(ValueError, match=f"RenderConfig.{field}"):
+            RenderConfig(**kw)
+    cpu = RenderConfig(platform="cpu").resolved()
+    assert (cpu.tile_batch, cpu.chunk, cpu.pose_batching) == (1, 128, "map")
+    acc = RenderConfig(tile_capacity=1024, platform="accelerator").resolved()
+    assert (acc.tile_batch, acc.chunk, acc.pose_batching) == (PAIR_BUDGET // (1024 * 256), 512, "vmap")
+    kept = RenderConfig(tile_batch=3, chunk=7, pose_batching="vmap", platform="cpu").resolved()
+    assert (kept.tile_batch, kept.chunk, kept.pose_batching) == (3, 7, "vmap")
+    auto = RenderConfig().resolved()
+    assert auto.platform == ("cpu" if jax.default_backend() == "cpu" else "accelerator")
+    assert auto.resolved() == auto
+
+
+def test_accelerator_policy_renders_the_same_image():
+    g = random_scene(400, seed=10)
+    cam = Camera.from_fovy(55.0, 48, 32)
+    poses = look_at(jnp.array([[0.4, -3.0, 0.8], [2.5, -1.5, 0.5]]), jnp.zeros(3)).inverse()
+    a = render(g, cam, poses, tile_capacity=256, platform="cpu")
+    b = render(g, cam, poses, tile_capacity=256, platform="accelerator")  # tiles and poses vectorised
+    np.testing.assert_allclose(np.asarray(a.rgb), np.asarray(b.rgb), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(a.num_overflow), np.asarray(b.num_overflow))
+
+
+def test_quat_to_rotmat_is_so3_as_matrix_with_a_finite_gradient_at_zero():
+    q = jax.random.normal(jax.random.PRNGKey(0), (64, 4))
+    unit = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    np.testing.assert_allclose(np.asarray(quat_to_rotmat(3.0 * q)), np.asarray(SO3(unit).as_matrix()), atol=1e-6)
+    zero = jnp.zeros((1, 4))
+    np.testing.assert_array_equal(np.asarray(quat_to_rotmat(zero)[0]), np.eye(3))
+    grad = jax.grad(lambda q: jnp.sum(quat_to_rotmat(q) * jnp.arange(9.0).reshape(3, 3)))(zero)
+    assert np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_from_points_colour_roundtrip():

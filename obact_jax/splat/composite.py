@@ -12,7 +12,7 @@ The per-pixel rule is gsplat's (and 3DGS's), written with masks so shapes stay f
 ``T`` is accumulated as ``exp(cumsum(log1p(-alpha)))`` (alpha <= 0.99 keeps the log finite).
 
 A tile backend has the signature of :func:`composite_tiles_jax`; register others (e.g. a Pallas
-kernel from ``kernels/``) with :func:`register_backend` and select them with ``render(backend=...)``.
+kernel from ``kernels/``) with :func:`register_backend` and select them with ``RenderConfig(backend=...)``.
 """
 
 from __future__ import annotations
@@ -97,20 +97,6 @@ def composite_chunks(px, py, nonempty, means2d, conics, opacities, payload):
     return acc, jnp.exp(log_kept)
 
 
-def default_tile_batch(n_tiles: int, capacity: int, tile_size: int) -> int:
-    """Tiles composited together.  On CPU one tile at a time, so the per-chunk early exit really
-    skips work; on accelerators as many tiles as fit about 2^24 live Gaussian-pixel pairs."""
-    if jax.default_backend() == "cpu":
-        return 1
-    per_tile = capacity * tile_size * tile_size
-    return int(max(1, min(n_tiles, (1 << 23) // max(per_tile, 1))))
-
-
-def default_chunk() -> int:
-    """Gaussians per early-exit step: short on CPU (skipping pays), long on accelerators (fewer steps)."""
-    return 128 if jax.default_backend() == "cpu" else 512
-
-
 def composite_tiles_jax(
     tile_ids: Array,
     means2d: Array,
@@ -130,7 +116,8 @@ def composite_tiles_jax(
       the arrays below; the value M marks an empty slot (only after the filled ones). Tiles are
       row-major over (ceil(H / tile_size), ceil(W / tile_size)).
     means2d: (M, 2); conics: (M, 3); opacities: (M,); payload: (M, C).
-    tile_batch: tiles vectorised together; chunk: Gaussians per early-exit step (None: automatic).
+    tile_batch: tiles vectorised together; chunk: Gaussians per early-exit step (None: all K in one step).
+    ``render`` passes both from ``RenderConfig.resolved()``.
     Returns (image (H, W, C), transmittance (H, W)).
 
     Each tile is rematerialised in the backward pass (``jax.checkpoint``), so memory holds one
@@ -147,7 +134,7 @@ def composite_tiles_jax(
     conics = jnp.concatenate([conics, jnp.zeros((1, 3), dtype)])
     opacities = jnp.concatenate([opacities, jnp.zeros((1,), dtype)])
     payload = jnp.concatenate([payload, jnp.zeros((1, c), dtype)])
-    chunk = max(1, min(chunk or default_chunk(), k))
+    chunk = max(1, min(k if chunk is None else chunk, k))
     n_chunks = -(-k // chunk)
     tile_ids = jnp.pad(tile_ids, ((0, 0), (0, n_chunks * chunk - k)), constant_values=m_rows)
     tile_ids = tile_ids.reshape(n_tiles, n_chunks, chunk)

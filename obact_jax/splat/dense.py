@@ -18,19 +18,22 @@ from obact_jax.geometry.se3 import SE3
 from obact_jax.splat.composite import composite_pixels
 from obact_jax.splat.gaussians import Gaussians
 from obact_jax.splat.project import project_gaussians
+from obact_jax.splat.config import RenderConfig
 from obact_jax.splat.rasterize import (
-    RenderConfig, Render, _map_poses, depth_order, finish_render, payload_of, validate_inputs,
+    Render, _Static, background_array, depth_order, finish_render, map_poses, payload_of, settings, sh_degree_of,
+    validate_inputs,
 )
 
 Array = jax.Array
 
 
-@partial(jax.jit, static_argnames=("config", "pixel_chunk"))
-def _render_dense(gaussians, camera, T_cam_world, background, config: RenderConfig, pixel_chunk: int):
+@partial(jax.jit, static_argnames=("static", "pixel_chunk"))
+def _render_dense(gaussians, camera, T_cam_world, background, static: _Static, pixel_chunk: int):
     w, h = camera.width, camera.height
+    cfg = static.config
     proj = project_gaussians(
-        gaussians, camera, T_cam_world, sh_degree=config.sh_degree, near=config.near, far=config.far,
-        eps2d=config.eps2d, antialiased=config.antialiased,
+        gaussians, camera, T_cam_world, sh_degree=static.sh_degree, near=cfg.near, far=cfg.far,
+        eps2d=cfg.eps2d, antialiased=cfg.antialiased,
     )
     order = depth_order(proj)
     means2d, conics, opac = proj.means2d[order], proj.conics[order], proj.opacities[order]
@@ -58,20 +61,24 @@ def render_dense(
     camera: Camera,
     T_cam_world: SE3,
     *,
-    background=None,
+    config: RenderConfig | None = None,
     sh_degree: int | None = None,
-    mode: str = "classic",
-    near: float = 0.01,
-    far: float = 1e10,
-    eps2d: float = 0.3,
     pixel_chunk: int = 1024,
+    **overrides,
 ) -> Render:
-    """Same arguments and result as :func:`obact_jax.splat.render` (no tile settings;
-    ``num_overflow`` is always 0).  pixel_chunk: pixels composited together (memory ~ chunk x N)."""
-    background, sh_degree, antialiased = validate_inputs(gaussians, camera, T_cam_world, background, sh_degree, mode)
-    if not isinstance(pixel_chunk, int) or pixel_chunk < 1:
+    """Same arguments and result as :func:`obact_jax.splat.render`, without tiles: of the RenderConfig
+    only mode, near, far, eps2d, background and pose_batching act; ``num_overflow`` is always 0.
+
+    pixel_chunk: pixels composited together (memory ~ pixel_chunk x N).
+    """
+    cfg, background = settings(config, overrides, "render_dense")
+    validate_inputs(gaussians, camera, T_cam_world)
+    background = background_array(background, gaussians.means.dtype)
+    if isinstance(pixel_chunk, bool) or not isinstance(pixel_chunk, int) or pixel_chunk < 1:
         raise ValueError(f"pixel_chunk must be a positive int, got {pixel_chunk!r}")
-    config = RenderConfig(sh_degree=sh_degree, antialiased=antialiased, near=float(near), far=float(far),
-                          eps2d=float(eps2d))
+    # only the projection settings are static here: tile settings must not recompile the reference
+    static = _Static.of(RenderConfig(mode=cfg.mode, near=cfg.near, far=cfg.far, eps2d=cfg.eps2d),
+                        sh_degree_of(gaussians, sh_degree))
     chunk = min(pixel_chunk, camera.width * camera.height)
-    return _map_poses(lambda T: _render_dense(gaussians, camera, T, background, config, chunk), T_cam_world)
+    return map_poses(lambda T: _render_dense(gaussians, camera, T, background, static, chunk), T_cam_world,
+                     cfg.pose_batching)

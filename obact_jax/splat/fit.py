@@ -39,9 +39,10 @@ from obact_jax._validate import check_finite, check_shape
 from obact_jax.geometry.align import _umeyama_core
 from obact_jax.geometry.camera import Camera, batch_cameras, depth_normals, depth_to_points
 from obact_jax.geometry.se3 import SE3, Sim3
+from obact_jax.splat import rasterize
+from obact_jax.splat.config import RenderConfig
 from obact_jax.splat.gaussians import Gaussians, rgb_to_sh0
 from obact_jax.splat.losses import l1, psnr, ssim
-from obact_jax.splat.rasterize import render
 
 Array = jax.Array
 
@@ -66,11 +67,12 @@ class FitConfig:
     init_opacity: float = 0.7
     scale_factor: float = 1.0  # initial sigma = scale_factor * pixel footprint at the sampling rate
     surfels: bool = True  # initial Gaussians as discs in the depth map's tangent planes (init_from_rgbd)
-    tile_capacity: int = 256
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    render: RenderConfig = RenderConfig()  # every render of the fit (tile capacity, background, ...)
 
     def __post_init__(self):
-        for name in ("num_gaussians", "steps", "tile_capacity"):
+        if not isinstance(self.render, RenderConfig):
+            raise ValueError(f"FitConfig.render must be a RenderConfig, got {type(self.render).__name__}")
+        for name in ("num_gaussians", "steps"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < (1 if name != "steps" else 0):
                 raise ValueError(f"FitConfig.{name} must be a positive int, got {v!r}")
@@ -88,7 +90,7 @@ class FitResult:
     T_world_cam_reported: SE3  # (V,) the input (robot-reported) poses
     T_robot_recon: Sim3  # () maps reconstruction-frame points to the robot (world) frame
     losses: Array  # (S,) total loss per step
-    num_overflow: Array  # () int32, max tile overflow seen in the last step (0 = exact renders)
+    num_overflow: int  # host int, the largest tile overflow of any render of the fit (0 = exact renders)
     valid: Array  # () bool: finite losses and a well-posed alignment
 
 
@@ -206,8 +208,7 @@ def _quat_z_to(n: Array) -> Array:
 
 
 def _view_loss(g: Gaussians, camera: Camera, T_world_cam: SE3, image, depth, mask, config: FitConfig):
-    out = render(g, camera, T_world_cam.inverse(), background=jnp.asarray(config.background, jnp.float32),
-                 tile_capacity=config.tile_capacity)
+    out = rasterize.render(g, camera, T_world_cam.inverse(), config=config.render)
     rgb = out.rgb
     # masked-out pixels (e.g. a robot arm, which moves between views) take the render's own value, so the
     # SSIM windows around them see no foreign colour, and weigh nothing
@@ -233,11 +234,11 @@ def _fit(g0: Gaussians, images, depths, masks, T_reported: SE3, camera: Camera, 
 
     def total_loss(p):
         T = T_reported @ SE3.exp(p["delta"] * pose_mask)
-        # lax.map, not vmap, on the CPU: vmap turns the compositor's per-tile early exit into
+        # lax.map, not vmap, on the CPU (RenderConfig.pose_batching): vmap turns the compositor's per-tile early exit into
         # computing every chunk (measured 2.4 s vs ~0.5 s per step for 3 views of 96 x 72)
         per_view = lambda args: _view_loss(p["g"], args[3], args[0], args[1], args[2], args[4], config)  # noqa: E731
         views = (T, images, depths, camera, masks)
-        if jax.default_backend() == "cpu":
+        if config.render.resolved().pose_batching == "map":
             losses, overflow = jax.lax.map(per_view, views)
         else:
             losses, overflow = jax.vmap(per_view)(views)
@@ -251,8 +252,8 @@ def _fit(g0: Gaussians, images, depths, masks, T_reported: SE3, camera: Camera, 
 
     (p, _), (losses, overflows) = jax.lax.scan(step, (params, opt.init(params)), None, length=config.steps)
     T_refined = T_reported @ SE3.exp(p["delta"] * pose_mask)
-    last_overflow = overflows[-1] if config.steps > 0 else jnp.zeros((), jnp.int32)
-    return p["g"], T_refined, losses, last_overflow
+    max_overflow = jnp.max(overflows, initial=0)
+    return p["g"], T_refined, losses, max_overflow
 
 
 def align_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3) -> tuple[Sim3, Array]:
@@ -351,51 +352,66 @@ def fit_gaussians(
     finite = jnp.all(jnp.isfinite(losses)) & jnp.all(jnp.isfinite(g.means))
     ok = finite & well_posed
     sim = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), sim, Sim3.identity())
-    return FitResult(g, T_refined, reported, sim, losses, jnp.asarray(overflow, jnp.int32), ok)
+    return FitResult(g, T_refined, reported, sim, losses, int(overflow), ok)
 
 
-def render_in_robot_frame(result: FitResult, camera: Camera, T_robot_cam: SE3, **render_kwargs):
-    """Render the fitted scene from a camera pose given in the robot frame (SE3, () or (B,))."""
+def render_in_robot_frame(result: FitResult, camera: Camera, T_robot_cam: SE3, *,
+                          render: RenderConfig = RenderConfig()) -> rasterize.Render:
+    """Render the fitted scene from a camera pose given in the robot frame.
+
+    result: the fit; camera: intrinsics (H x W); T_robot_cam: SE3 () or (B,) camera poses (robot frame);
+    render: the render settings.  Returns a Render (leading axes = the pose batch axes).
+    """
     T_recon_cam = result.T_robot_recon.inverse().transform_pose(T_robot_cam)
-    return render(result.gaussians, camera, T_recon_cam.inverse(), **render_kwargs)
+    return rasterize.render(result.gaussians, camera, T_recon_cam.inverse(), config=render)
 
 
-@partial(jax.jit, static_argnames=("steps", "tile_capacity"))
-def _align_view(g: Gaussians, camera: Camera, image, depth, mask, T_recon_cam: SE3, background, steps: int, lr,
-                lambda_depth, tile_capacity: int):
+@partial(jax.jit, static_argnames=("steps", "render"))
+def _align_view(g: Gaussians, camera: Camera, image, depth, mask, T_recon_cam: SE3, steps: int, lr, lambda_depth,
+                render: RenderConfig):
     opt = optim.adam(lr)
 
     def loss_fn(delta):
-        out = render(g, camera, (T_recon_cam @ SE3.exp(delta)).inverse(), background=background,
-                     tile_capacity=tile_capacity)
+        out = rasterize.render(g, camera, (T_recon_cam @ SE3.exp(delta)).inverse(), config=render)
         drawn = (out.alpha > 0.5) & mask
         has_d = drawn & jnp.isfinite(depth) & (depth > 0)
-        return l1(out.rgb, image, drawn) + lambda_depth * l1(out.depth, jnp.where(has_d, depth, 0.0), has_d)
+        loss = l1(out.rgb, image, drawn) + lambda_depth * l1(out.depth, jnp.where(has_d, depth, 0.0), has_d)
+        return loss, out.num_overflow
 
     def step(carry, _):
         d, st = carry
-        loss, grad = jax.value_and_grad(loss_fn)(d)
+        (loss, overflow), grad = jax.value_and_grad(loss_fn, has_aux=True)(d)
         upd, st = opt.update(grad, st, d)
-        return (optim.apply_updates(d, upd), st), loss
+        return (optim.apply_updates(d, upd), st), (loss, overflow)
 
     d0 = jnp.zeros((6,), jnp.float32)
-    (d, _), losses = jax.lax.scan(step, (d0, opt.init(d0)), None, length=steps)
-    return T_recon_cam @ SE3.exp(d), losses
+    (d, _), (losses, overflows) = jax.lax.scan(step, (d0, opt.init(d0)), None, length=steps)
+    return T_recon_cam @ SE3.exp(d), losses, jnp.max(overflows)
+
+
+@dataclasses.dataclass(frozen=True)
+class HeldoutAlignment:
+    """Result of :func:`align_heldout_pose`: pose SE3 () the aligned camera pose (robot frame); losses
+    (steps,) the loss per step; num_overflow: host int, the largest tile overflow of its renders."""
+
+    pose: SE3
+    losses: Array
+    num_overflow: int
 
 
 def align_heldout_pose(result: FitResult, camera: Camera, image: Array, depth: Array, T_robot_cam: SE3, *,
                        steps: int = 60, learning_rate: float = 5e-4, lambda_depth: float = 1.0,
-                       background=(0.0, 0.0, 0.0), tile_capacity: int = 256,
-                       mask: Array | None = None) -> tuple[SE3, Array]:
+                       render: RenderConfig = RenderConfig(), mask: Array | None = None) -> HeldoutAlignment:
     """Test-time pose alignment of a held-out view with the Gaussians frozen (the usual protocol of sparse-view
     novel-view evaluation with noisy poses, e.g. InstantSplat's): Adam on the SE(3) tangent of the view,
     masked L1 + depth L1 where the scene is drawn.
 
     image: (H, W, 3); depth: (H, W) metres (0 = none); T_robot_cam: SE3 () the reported pose (robot frame);
+    render: the render settings (its background is what the image shows where the scene is empty);
     mask: optional (H, W) bool, the pixels to align on (e.g. not the robot's arms; default all).
-    Returns the aligned pose (robot frame) and the loss per step (steps,).  Every reported pose carries the
-    calibration error of its arm, so without this a held-out PSNR on textured surfaces mostly measures the
-    misregistration between the two arms, not the reconstruction.
+    Returns a :class:`HeldoutAlignment`.  Every reported pose carries the calibration error of its arm, so
+    without this a held-out PSNR on textured surfaces mostly measures the misregistration between the two
+    arms, not the reconstruction.
     """
     img = _as_float_image(image)
     check_shape("image", img, (camera.height, camera.width, 3))
@@ -403,20 +419,24 @@ def align_heldout_pose(result: FitResult, camera: Camera, image: Array, depth: A
     check_shape("depth", dep, (camera.height, camera.width))
     if steps < 1 or not learning_rate > 0:
         raise ValueError(f"steps must be >= 1 and learning_rate > 0, got {steps}, {learning_rate}")
+    if not isinstance(render, RenderConfig):
+        raise ValueError(f"render must be a RenderConfig, got {type(render).__name__}")
     m = jnp.ones(dep.shape, bool) if mask is None else jnp.asarray(mask, bool)
     check_shape("mask", m, dep.shape)
     T_recon_cam = result.T_robot_recon.inverse().transform_pose(T_robot_cam)
-    T_al, losses = _align_view(result.gaussians, camera, img, dep, m, T_recon_cam, jnp.asarray(background, jnp.float32),
-                               int(steps), jnp.float32(learning_rate), jnp.float32(lambda_depth), int(tile_capacity))
-    return result.T_robot_recon.transform_pose(T_al), losses
+    T_al, losses, overflow = _align_view(result.gaussians, camera, img, dep, m, T_recon_cam, int(steps),
+                                         jnp.float32(learning_rate), jnp.float32(lambda_depth), render)
+    return HeldoutAlignment(result.T_robot_recon.transform_pose(T_al), losses, int(overflow))
 
 
-def heldout_psnr(result: FitResult, camera: Camera, image: Array, T_robot_cam: SE3, mask: Array | None = None,
-                 background=(0.0, 0.0, 0.0), tile_capacity: int = 256):
-    """PSNR (dB) of the fitted scene rendered at a held-out view (robot frame) against its image (H, W, 3).
-    For a pose-aligned PSNR pass the pose from ``align_heldout_pose``."""
+def heldout_psnr(result: FitResult, camera: Camera, image: Array, T_robot_cam: SE3, mask: Array | None = None, *,
+                 render: RenderConfig = RenderConfig()) -> Array:
+    """PSNR (dB, () array) of the fitted scene rendered at a held-out view against its image.
+
+    image: (H, W, 3) uint8 or float in [0, 1]; T_robot_cam: SE3 () (robot frame; for a pose-aligned PSNR pass
+    ``align_heldout_pose(...).pose``); mask: optional (H, W) pixels to count; render: the render settings.
+    """
     img = _as_float_image(image)
     check_shape("image", img, (camera.height, camera.width, 3))
-    out = render_in_robot_frame(result, camera, T_robot_cam, background=jnp.asarray(background, jnp.float32),
-                                tile_capacity=tile_capacity)
+    out = render_in_robot_frame(result, camera, T_robot_cam, render=render)
     return psnr(out.rgb, img, mask)

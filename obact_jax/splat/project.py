@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from obact_jax.geometry.camera import Camera
-from obact_jax.geometry.se3 import SE3
+from obact_jax.geometry.se3 import SE3, SO3
 from obact_jax.splat.gaussians import Gaussians
 from obact_jax.splat.sh import eval_sh
 
@@ -49,18 +49,13 @@ class Projected:
 
 
 def quat_to_rotmat(quats: Array) -> Array:
-    """(N, 4) wxyz, any non-zero norm -> (N, 3, 3)."""
+    """(N, 4) wxyz, any norm -> (N, 3, 3); a zero quaternion gives the identity.
+
+    The formula is ``SO3.as_matrix``'s.  The normalisation stays here rather than ``SO3.normalize``:
+    ``q * rsqrt(|q|^2)`` keeps a finite gradient at q = 0, where ``q / |q|`` (norm) has a NaN one.
+    """
     n2 = jnp.sum(quats**2, axis=-1, keepdims=True)
-    q = quats * jax.lax.rsqrt(jnp.where(n2 > 0, n2, 1.0))
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack(
-        [
-            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        axis=-2,
-    )
+    return SO3(quats * jax.lax.rsqrt(jnp.where(n2 > 0, n2, 1.0))).as_matrix()
 
 
 def covariance_3d(log_scales: Array, quats: Array) -> Array:

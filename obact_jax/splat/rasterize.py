@@ -1,12 +1,14 @@
 """The public renderer: projection -> tile binning -> compositing.
 
-    out = render(gaussians, camera, T_cam_world, tile_capacity=512)
+    out = render(gaussians, camera, T_cam_world, config=RenderConfig(tile_capacity=K))
+    out = render(gaussians, camera, T_cam_world, tile_capacity=K)     # the same: keyword overrides
     out.rgb (H, W, 3), out.depth (H, W), out.alpha (H, W), out.features (H, W, C), out.num_overflow ()
 
 Stage 2, tile binning: the image is cut into ``tile_size`` x ``tile_size`` tiles (16 px).  Each tile
 keeps the front-most ``tile_capacity`` (static K) Gaussians whose screen extent overlaps it, in depth
 order.  Pairs beyond the capacity are dropped *and counted* in ``num_overflow``; when it is non-zero,
-raise the capacity (the result is then exact again).  Binning has no gradient (it only chooses indices).
+raise the capacity (the result is then exact again; callers that report it warn with
+``RenderOverflowWarning``).  Binning has no gradient (it only chooses indices).
 
 Depth is the *normalised* expected depth (gsplat's "ED"): ``sum_i w_i z_i / sum_i w_i``, 0 where
 nothing was drawn; ``depth_sum`` holds the unnormalised ``sum_i w_i z_i``.
@@ -28,13 +30,12 @@ import numpy as np
 from obact_jax._validate import check_finite, check_shape, is_concrete
 from obact_jax.geometry.camera import Camera
 from obact_jax.geometry.se3 import SE3
-from obact_jax.splat.composite import default_tile_batch, get_backend
+from obact_jax.splat.composite import get_backend
+from obact_jax.splat.config import RenderConfig
 from obact_jax.splat.gaussians import Gaussians, validate_gaussians
 from obact_jax.splat.project import Projected, project_gaussians
 
 Array = jax.Array
-
-MODES = ("classic", "antialiased")
 
 
 @jax.tree_util.register_dataclass
@@ -49,22 +50,6 @@ class Render:
     features: Array  # (H, W, C) sum_i w_i f_i (no background)
     num_overflow: Array  # () int32, Gaussian-tile pairs dropped because a tile was full
     num_visible: Array  # () int32, Gaussians that survived culling
-
-
-@dataclasses.dataclass(frozen=True)
-class RenderConfig:
-    """Static render settings (hashable; passed to jit as a static argument)."""
-
-    sh_degree: int
-    antialiased: bool = False
-    near: float = 0.01
-    far: float = 1e10
-    eps2d: float = 0.3
-    tile_size: int = 16
-    tile_capacity: int = 512
-    tile_batch: int | None = None
-    chunk: int | None = None
-    backend: str = "jax"
 
 
 # ----------------------------------------------------------------------------- shared pieces
@@ -121,34 +106,41 @@ def bin_tiles(proj: Projected, width: int, height: int, tile_size: int, capacity
     return ids, overflow
 
 
-def _bin_batch(n_tiles: int, n: int) -> int:
-    """Tiles binned together: small batches on CPU (cache-friendly), wide on accelerators."""
-    if jax.default_backend() == "cpu":
-        return max(1, min(n_tiles, 8))
-    return int(max(1, min(n_tiles, (1 << 24) // max(n, 1))))
+@dataclasses.dataclass(frozen=True)
+class _Static:
+    """What the jitted renders specialise on: a resolved RenderConfig whose background is neutral (the
+    background stays a dynamic argument, so changing it does not recompile), and the SH degree."""
+
+    config: RenderConfig
+    sh_degree: int
+
+    @staticmethod
+    def of(config: RenderConfig, sh_degree: int) -> "_Static":
+        # the background is a dynamic argument and pose batching acts outside the jit: neither is a key
+        return _Static(dataclasses.replace(config, background=(0.0, 0.0, 0.0), pose_batching="map"), sh_degree)
 
 
-@partial(jax.jit, static_argnames=("config",))
-def _render_tiles(gaussians: Gaussians, camera: Camera, T_cam_world: SE3, background: Array, config: RenderConfig):
-    w, h, ts = camera.width, camera.height, config.tile_size
+@partial(jax.jit, static_argnames=("static",))
+def _render_tiles(gaussians: Gaussians, camera: Camera, T_cam_world: SE3, background: Array, static: _Static):
+    cfg = static.config
+    w, h, ts = camera.width, camera.height, cfg.tile_size
     proj = project_gaussians(
-        gaussians, camera, T_cam_world, sh_degree=config.sh_degree, near=config.near, far=config.far,
-        eps2d=config.eps2d, antialiased=config.antialiased,
+        gaussians, camera, T_cam_world, sh_degree=static.sh_degree, near=cfg.near, far=cfg.far,
+        eps2d=cfg.eps2d, antialiased=cfg.antialiased,
     )
     n_tiles = (-(-h // ts)) * (-(-w // ts))
-    tb = config.tile_batch or default_tile_batch(n_tiles, config.tile_capacity, ts)
-    tile_ids, overflow = bin_tiles(proj, w, h, ts, config.tile_capacity, _bin_batch(n_tiles, gaussians.means.shape[0]))
-    composite = get_backend(config.backend)
+    tile_ids, overflow = bin_tiles(proj, w, h, ts, cfg.tile_capacity, cfg.bin_batch(n_tiles, gaussians.means.shape[0]))
+    composite = get_backend(cfg.backend)
     out, trans = composite(
         tile_ids, proj.means2d, proj.conics, proj.opacities, payload_of(gaussians, proj),
-        width=w, height=h, tile_size=ts, tile_batch=tb, chunk=config.chunk,
+        width=w, height=h, tile_size=ts, tile_batch=min(cfg.tile_batch, n_tiles), chunk=cfg.chunk,
     )
     return finish_render(out, trans, background, overflow, jnp.sum(proj.valid))
 
 
 # ----------------------------------------------------------------------------- boundary checks
-def validate_inputs(gaussians, camera, T_cam_world, background, sh_degree, mode) -> tuple[Array, int, bool]:
-    """Check the public arguments; returns (background (3,), sh_degree, antialiased)."""
+def validate_inputs(gaussians, camera, T_cam_world) -> None:
+    """Check the scene, camera and pose arguments of a render (raises ValueError naming the argument)."""
     validate_gaussians(gaussians)
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be an obact_jax.geometry.Camera, got {type(camera).__name__}")
@@ -172,44 +164,61 @@ def validate_inputs(gaussians, camera, T_cam_world, background, sh_degree, mode)
         qn = np.linalg.norm(np.asarray(T_cam_world.wxyz_xyz)[..., :4], axis=-1)
         if np.any(qn == 0):
             raise ValueError("T_cam_world has a zero-norm rotation quaternion")
-    if background is None:
-        background = jnp.zeros((3,), gaussians.means.dtype)
-    background = jnp.asarray(background, gaussians.means.dtype)
+
+
+_FIELDS = frozenset(f.name for f in dataclasses.fields(RenderConfig))
+
+
+def settings(config: RenderConfig | None, overrides: dict, who: str = "render") -> tuple[RenderConfig, object]:
+    """The resolved RenderConfig of a call (``config`` or the default, with keyword ``overrides`` applied)
+    and its background as given: a ``background=`` override may be any (3,) array, traced included, so it
+    does not enter the static config."""
+    if config is None:
+        config = RenderConfig()
+    elif not isinstance(config, RenderConfig):
+        raise ValueError(f"config must be an obact_jax.splat.RenderConfig, got {type(config).__name__}")
+    unknown = sorted(set(overrides) - _FIELDS)
+    if unknown:
+        raise TypeError(f"{who}() got unexpected keyword argument(s) {unknown}; the render settings are the "
+                        f"RenderConfig fields {sorted(_FIELDS)}")
+    overrides = dict(overrides)
+    background = overrides.pop("background", None)
+    if overrides:
+        config = dataclasses.replace(config, **overrides)
+    return config.resolved(), (config.background if background is None else background)
+
+
+def background_array(background, dtype) -> Array:
+    """(3,) background in the scene's dtype, checked."""
+    background = jnp.asarray(background, dtype)
     check_shape("background", background, (3,))
     check_finite("background", background)
+    return background
+
+
+def sh_degree_of(gaussians: Gaussians, sh_degree) -> int:
+    """The SH degree to evaluate: all stored bands by default, else 0..gaussians.sh_degree."""
     if sh_degree is None:
-        sh_degree = gaussians.sh_degree
-    if not isinstance(sh_degree, (int, np.integer)) or not 0 <= sh_degree <= gaussians.sh_degree:
+        return gaussians.sh_degree
+    if isinstance(sh_degree, bool) or not isinstance(sh_degree, (int, np.integer)) \
+            or not 0 <= sh_degree <= gaussians.sh_degree:
         raise ValueError(f"sh_degree must be an int in 0..{gaussians.sh_degree} (stored degree), got {sh_degree!r}")
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    return background, int(sh_degree), mode == "antialiased"
+    return int(sh_degree)
 
 
-def _check_capacity(tile_capacity, tile_size, tile_batch):
-    if not isinstance(tile_capacity, (int, np.integer)) or tile_capacity < 1:
-        raise ValueError(f"tile_capacity must be a positive int, got {tile_capacity!r}")
-    if not isinstance(tile_size, (int, np.integer)) or tile_size < 1:
-        raise ValueError(f"tile_size must be a positive int, got {tile_size!r}")
-    if tile_batch is not None and (not isinstance(tile_batch, (int, np.integer)) or tile_batch < 1):
-        raise ValueError(f"tile_batch must be a positive int or None, got {tile_batch!r}")
+def map_poses(fn, T_cam_world: SE3, pose_batching: str):
+    """Apply fn(pose) over any leading batch axes of T_cam_world, by ``lax.map`` or ``vmap``
+    (``pose_batching`` of a resolved RenderConfig).
 
-
-def _map_poses(fn, T_cam_world: SE3):
-    """Apply fn(pose) over any leading batch axes of T_cam_world.
-
-    On CPU the views run one after another (``lax.map``) so each keeps the compositor's early exit
-    (under ``vmap`` a ``lax.cond`` becomes a select that computes both branches); on accelerators
-    they are vectorised (``vmap``).  ``jax.vmap(render)`` by the caller also works, with vmap cost.
+    ``lax.map`` runs the views one after another, so each keeps the compositor's early exit (under
+    ``vmap`` a ``lax.cond`` becomes a select that computes both branches); ``vmap`` vectorises them.
+    ``jax.vmap(render)`` by the caller also works, with vmap cost.
     """
     batch = T_cam_world.batch_shape
     if not batch:
         return fn(T_cam_world)
     flat = SE3(T_cam_world.wxyz_xyz.reshape(-1, 7))
-    if jax.default_backend() == "cpu":
-        out = jax.lax.map(fn, flat)
-    else:
-        out = jax.vmap(fn)(flat)
+    out = jax.lax.map(fn, flat) if pose_batching == "map" else jax.vmap(fn)(flat)
     return jax.tree_util.tree_map(lambda x: x.reshape(*batch, *x.shape[1:]), out)
 
 
@@ -219,41 +228,35 @@ def render(
     camera: Camera,
     T_cam_world: SE3,
     *,
-    background=None,
+    config: RenderConfig | None = None,
     sh_degree: int | None = None,
-    mode: str = "classic",
-    tile_capacity: int = 512,
-    tile_size: int = 16,
-    near: float = 0.01,
-    far: float = 1e10,
-    eps2d: float = 0.3,
-    backend: str = "jax",
-    tile_batch: int | None = None,
-    chunk: int | None = None,
+    **overrides,
 ) -> Render:
     """Render a Gaussian scene with the tile rasteriser.
 
-    gaussians: N Gaussians (float32, or float64 under x64); camera: intrinsics, image H x W;
-    T_cam_world: SE3 world -> camera (OpenCV axes), shape () or batched (B,) / (B1, B2, ...);
-    background: (3,) RGB behind the scene (default black); sh_degree: 0..gaussians.sh_degree
-    (default: all stored); mode: "classic" or "antialiased" (Mip-Splatting opacity compensation);
-    tile_capacity: static K Gaussians per tile (check ``num_overflow``); near/far: depth culling (m);
-    eps2d: screen-space low-pass (px); backend: compositor name (see ``composite.register_backend``);
-    tile_batch: tiles vectorised together (memory/speed trade-off; default automatic);
-    chunk: Gaussians per early-exit step of the compositor (a tile stops once all its pixels are opaque;
-    default 128 on CPU, 512 on accelerators).
+    Args:
+        gaussians: N Gaussians (float32, or float64 under x64).
+        camera: pinhole intrinsics (fx, fy, cx, cy scalars), image H x W.
+        T_cam_world: SE3 world -> camera (OpenCV axes), batch shape () or (B,) / (B1, B2, ...).
+        config: the render settings (:class:`RenderConfig`; default ``RenderConfig()``).
+        sh_degree: SH bands to evaluate, 0..gaussians.sh_degree (default: all stored).
+        **overrides: any RenderConfig field, replacing the config's value for this call
+            (e.g. ``tile_capacity=K``); ``background`` may be any (3,) array, traced included.
 
-    Returns a :class:`Render` (leading axes = the pose batch axes).  Raises ValueError naming the
-    argument for invalid inputs (checked when concrete: inside jit only shapes are checked).
+    Returns:
+        A :class:`Render`, leading axes = the pose batch axes; check ``num_overflow`` (pairs dropped
+        because a tile held more than ``tile_capacity`` Gaussians).
+
+    Raises ValueError naming the argument for invalid inputs (checked when concrete: inside jit only
+    shapes are checked), TypeError for an unknown keyword.
     """
-    background, sh_degree, antialiased = validate_inputs(gaussians, camera, T_cam_world, background, sh_degree, mode)
-    _check_capacity(tile_capacity, tile_size, tile_batch)
-    if chunk is not None and (not isinstance(chunk, (int, np.integer)) or chunk < 1):
-        raise ValueError(f"chunk must be a positive int or None, got {chunk!r}")
-    get_backend(backend)
-    config = RenderConfig(
-        sh_degree=sh_degree, antialiased=antialiased, near=float(near), far=float(far), eps2d=float(eps2d),
-        tile_size=int(tile_size), tile_capacity=int(tile_capacity),
-        tile_batch=None if tile_batch is None else int(tile_batch), chunk=None if chunk is None else int(chunk), backend=backend,
-    )
-    return _map_poses(lambda T: _render_tiles(gaussians, camera, T, background, config), T_cam_world)
+    cfg, background = settings(config, overrides)
+    validate_inputs(gaussians, camera, T_cam_world)
+    background = background_array(background, gaussians.means.dtype)
+    get_backend(cfg.backend)
+    static = _Static.of(cfg, sh_degree_of(gaussians, sh_degree))
+    return map_poses(lambda T: _render_tiles(gaussians, camera, T, background, static), T_cam_world,
+                     cfg.pose_batching)
+
+
+__all__ = ["Render", "bin_tiles", "render"]
