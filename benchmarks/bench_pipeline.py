@@ -141,11 +141,10 @@ def heldout_psnrs(plan, config: PipelineConfig) -> dict:
     out = {"heldout_observed_fraction": float(observed.mean())}
     for name, T in (("reported", host.to_se3(v.T_world_cam_reported)),
                     ("aligned", host.to_se3(plan.T_world_cam_heldout_aligned))):
-        covered = static & (np.asarray(render_in_robot_frame(plan.fit, cam, T, tile_capacity=config.tile_capacity)
-                                       .alpha) > 0.5)
+        covered = static & (np.asarray(render_in_robot_frame(plan.fit, cam, T, render=config.render).alpha) > 0.5)
         both = jax.numpy.asarray(covered & observed)
         out[f"heldout_psnr_{name}_observed_db"] = (
-            float(heldout_psnr(plan.fit, cam, img, T, mask=both, tile_capacity=config.tile_capacity))
+            float(heldout_psnr(plan.fit, cam, img, T, mask=both, render=config.render))
             if bool(both.any()) else float("nan"))
     return out
 

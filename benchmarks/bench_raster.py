@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 from harness import Bench, machine_info, time_fn, write_json  # noqa: E402
 
 from obact_jax.geometry import SE3, Camera, look_at  # noqa: E402
-from obact_jax.splat import Gaussians, project_gaussians, render, render_dense  # noqa: E402
+from obact_jax.splat import Gaussians, RenderConfig, project_gaussians, render, render_dense  # noqa: E402
 
 
 def make_scene(n: int, seed: int = 0) -> Gaussians:
@@ -72,8 +72,10 @@ def build_fns(g, cam, poses, capacity, dense_chunk):
     weights = jnp.asarray(np.random.default_rng(1).normal(size=(h, w, 3)), jnp.float32)
     delta0 = jnp.zeros((*poses.batch_shape, 6), jnp.float32)
 
+    settings = RenderConfig(tile_capacity=capacity)
+
     def tile_img(g, T):
-        return render(g, cam, T, tile_capacity=capacity)
+        return render(g, cam, T, config=settings)
 
     def dense_img(g, T):
         return render_dense(g, cam, T, pixel_chunk=dense_chunk)
@@ -109,7 +111,11 @@ def main():
     args = ap.parse_args()
 
     platform = jax.default_backend()
-    bench = Bench(args.name, config=vars(args) | {"platform": platform}, out_dir=args.out_dir)
+    # the render policy actually used (tile batch, chunk, pose batching) beside the JAX platform
+    policy = RenderConfig().resolved()
+    bench = Bench(args.name, config=vars(args) | {"platform": platform, "render_policy": dict(
+        platform=policy.platform, tile_batch_at_k512=policy.tile_batch, chunk=policy.chunk,
+        pose_batching=policy.pose_batching)}, out_dir=args.out_dir)
     checks = []
     for n in args.ns:
         g = make_scene(n)

@@ -141,6 +141,35 @@ def test_plan_view_end_to_end_on_pick_mug(mug_plan):
     assert len(set(plan.fit_views)) >= 2
     rep, fitted = fit_pose_errors(plan)
     assert np.all(rep[:, 0] < 1e-5) and np.all(fitted[:, 0] < 1e-3) and np.all(fitted[:, 1] < 0.1), fitted
+    # every render of every stage was exact at the pipeline's tile capacity
+    assert set(plan.render_overflow) == {"reconstruction", "heldout", "initialisation", "refinement"}
+    assert plan.max_render_overflow == 0, plan.render_overflow
+
+
+def test_tile_overflow_reaches_the_plan_and_warns(mug, mug_plan):
+    """A tiny tile capacity truncates the renders: each stage's largest overflow reaches the plan and
+    plan_view warns, naming the stage and the knob."""
+    from obact_jax.active.candidates import CandidateConfig
+    from obact_jax.splat import RenderConfig, RenderOverflowWarning
+    task, ts, cfg, calib = mug
+    demo, state, renderer, done = mug_plan
+    fast = PipelineConfig.fast()
+    tiny = dataclasses.replace(
+        fast, render=RenderConfig(tile_capacity=4), fit=dataclasses.replace(fast.fit, steps=2),
+        refine=dataclasses.replace(fast.refine, steps=2), heldout_align_steps=2, register_top=1,
+        candidates=CandidateConfig(radii=(0.32,), elevations_deg=(40.0,), azimuths_deg=(0.0, 90.0, 180.0, 270.0)))
+    assert tiny.fit.render == tiny.refine.render == RenderConfig(tile_capacity=4)
+    data = task.reset(ts, state)
+    with pytest.warns(RenderOverflowWarning, match="reconstruction.*PipelineConfig.render.tile_capacity"):
+        plan = plan_view(task, ts, data, calib, demo, exploration=done.exploration, roles=done.roles, config=tiny,
+                         renderer=renderer)
+    assert plan.render_overflow["reconstruction"] == plan.fit.num_overflow > 0
+    assert plan.render_overflow["heldout"] > 0
+    if plan.scores is not None:
+        assert plan.render_overflow["initialisation"] >= plan.scores.num_overflow > 0
+    if plan.refine is not None:
+        assert plan.render_overflow["refinement"] >= plan.refine.num_overflow > 0
+    assert plan.max_render_overflow == max(plan.render_overflow.values())
 
 
 def test_start_from_location_refines_from_the_located_demo_camera(mug, mug_plan):

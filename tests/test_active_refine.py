@@ -3,14 +3,14 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_active_scene import CENTRE, TILE_CAPACITY, camera, demo_view, eye_at, make_scene
+from test_active_scene import CENTRE, RENDER, TILE_CAPACITY, camera, demo_view, eye_at, make_scene
 
 from obact_jax.active import RefineConfig, refine_views
 from obact_jax.geometry import SE3, look_at, pose_distance
 from obact_jax.vision import disk_mask, mask_centroid
 
 # One config and K = 3 starts everywhere, so the jitted loop compiles once for the whole file.
-CFG = RefineConfig(steps=12, tile_capacity=TILE_CAPACITY)
+CFG = RefineConfig(steps=12, render=RENDER)
 K = 3
 GRIP_UV = (33.0, 34.0)
 
@@ -53,6 +53,17 @@ def test_refinement_lowers_loss_and_approaches_demo(scene):
     assert np.count_nonzero(d1 < d0) >= 2, (d0, d1)
     np.testing.assert_allclose(np.asarray(r.pose.wxyz_xyz), np.asarray(r.final_poses.wxyz_xyz)[r.start])
     assert not r.reverted.any() and 0 < r.step <= CFG.steps
+    assert r.num_overflow == 0
+
+
+def test_refinement_reports_tile_overflow(scene):
+    import dataclasses
+
+    from obact_jax.splat import RenderConfig
+    g, cam, T_demo, rgb, mask = scene
+    tiny = dataclasses.replace(CFG, steps=1, render=RenderConfig(tile_capacity=4))
+    r = refine_views(g, cam, T_demo, rgb, mask, None, config=tiny)
+    assert isinstance(r.num_overflow, int) and r.num_overflow > 0
 
 
 def test_gripper_term_moves_object_out_of_the_gripper_mask(scene):

@@ -3,7 +3,7 @@
 import jax
 import numpy as np
 import pytest
-from test_active_scene import CENTRE, TILE_CAPACITY, camera, eye_at, make_scene
+from test_active_scene import CENTRE, RENDER, TILE_CAPACITY, camera, eye_at, make_scene
 
 from obact_jax.active.register import register_to_demo
 from obact_jax.geometry import look_at
@@ -34,7 +34,7 @@ def test_registration_jumps_from_grid_candidates_to_the_demo_view(scene):
     cands = np.stack([np.asarray(look_at(eye_at(r, e, a), CENTRE).as_matrix(), np.float64)
                       for r, e, a in ((0.35, 39.0, 60.0), (0.35, 51.0, 90.0), (0.25, 39.0, 60.0))])
     reg = register_to_demo(jax.random.PRNGKey(0), g, cam, cands, rgb, depth, mask, cam, SiftMatcher(),
-                           tile_capacity=TILE_CAPACITY)
+                           render=RENDER)
     assert reg.valid.all(), reg
     for i in range(len(cands)):
         before = _dist(cands[i], T_demo)
@@ -44,18 +44,23 @@ def test_registration_jumps_from_grid_candidates_to_the_demo_view(scene):
         assert np.isclose(reg.jump_m[i], _dist(cands[i], reg.T_recon_cam[i])[0])
     assert (reg.num_inliers >= 8).all() and (reg.num_inliers <= reg.num_matches).all()
     assert np.all(reg.rmse_m < 0.008)
+    assert reg.num_overflow == 0
+    from obact_jax.splat import RenderConfig
+    tiny = register_to_demo(jax.random.PRNGKey(0), g, cam, cands[:1], rgb, depth, mask, cam, SiftMatcher(),
+                            render=RenderConfig(tile_capacity=4))
+    assert isinstance(tiny.num_overflow, int) and tiny.num_overflow > 0
 
 
 def test_registration_without_demo_object_is_invalid_and_keeps_the_candidate(scene):
     g, cam, T_demo, rgb, mask, depth = scene
     cands = np.asarray(look_at(eye_at(0.35, 39.0, 60.0), CENTRE).as_matrix(), np.float64)[None]
     reg = register_to_demo(jax.random.PRNGKey(0), g, cam, cands, rgb, depth, np.zeros_like(mask), cam,
-                           SiftMatcher(), tile_capacity=TILE_CAPACITY)
+                           SiftMatcher(), render=RENDER)
     assert not reg.valid[0] and reg.num_inliers[0] == 0
     np.testing.assert_array_equal(reg.T_recon_cam[0], cands[0])
     # a limit on the jump turns a correct registration into a refused one
     reg2 = register_to_demo(jax.random.PRNGKey(0), g, cam, cands, rgb, depth, mask, cam, SiftMatcher(),
-                            tile_capacity=TILE_CAPACITY, max_jump_m=0.01)
+                            render=RENDER, max_jump_m=0.01)
     assert not reg2.valid[0] and reg2.jump_m[0] > 0.01
     np.testing.assert_array_equal(reg2.T_recon_cam[0], cands[0])
 

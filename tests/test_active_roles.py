@@ -3,7 +3,7 @@
 import jax
 import numpy as np
 import pytest
-from test_active_scene import CENTRE, TILE_CAPACITY, camera, eye_at, make_scene
+from test_active_scene import CENTRE, RENDER, TILE_CAPACITY, camera, eye_at, make_scene
 
 from obact_jax.active import RoleAssignment, assign_roles, locate_demo_view, reassign_by_location, render_candidates
 from obact_jax.geometry import look_at
@@ -18,7 +18,7 @@ def scene():
 
 def views(g, cam, azimuths, elev=35.0, radius=0.35):
     T = look_at(np.stack([eye_at(radius, elev, a) for a in azimuths]), np.broadcast_to(CENTRE, (len(azimuths), 3)))
-    r = render_candidates(g, cam, T, batch_size=7, tile_capacity=TILE_CAPACITY)
+    r = render_candidates(g, cam, T, batch_size=7, render=RENDER)
     return list(r.rgb), list(r.obj_mask)
 
 

@@ -3,11 +3,12 @@
 import numpy as np
 
 from obact_jax.geometry import Camera, look_at
-from obact_jax.splat import Gaussians, render
+from obact_jax.splat import Gaussians, RenderConfig, render
 
 CENTRE = np.array([0.0, 0.0, 0.06])
 # the box packs ~1.5k Gaussians into a few 16 px tiles: render's default capacity (512) would overflow
 TILE_CAPACITY = 2048
+RENDER = RenderConfig(tile_capacity=TILE_CAPACITY)
 
 
 def make_scene(seed: int = 0, ground: bool = True) -> Gaussians:

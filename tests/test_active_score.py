@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
-from test_active_scene import CENTRE, TILE_CAPACITY, camera, demo_view, make_scene
+from test_active_scene import CENTRE, RENDER, TILE_CAPACITY, camera, demo_view, make_scene
 
 from obact_jax.active import INFEASIBLE_SCORE, filter_feasible, hemisphere_candidates, score_candidates
 from obact_jax.geometry import pose_distance
-from obact_jax.splat import render
+from obact_jax.splat import RenderConfig, render
 
 
 @pytest.fixture(scope="module")
@@ -16,7 +16,7 @@ def setup():
     # off the candidate grid (r 0.37, el 44, az 67 vs the grid's 0.35 / 39, 51 / 60, 90)
     T_demo, rgb, mask = demo_view(g, cam, radius=0.37, elev=44.0, azim=67.0)
     cands = hemisphere_candidates(CENTRE)
-    sc = score_candidates(g, cam, cands, rgb, mask, tile_capacity=TILE_CAPACITY)
+    sc = score_candidates(g, cam, cands, rgb, mask, render=RENDER)
     return g, cam, T_demo, rgb, mask, cands, sc
 
 
@@ -41,7 +41,7 @@ def test_batched_renders_equal_single_renders(setup):
         out = render(g, cam, cands.T_world_cam[i].inverse(), tile_capacity=TILE_CAPACITY)
         np.testing.assert_allclose(sc.renders.rgb[i], np.clip(np.asarray(out.rgb), 0, 1), atol=1e-4)
         np.testing.assert_array_equal(sc.renders.obj_mask[i], np.asarray(out.features[..., 0]) > 0.5)
-    assert np.all(sc.renders.num_overflow == 0)
+    assert np.all(sc.renders.num_overflow == 0) and sc.num_overflow == 0
     assert sc.renders.obj_mask.any(axis=(1, 2)).all()  # every candidate sees the object
 
 
@@ -50,15 +50,25 @@ def test_infeasible_candidates_are_never_chosen(setup):
     top = set(sc.order[:5].tolist())
     keep = np.array([i not in top for i in range(cands.count)])
     f = filter_feasible(cands, lambda T: keep)
-    sc2 = score_candidates(g, cam, f, rgb, mask, tile_capacity=TILE_CAPACITY)
+    sc2 = score_candidates(g, cam, f, rgb, mask, render=RENDER)
     assert sc2.valid
     assert np.all(sc2.scores[~keep] == INFEASIBLE_SCORE)
     assert keep[sc2.best_index]
     np.testing.assert_allclose(sc2.scores[keep], sc.scores[keep], rtol=1e-5)  # deterministic matcher
     assert all(keep[i] for i in sc2.top_k(10))
     none = filter_feasible(cands, lambda T: np.zeros((cands.count,), bool))
-    sc3 = score_candidates(g, cam, none, rgb, mask, tile_capacity=TILE_CAPACITY)
+    sc3 = score_candidates(g, cam, none, rgb, mask, render=RENDER)
     assert not sc3.valid and "feasible" in sc3.reason and sc3.top_k(3).size == 0
+
+
+def test_overflow_of_the_candidate_renders_is_reported(setup):
+    import jax
+
+    g, cam, _, rgb, mask, cands, _ = setup
+    few = jax.tree_util.tree_map(lambda x: x[:4], cands)
+    sc = score_candidates(g, cam, few, rgb, mask, batch_size=4, render=RenderConfig(tile_capacity=8))
+    assert isinstance(sc.num_overflow, int)
+    assert sc.num_overflow == int(sc.renders.num_overflow.max()) > 0
 
 
 def test_bad_inputs_raise(setup):

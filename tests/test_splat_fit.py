@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from obact_jax.geometry import SE3, SO3, Camera, Sim3, look_at
-from obact_jax.splat import Gaussians, render
+from obact_jax.splat import Gaussians, RenderConfig, render
 from obact_jax.splat.fit import FitConfig, align_to_robot, fit_gaussians, init_from_rgbd
 from obact_jax.splat.losses import psnr
 
@@ -78,7 +78,7 @@ def test_fit_lowers_the_loss_and_aligns_to_the_robot_frame(views):
     init = render(init_from_rgbd(jax.random.key(0), imgs, deps, T, cam, num_gaussians=1200), cam, T[1].inverse(),
                   tile_capacity=2048)
     res = fit_gaussians(jax.random.key(0), imgs, deps, T, cam,
-                        config=FitConfig(num_gaussians=1200, steps=25, tile_capacity=2048))
+                        config=FitConfig(num_gaussians=1200, steps=25, render=RenderConfig(tile_capacity=2048)))
     assert bool(res.valid) and int(res.num_overflow) == 0
     losses = np.asarray(res.losses)
     assert np.all(np.isfinite(losses)) and losses[-1] < 0.7 * losses[0]
@@ -87,6 +87,17 @@ def test_fit_lowers_the_loss_and_aligns_to_the_robot_frame(views):
     np.testing.assert_allclose(res.T_robot_recon.as_matrix(), np.eye(4), atol=1e-4)
     fitted = render(res.gaussians, cam, T[1].inverse(), tile_capacity=2048)
     assert float(psnr(fitted.rgb, imgs[1])) > float(psnr(init.rgb, imgs[1])) + 1.0
+
+
+def test_fit_reports_the_largest_tile_overflow_of_its_renders(views):
+    cam, T, imgs, deps = views
+    tiny = RenderConfig(tile_capacity=4)
+    res = fit_gaussians(jax.random.key(0), imgs, deps, T, cam, config=FitConfig(num_gaussians=1200, steps=2, render=tiny))
+    assert isinstance(res.num_overflow, int)
+    # step 0 renders the initial Gaussians at every view: the fit's maximum is at least theirs
+    g0 = init_from_rgbd(jax.random.key(0), imgs, deps, T, cam, num_gaussians=1200, scale_factor=1.0)
+    first = int(np.max(np.asarray(render(g0, cam, T.inverse(), config=tiny).num_overflow)))
+    assert first > 0 and res.num_overflow >= first
 
 
 def test_masked_pixels_lift_nothing_and_do_not_pull_the_fit(views):
@@ -100,7 +111,7 @@ def test_masked_pixels_lift_nothing_and_do_not_pull_the_fit(views):
     deps[0][sq] -= 0.1
     masks = np.ones(deps.shape, bool)
     masks[0][sq] = False
-    config = FitConfig(num_gaussians=1200, steps=25, tile_capacity=2048)
+    config = FitConfig(num_gaussians=1200, steps=25, render=RenderConfig(tile_capacity=2048))
     # lifted floor pixels lie within 3.5 cm of z = 0 (blended depth at the disc edges); the square at ~7 cm
     above = lambda res: int(np.sum(np.asarray(res.gaussians.means)[:, 2] > 0.05))  # noqa: E731
     unmasked = fit_gaussians(jax.random.key(0), imgs, deps, T, cam, config=config)
@@ -147,7 +158,7 @@ def test_align_scene_to_robot_recovers_a_rigid_offset_and_flags_missing_depth():
 
 
 def test_align_heldout_pose_recovers_a_perturbed_view_with_the_scene_frozen():
-    from test_active_scene import CENTRE, TILE_CAPACITY, eye_at, make_scene
+    from test_active_scene import CENTRE, RENDER, TILE_CAPACITY, eye_at, make_scene
 
     from obact_jax.splat.fit import FitResult, align_heldout_pose, heldout_psnr
 
@@ -162,15 +173,16 @@ def test_align_heldout_pose_recovers_a_perturbed_view_with_the_scene_frozen():
     T_robot_recon = Sim3.from_scale_rotation_translation(jnp.float32(1.0), SO3.exp(jnp.array([0.0, 0.0, 0.3])),
                                                          jnp.array([0.1, -0.2, 0.0]))
     g_recon = g.replace(means=T_robot_recon.inverse().apply(g.means))
-    fit = FitResult(g_recon, T_true[None], T_true[None], T_robot_recon, jnp.zeros(1), jnp.int32(0), jnp.bool_(True))
+    fit = FitResult(g_recon, T_true[None], T_true[None], T_robot_recon, jnp.zeros(1), 0, jnp.bool_(True))
     T_noisy = T_true @ SE3.exp(jnp.array([0.008, -0.006, 0.004, 0.012, -0.01, 0.008]))
-    T_al, losses = align_heldout_pose(fit, cam, img, dep, T_noisy, steps=80, learning_rate=1e-3,
-                                      tile_capacity=TILE_CAPACITY)
+    al = align_heldout_pose(fit, cam, img, dep, T_noisy, steps=80, learning_rate=1e-3, render=RENDER)
+    T_al, losses = al.pose, al.losses
+    assert al.num_overflow == 0 and losses.shape == (80,)
     err = lambda T: np.linalg.norm(np.asarray(T.translation() - T_true.translation()))  # noqa: E731
     assert err(T_noisy) > 0.009 and err(T_al) < 0.003, (err(T_noisy), err(T_al))
     assert float(losses[-1]) < 0.5 * float(losses[0])
-    p0 = float(heldout_psnr(fit, cam, img, T_noisy, tile_capacity=TILE_CAPACITY))
-    p1 = float(heldout_psnr(fit, cam, img, T_al, tile_capacity=TILE_CAPACITY))
+    p0 = float(heldout_psnr(fit, cam, img, T_noisy, render=RENDER))
+    p1 = float(heldout_psnr(fit, cam, img, T_al, render=RENDER))
     assert p1 > p0 + 5.0 and np.isfinite(p1)
     # a thing the scene does not hold (an arm passing in front) covers a quarter of the image: left out by
     # ``mask``, the alignment still lands on the truth
@@ -178,8 +190,8 @@ def test_align_heldout_pose_recovers_a_perturbed_view_with_the_scene_frozen():
     bad_img[:32, :32], bad_dep[:32, :32] = (0.05, 0.05, 0.05), 0.1
     keep = np.ones(dep.shape, bool)
     keep[:32, :32] = False
-    T_m, _ = align_heldout_pose(fit, cam, bad_img, bad_dep, T_noisy, steps=80, learning_rate=1e-3,
-                                tile_capacity=TILE_CAPACITY, mask=keep)
+    T_m = align_heldout_pose(fit, cam, bad_img, bad_dep, T_noisy, steps=80, learning_rate=1e-3, render=RENDER,
+                             mask=keep).pose
     assert err(T_m) < 0.003, err(T_m)
     with pytest.raises(ValueError, match="depth"):
         align_heldout_pose(fit, cam, img, dep[:10], T_noisy)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from typing import Callable
 
 import jax
@@ -52,7 +53,8 @@ from obact_jax.geometry import SE3, Camera, register_views
 from obact_jax.sim import aloha, ik, motion, noise
 from obact_jax.sim.render import SceneRenderer, gripper_mask
 from obact_jax.sim.tasks.base import CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG, Task, TaskScene
-from obact_jax.splat import render
+from obact_jax import splat
+from obact_jax.splat import RenderConfig, RenderOverflowWarning
 from obact_jax.splat.fit import (FitConfig, FitResult, align_heldout_pose, fit_gaussians, heldout_psnr,
                                  render_in_robot_frame)
 from obact_jax.vision import SiftMatcher, match_scores
@@ -89,13 +91,16 @@ class PipelineConfig:
     heldout_align_steps: test-time pose alignment of the held-out view before its PSNR (the protocol of
     pose-free sparse-view evaluation, e.g. InstantSplat's: the actor's reported pose carries its own
     calibration error relative to the observer's); 0 = at the reported pose only.
+    render: the settings of every render of the plan (``splat.RenderConfig``).  ``__post_init__`` writes it
+    into ``fit.render`` and ``refine.render``, so one value reaches the fit, scoring, registration,
+    refinement and the held-out metrics (whatever those two held before is replaced).
     """
 
     window: tuple[int, int] = (112, 84)
     # a 30-step fit wants faster scale/colour/opacity rates than 3DGS's 30k-step schedule: on Pick Mug the
     # training-view PSNR went 23.2 -> 26.1 dB (loss 0.057 -> 0.031) with these
-    fit: FitConfig = FitConfig(num_gaussians=4000, steps=30, tile_capacity=1024, lr_log_scales=0.03, lr_sh=0.03,
-                               lr_opacity=0.1, scale_factor=0.7)
+    fit: FitConfig = FitConfig(num_gaussians=4000, steps=30, lr_log_scales=0.03, lr_sh=0.03, lr_opacity=0.1,
+                               scale_factor=0.7)
     candidates: CandidateConfig = CandidateConfig()
     candidate_ik: ik.IKConfig = ik.IKConfig(n_seeds=16, n_iters=60, pos_tol=CAMERA_POS_TOL,
                                             rot_tol_deg=CAMERA_ROT_TOL_DEG)
@@ -105,9 +110,10 @@ class PipelineConfig:
     # -0.38..0.30), so multi-start selection by loss and long refinements walked away from the demo view.
     top_k: int = 1
     max_features: int = 500
-    refine: RefineConfig = RefineConfig(steps=30, trans_scale=0.002, rot_scale=0.005, tile_capacity=1024)
+    refine: RefineConfig = RefineConfig(steps=30, trans_scale=0.002, rot_scale=0.005)
     render_batch: int = 24
-    tile_capacity: int = 1024
+    # 1024: the capacity every stage of the pipeline has rendered with (RenderConfig()'s default is 512)
+    render: RenderConfig = RenderConfig(tile_capacity=1024)
     register_top: int = 3
     roles: str = "location"
     register_views: bool = True
@@ -125,17 +131,22 @@ class PipelineConfig:
             raise ValueError(f"heldout_align_steps must be an int >= 0, got {self.heldout_align_steps!r}")
         if self.roles not in ROLE_METHODS:
             raise ValueError(f"roles must be one of {ROLE_METHODS}, got {self.roles!r}")
+        if not isinstance(self.render, RenderConfig):
+            raise ValueError(f"render must be a splat.RenderConfig, got {type(self.render).__name__}")
+        # one render setting: pushed down rather than checked for agreement, so PipelineConfig(render=...)
+        # and dataclasses.replace(config, render=...) need no matching edits of fit and refine
+        object.__setattr__(self, "fit", dataclasses.replace(self.fit, render=self.render))
+        object.__setattr__(self, "refine", dataclasses.replace(self.refine, render=self.render))
 
     @staticmethod
     def fast() -> "PipelineConfig":
         """A cheap preset for tests and quick looks: fewer Gaussians, steps and candidates."""
-        return PipelineConfig(
-            window=(96, 72), fit=FitConfig(num_gaussians=2500, steps=15, tile_capacity=1024, lr_log_scales=0.03,
-                                           lr_sh=0.03, lr_opacity=0.1, scale_factor=0.7),
+        base = PipelineConfig()
+        return dataclasses.replace(
+            base, window=(96, 72), fit=dataclasses.replace(base.fit, num_gaussians=2500, steps=15),
             candidates=CandidateConfig(radii=(0.28, 0.36), elevations_deg=(25.0, 40.0, 55.0),
                                        azimuths_deg=tuple(float(a) for a in range(0, 360, 30))),
-            top_k=1, refine=RefineConfig(steps=12, trans_scale=0.002, rot_scale=0.005, tile_capacity=1024),
-            render_batch=24)
+            refine=dataclasses.replace(base.refine, steps=12))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -157,7 +168,10 @@ class ViewPlan:
     window's camera; demo_window / demo_window_mask / grip_mask: eq. 7 inputs; renders: name -> (rgb,
     object mask) of the 3DGS at the initial and refined views; timings: stage -> wall seconds
     (exploration also as simulated seconds in ``exploration_sim_s``); compile_note: first-call JIT
-    compiles are inside the timings of the first plan in a process.
+    compiles are inside the timings of the first plan in a process.  render_overflow: stage -> the largest
+    tile overflow of its renders (``Render.num_overflow``; stages "reconstruction", "initialisation" (scoring
+    and registration), "refinement" (with the pictures in ``renders``), "heldout"; a stage that rendered
+    nothing is absent); non-zero means truncated renders (``plan_view`` warns, RenderOverflowWarning).
     """
 
     valid: bool
@@ -191,6 +205,12 @@ class ViewPlan:
     renders: dict = dataclasses.field(default_factory=dict)
     timings: dict = dataclasses.field(default_factory=dict)
     exploration_sim_s: float = 0.0
+    render_overflow: dict[str, int] = dataclasses.field(default_factory=dict)
+
+    @property
+    def max_render_overflow(self) -> int:
+        """The largest tile overflow of any render of the plan (0 = every render exact)."""
+        return max(self.render_overflow.values(), default=0)
 
     @property
     def compute_seconds(self) -> float:
@@ -292,8 +312,9 @@ def heldout_metrics(fit: FitResult, exploration: Exploration, observer_views: li
     least partly (60 deg from its nearest one).  Pixels: the static scene the fit could draw (covered,
     alpha > 0.5, less the arms' pixels with ``config.mask_arms``), inside the object window.  Returns keys
     heldout_view, heldout_psnr (after ``config.heldout_align_steps`` of test-time pose alignment, the Gaussians
-    frozen; = the reported-pose value when 0), heldout_psnr_reported, T_world_cam_heldout_aligned; {} when
-    the actor saw the object in none of its views."""
+    frozen; = the reported-pose value when 0), heldout_psnr_reported, T_world_cam_heldout_aligned, and
+    num_overflow (int, the largest tile overflow of its renders; not a ViewPlan field: ``plan_view`` files it
+    under ``render_overflow["heldout"]``); {} when the actor saw the object in none of its views."""
     held = [i for i in exploration.of_arm(actor) if exploration.reached[i] and exploration.views[i].obj_mask.any()]
     if not held:
         return {}
@@ -304,18 +325,22 @@ def heldout_metrics(fit: FitResult, exploration: Exploration, observer_views: li
     cam, img, depth, static = heldout_window(v, config)
     T_rep = host.to_se3(v.T_world_cam_reported)
     T_al = T_rep
+    overflow = 0
     if config.heldout_align_steps > 0:
-        T_al, _ = align_heldout_pose(fit, cam, img, depth, T_rep,
-                                     steps=config.heldout_align_steps, tile_capacity=config.tile_capacity,
-                                     mask=static)
+        al = align_heldout_pose(fit, cam, img, depth, T_rep, steps=config.heldout_align_steps, render=config.render,
+                                mask=static)
+        T_al, overflow = al.pose, al.num_overflow
         if not np.all(np.isfinite(np.asarray(T_al.wxyz_xyz))):
             T_al = T_rep  # a diverged alignment (nothing drawn to align on): the reported pose, never NaN
     out = {"heldout_view": int(near), "T_world_cam_heldout_aligned": host.to_matrix(T_al)}
     for key, T in (("heldout_psnr_reported", T_rep), ("heldout_psnr", T_al)):
-        covered = static & (np.asarray(render_in_robot_frame(fit, cam, T, tile_capacity=config.tile_capacity).alpha)
-                            > 0.5)
-        out[key] = (float(heldout_psnr(fit, cam, img, T, mask=jnp.asarray(covered), tile_capacity=config.tile_capacity))
+        # the PSNR's render is this one (same pose and settings), so its overflow is counted here
+        seen = render_in_robot_frame(fit, cam, T, render=config.render)
+        overflow = max(overflow, int(seen.num_overflow))
+        covered = static & (np.asarray(seen.alpha) > 0.5)
+        out[key] = (float(heldout_psnr(fit, cam, img, T, mask=jnp.asarray(covered), render=config.render))
                     if covered.any() else float("nan"))
+    out["num_overflow"] = overflow
     return out
 
 
@@ -336,9 +361,19 @@ def _to_recon(fit: FitResult, T_robot_cam: np.ndarray) -> SE3:
     return fit.T_robot_recon.inverse().transform_pose(host.to_se3(T_robot_cam))
 
 
-def _render_view(fit: FitResult, camera: Camera, T_robot_cam: np.ndarray, tile_capacity: int):
-    out = render(fit.gaussians, camera, _to_recon(fit, T_robot_cam).inverse(), tile_capacity=tile_capacity)
-    return np.clip(np.asarray(out.rgb), 0, 1), np.asarray(out.features[..., 0]) > 0.5
+def _render_view(fit: FitResult, camera: Camera, T_robot_cam: np.ndarray, render: RenderConfig):
+    """(rgb (H, W, 3) in [0, 1], object mask (H, W) bool, tile overflow int) of the fit at a robot-frame pose."""
+    out = splat.render(fit.gaussians, camera, _to_recon(fit, T_robot_cam).inverse(), config=render)
+    return np.clip(np.asarray(out.rgb), 0, 1), np.asarray(out.features[..., 0]) > 0.5, int(out.num_overflow)
+
+
+def _record_overflow(render_overflow: dict, stage: str, value: int, config: PipelineConfig) -> None:
+    """File a stage's largest tile overflow in ``render_overflow`` and warn when it is non-zero."""
+    render_overflow[stage] = int(value)
+    if value > 0:
+        warnings.warn(f"plan_view: the {stage} renders dropped {int(value)} Gaussian-tile pairs (tiles full at "
+                      f"tile_capacity={config.render.tile_capacity}); raise PipelineConfig.render.tile_capacity",
+                      RenderOverflowWarning, stacklevel=3)
 
 
 def _object_window_camera(camera: Camera, T_world_cam: np.ndarray, point: np.ndarray, size) -> Camera:
@@ -407,8 +442,9 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
         roles = dataclasses.replace(roles, actor=force_actor, observer=roles.actor)  # the two swap
     clock("roles", t0)
     observer, actor = roles.observer, roles.actor
+    overflow: dict[str, int] = {}
     base = dict(observer=observer, actor=actor, exploration=exploration, roles=roles, timings=timings,
-                exploration_sim_s=exploration.sim_seconds)
+                exploration_sim_s=exploration.sim_seconds, render_overflow=overflow)
     idx = [i for i in exploration.of_arm(observer) if exploration.reached[i] and exploration.views[i].obj_mask.any()]
     if not idx:
         return ViewPlan(False, "the observer saw the object in none of its exploration views", **base)
@@ -423,10 +459,14 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     fit = reconstruct(key, [exploration.views[i] for i in fit_views], config)
     jax.block_until_ready(fit.losses)
     clock("reconstruction", t0)
+    _record_overflow(overflow, "reconstruction", fit.num_overflow, config)
     base.update(fit=fit, fit_views=fit_views)
     if bool(fit.valid):
         t0 = time.perf_counter()
-        base.update(heldout_metrics(fit, exploration, idx, actor, config))
+        held = heldout_metrics(fit, exploration, idx, actor, config)
+        if "num_overflow" in held:
+            _record_overflow(overflow, "heldout", held.pop("num_overflow"), config)
+        base.update(held)
         timings["heldout_eval"] = time.perf_counter() - t0  # an evaluation, not a stage: not in compute_seconds
     else:
         return ViewPlan(False, "the reconstruction failed (non-finite loss or ill-posed alignment)", **base)
@@ -457,10 +497,12 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     cands_recon = dataclasses.replace(cands, T_world_cam=_to_recon(fit, host.to_matrix(cands.T_world_cam)))
     scores = score_candidates(fit.gaussians, work, cands_recon, d_rgb, d_mask,
                               matcher=SiftMatcher(max_features=config.max_features), batch_size=config.render_batch,
-                              tile_capacity=config.tile_capacity)
+                              render=config.render)
+    init_overflow = scores.num_overflow
     base["scores"] = scores
     if not scores.valid:
         clock("initialisation", t0)
+        _record_overflow(overflow, "initialisation", init_overflow, config)
         return ViewPlan(False, scores.reason, **base)
     top = scores.top_k(config.top_k)
     allc = host.to_matrix(cands.T_world_cam)
@@ -473,7 +515,8 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
         top_r = scores.top_k(config.register_top)
         reg = register_to_demo(jax.random.fold_in(key, 1), fit.gaussians, work,
                                host.to_matrix(_to_recon(fit, allc[top_r])), d_rgb, d_depth, d_mask, d_cam,
-                               SiftMatcher(max_features=config.max_features), tile_capacity=config.tile_capacity)
+                               SiftMatcher(max_features=config.max_features), render=config.render)
+        init_overflow = max(init_overflow, reg.num_overflow)
         base["registration"] = reg
         T_reg = host.to_matrix(fit.T_robot_recon.transform_pose(host.to_se3(reg.T_recon_cam)))  # robot frame
         ok = np.nonzero(reg.valid)[0]
@@ -483,7 +526,8 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
             # score each registered view on a window around its object, as the demo window is around the
             # demo's: a registered view need not centre the object, and the centre window would cut it
             rend = [_render_view(fit, _object_window_camera(demo.camera, T_reg[i], centre, config.window), T_reg[i],
-                                 config.tile_capacity) for i in ok]
+                                 config.render) for i in ok]
+            init_overflow = max([init_overflow] + [r[2] for r in rend])
             s_reg = match_scores(SiftMatcher(max_features=config.max_features), d_rgb, d_mask, [r[0] for r in rend],
                                  [r[1] for r in rend])
             j = int(np.argmax(s_reg))
@@ -497,6 +541,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
             starts_world = np.concatenate([T_loc[None], starts_world[:-1]])
             init_source = "located"
     clock("initialisation", t0)
+    _record_overflow(overflow, "initialisation", init_overflow, config)
     T_init = starts_world[0]
     base.update(T_world_cam_init=T_init, init_source=init_source)
     # 7. refinement (in the reconstruction frame; feasibility judged in the robot frame)
@@ -512,8 +557,10 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     clock("refinement", t0)
     T_ref = host.to_matrix(fit.T_robot_recon.transform_pose(ref.pose))
     base.update(refine=ref, T_world_cam_refined=T_ref)
-    base["renders"] = {"initial": _render_view(fit, work, T_init, config.tile_capacity),
-                       "refined": _render_view(fit, work, T_ref, config.tile_capacity)}
+    pictures = {"initial": _render_view(fit, work, T_init, config.render),
+                "refined": _render_view(fit, work, T_ref, config.render)}
+    base["renders"] = {name: p[:2] for name, p in pictures.items()}
+    _record_overflow(overflow, "refinement", max([ref.num_overflow] + [p[2] for p in pictures.values()]), config)
     # 8. move: the refined view, else the other refined starts, else a registered start, else the scored
     # candidates in order
     say("moving the observer")

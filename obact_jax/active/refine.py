@@ -26,7 +26,8 @@ import numpy as np
 from obact_jax import optim
 from obact_jax.active.candidates import FeasibleFn
 from obact_jax.geometry import SE3, Camera
-from obact_jax.splat import Gaussians, render
+from obact_jax import splat
+from obact_jax.splat import Gaussians, RenderConfig
 from obact_jax.vision import PyramidConfig, cosine_similarity, descriptor_pyramid, mask_centroid, recentre, soft_iou
 
 
@@ -38,10 +39,11 @@ class RefineConfig:
     lambda_sim, lambda_iou: eq. 7's l1, l2; recentre: re-centre the object before phi;
     min_mask_mass: object-mask mass (pixels) below which a view is invalid (object not seen);
     obj_channel: label channel of the Gaussians; pyramid: phi's configuration;
-    background: (3,) render background; tile_capacity: forwarded to ``splat.render``;
+    render: the settings of every render (``splat.RenderConfig``: tile capacity, background, ...);
     parallel: how the K starts run: "vmap" (vectorised; for accelerators), "map" (one after another
     with ``lax.map``: on a CPU this keeps the rasteriser's per-view early exit, which vmap turns
-    into computing both branches; measured 3.3x faster here), or "auto" (map on CPU, else vmap)."""
+    into computing both branches; measured 3.3x faster here), or "auto" (``render.resolved()``'s
+    pose batching: map on CPU, else vmap)."""
 
     steps: int = 30
     learning_rate: float = 1.0
@@ -53,11 +55,12 @@ class RefineConfig:
     min_mask_mass: float = 4.0
     obj_channel: int = 0
     pyramid: PyramidConfig = PyramidConfig()
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    tile_capacity: int = 512
+    render: RenderConfig = RenderConfig()
     parallel: str = "auto"
 
     def __post_init__(self):
+        if not isinstance(self.render, RenderConfig):
+            raise ValueError(f"RefineConfig.render must be a RenderConfig, got {type(self.render).__name__}")
         if self.parallel not in ("auto", "vmap", "map"):
             raise ValueError(f"parallel must be 'auto', 'vmap' or 'map', got {self.parallel!r}")
         if self.steps < 1:
@@ -70,13 +73,15 @@ class RefineConfig:
 
 
 class LossTerms(NamedTuple):
-    """loss, sim, iou, mask_mass: () float each; valid: () bool (object visible, all finite)."""
+    """loss, sim, iou, mask_mass: () float each; valid: () bool (object visible, all finite);
+    num_overflow: () int32, the render's tile overflow (0 = exact)."""
 
     loss: jax.Array
     sim: jax.Array
     iou: jax.Array
     mask_mass: jax.Array
     valid: jax.Array
+    num_overflow: jax.Array
 
 
 class DemoTarget(NamedTuple):
@@ -103,8 +108,7 @@ def view_loss(gaussians: Gaussians, camera: Camera, T_world_cam: SE3, demo: Demo
               config: RefineConfig = RefineConfig()) -> LossTerms:
     """Eq. 7 at one camera pose.  T_world_cam: SE3 (); grip_mask: (H, W) soft gripper mask.
     Differentiable in T_world_cam; finite for an empty object mask (then valid=False)."""
-    out = render(gaussians, camera, T_world_cam.inverse(), background=jnp.asarray(config.background),
-                 tile_capacity=config.tile_capacity)
+    out = splat.render(gaussians, camera, T_world_cam.inverse(), config=config.render)
     m = jnp.clip(out.features[..., config.obj_channel], 0.0, 1.0)
     img = out.rgb * m[..., None]
     if config.recentre:
@@ -117,7 +121,7 @@ def view_loss(gaussians: Gaussians, camera: Camera, T_world_cam: SE3, demo: Demo
     loss = -config.lambda_sim * sim + config.lambda_iou * iou
     mass = jnp.sum(m)
     valid = (mass >= config.min_mask_mass) & jnp.isfinite(loss)
-    return LossTerms(loss, sim, iou, mass, valid)
+    return LossTerms(loss, sim, iou, mass, valid, out.num_overflow)
 
 
 class _Trace(NamedTuple):
@@ -125,6 +129,7 @@ class _Trace(NamedTuple):
     poses: jax.Array  # (steps + 1, 7)
     valid: jax.Array  # (steps + 1,)
     iou: jax.Array  # (steps + 1,)
+    overflow: jax.Array  # (steps + 1,) tile overflow of the render at each iterate
 
 
 def _scale_tangent(scale: jax.Array) -> optim.GradientTransformation:
@@ -163,21 +168,22 @@ def _refine_starts(gaussians, camera, starts_wxyz_xyz, demo, grip_mask, config):
             # a non-finite gradient (should not happen) must not poison the pose: skip the step
             g = jnp.where(jnp.all(jnp.isfinite(g)), g, 0.0)
             new_pose, state = opt.update(g, state, pose)
-            return (new_pose, state), (loss, pose.wxyz_xyz, t.valid, t.iou)
+            return (new_pose, state), (loss, pose.wxyz_xyz, t.valid, t.iou, t.num_overflow)
 
-        (last, _), (losses, poses, valid, iou) = jax.lax.scan(step, (pose0, opt.init(pose0)), None,
-                                                              length=config.steps)
+        (last, _), (losses, poses, valid, iou, overflow) = jax.lax.scan(step, (pose0, opt.init(pose0)), None,
+                                                                        length=config.steps)
         t_last = terms(last)
         return _Trace(
             losses=jnp.concatenate([losses, t_last.loss[None]]),
             poses=jnp.concatenate([poses, last.wxyz_xyz[None]]),
             valid=jnp.concatenate([valid, t_last.valid[None]]),
             iou=jnp.concatenate([iou, t_last.iou[None]]),
+            overflow=jnp.concatenate([overflow, t_last.num_overflow[None]]),
         )
 
     parallel = config.parallel
     if parallel == "auto":
-        parallel = "map" if jax.default_backend() == "cpu" else "vmap"
+        parallel = config.render.resolved().pose_batching
     if parallel == "map":
         return jax.lax.map(one_start, starts_wxyz_xyz)
     return jax.vmap(one_start)(starts_wxyz_xyz)
@@ -196,6 +202,7 @@ class RefineResult:
     iou_curves: (K, S + 1) object/gripper soft IoU at every iterate;
     iterates: SE3 (K, S + 1) every iterate; final_poses: SE3 (K,) each start's chosen iterate;
     reverted: (K,) bool, the last iterate was infeasible (so an earlier feasible one was kept);
+    num_overflow: int, the largest tile overflow of any render (every start and iterate; 0 = exact);
     valid: False if no start gives a finite loss with the object visible at a feasible pose;
     reason: '' or why not valid."""
 
@@ -210,6 +217,7 @@ class RefineResult:
     iterates: SE3
     final_poses: SE3
     reverted: np.ndarray
+    num_overflow: int
     valid: bool
     reason: str
 
@@ -298,5 +306,5 @@ def refine_views(
         start=best, step=int(chosen[best]),
         initial_losses=losses[:, 0], final_losses=final, loss_curves=losses, iou_curves=np.asarray(tr.iou),
         iterates=SE3(jnp.asarray(iters)), final_poses=SE3(jnp.asarray(final_q)), reverted=reverted,
-        valid=valid, reason=reason,
+        num_overflow=int(np.max(tr.overflow)), valid=valid, reason=reason,
     )

@@ -22,7 +22,8 @@ import jax
 import numpy as np
 
 from obact_jax.geometry import SE3, Camera, pose_error
-from obact_jax.splat import Gaussians, render
+from obact_jax import splat
+from obact_jax.splat import Gaussians, RenderConfig
 from obact_jax.vision import Matcher, relative_object_pose
 
 
@@ -33,7 +34,7 @@ class Registration:
     T_recon_cam: (K, 4, 4) registered views in the reconstruction frame (the candidate's own pose where
     not valid); valid: (K,) bool (enough inliers and a jump within the limits); num_matches,
     num_inliers: (K,) int; rmse_m: (K,) inlier residual; jump_m / jump_deg: (K,) distance from the
-    candidate.
+    candidate; num_overflow: int, the largest tile overflow of the K renders (0 = exact).
     """
 
     T_recon_cam: np.ndarray
@@ -43,12 +44,13 @@ class Registration:
     rmse_m: np.ndarray
     jump_m: np.ndarray
     jump_deg: np.ndarray
+    num_overflow: int
 
 
 def register_to_demo(key, gaussians: Gaussians, camera: Camera, T_recon_cand: np.ndarray, demo_rgb, demo_depth,
                      demo_mask, demo_camera: Camera, matcher: Matcher, *, obj_channel: int = 0,
                      inlier_threshold: float = 0.008, min_inliers: int = 8, max_jump_m: float = 0.25,
-                     max_jump_deg: float = 90.0, tile_capacity: int = 1024) -> Registration:
+                     max_jump_deg: float = 90.0, render: RenderConfig = RenderConfig()) -> Registration:
     """Register K candidate views to the demonstration through their 3DGS renders.
 
     gaussians: the reconstruction (object label in ``features[:, obj_channel]``); camera: the render
@@ -56,8 +58,10 @@ def register_to_demo(key, gaussians: Gaussians, camera: Camera, T_recon_cand: np
     demo_rgb: (H', W', 3) float in [0, 1]; demo_depth: (H', W') metres (0 = none); demo_mask: (H', W')
     bool; demo_camera: its camera.  A render's depth counts only where its opacity exceeds 0.5.
     Jumps larger than ``max_jump_m`` / ``max_jump_deg`` are treated as failed registrations (the
-    matches then came from a symmetric or repeated part).  Returns Registration.
+    matches then came from a symmetric or repeated part).  render: the render settings.  Returns Registration.
     """
+    if not isinstance(render, RenderConfig):
+        raise ValueError(f"render must be a RenderConfig, got {type(render).__name__}")
     T_recon_cand = np.asarray(T_recon_cand, np.float64)
     if T_recon_cand.ndim != 3 or T_recon_cand.shape[1:] != (4, 4):
         raise ValueError(f"T_recon_cand must have shape (K, 4, 4), got {T_recon_cand.shape}")
@@ -66,12 +70,13 @@ def register_to_demo(key, gaussians: Gaussians, camera: Camera, T_recon_cand: np
         raise ValueError(f"demo_depth must have shape {(demo_camera.height, demo_camera.width)}, got {demo_depth.shape}")
     k = len(T_recon_cand)
     out = dict(T=T_recon_cand.copy(), valid=np.zeros(k, bool), nm=np.zeros(k, np.int64), ni=np.zeros(k, np.int64),
-               rmse=np.full(k, np.nan), jm=np.zeros(k), jd=np.zeros(k))
+               rmse=np.full(k, np.nan), jm=np.zeros(k), jd=np.zeros(k), overflow=0)
     demo_rgb = np.asarray(demo_rgb, np.float32)
     demo_mask = np.asarray(demo_mask, bool)
     for i in range(k):
         T_cam_recon = SE3.from_matrix(np.linalg.inv(T_recon_cand[i]).astype(np.float32))
-        r = render(gaussians, camera, T_cam_recon, tile_capacity=tile_capacity)
+        r = splat.render(gaussians, camera, T_cam_recon, config=render)
+        out["overflow"] = max(out["overflow"], int(r.num_overflow))
         rgb = np.clip(np.asarray(r.rgb), 0.0, 1.0)
         alpha = np.asarray(r.alpha)
         mask = np.asarray(r.features[..., obj_channel]) > 0.5
@@ -90,7 +95,8 @@ def register_to_demo(key, gaussians: Gaussians, camera: Camera, T_recon_cand: np
         out["jm"][i], out["jd"][i], out["rmse"][i] = jm, jd, float(rel.rmse)
         if jm <= max_jump_m and jd <= max_jump_deg and np.isfinite(T_new).all():
             out["T"][i], out["valid"][i] = T_new, True
-    return Registration(out["T"], out["valid"], out["nm"], out["ni"], out["rmse"], out["jm"], out["jd"])
+    return Registration(out["T"], out["valid"], out["nm"], out["ni"], out["rmse"], out["jm"], out["jd"],
+                        out["overflow"])
 
 
 __all__ = ["Registration", "register_to_demo"]

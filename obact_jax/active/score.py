@@ -19,7 +19,8 @@ import numpy as np
 
 from obact_jax.active.candidates import Candidates
 from obact_jax.geometry import SE3, Camera
-from obact_jax.splat import Gaussians, render
+from obact_jax import splat
+from obact_jax.splat import Gaussians, RenderConfig
 from obact_jax.vision import Matcher, SiftMatcher, match_scores
 
 INFEASIBLE_SCORE = -1.0  # below every real score (>= 0); never NaN or inf
@@ -43,7 +44,8 @@ class CandidateScores:
     """scores: (B,) float32, match score per candidate, INFEASIBLE_SCORE (-1) where infeasible;
     order: (B,) candidate indices, best first; best_index: int; valid: False when no candidate is
     feasible or the best has no match on the object; reason: '' or why not valid;
-    renders: the CandidateRenders; render_seconds / match_seconds: wall times."""
+    renders: the CandidateRenders; render_seconds / match_seconds: wall times; num_overflow: int, the largest
+    tile overflow over the candidates' renders (0 = exact)."""
 
     scores: np.ndarray
     order: np.ndarray
@@ -53,6 +55,7 @@ class CandidateScores:
     renders: CandidateRenders
     render_seconds: float
     match_seconds: float
+    num_overflow: int
 
     def top_k(self, k: int) -> np.ndarray:
         """Indices of the k best feasible candidates (fewer if fewer are feasible), (k',) int."""
@@ -60,11 +63,11 @@ class CandidateScores:
         return self.order[feasible][:k]
 
 
-@functools.partial(jax.jit, static_argnames=("obj_channel", "render_kwargs"))
-def _render_batch(gaussians, camera, T_world_cam, background, obj_channel, render_kwargs):
-    # render() maps over the pose batch itself: vmap on accelerators, lax.map on CPU (which keeps
+@functools.partial(jax.jit, static_argnames=("obj_channel", "render"))
+def _render_batch(gaussians, camera, T_world_cam, obj_channel, render: RenderConfig):
+    # render() maps over the pose batch itself (RenderConfig.pose_batching: lax.map on CPU, which keeps
     # the compositor's per-view early exit that vmap would turn into compute-both-branches).
-    out = render(gaussians, camera, T_world_cam.inverse(), background=background, **dict(render_kwargs))
+    out = splat.render(gaussians, camera, T_world_cam.inverse(), config=render)
     return out.rgb, out.features[..., obj_channel], out.alpha, out.num_overflow
 
 
@@ -75,15 +78,16 @@ def render_candidates(
     *,
     obj_channel: int = 0,
     batch_size: int = 32,
-    background=(0.0, 0.0, 0.0),
-    **render_kwargs,
+    render: RenderConfig = RenderConfig(),
 ) -> CandidateRenders:
     """Render B camera poses in fixed-size batches.
 
     gaussians: scene with ``features[:, obj_channel]`` = 1 on the object, 0 elsewhere; camera:
     intrinsics (H x W); T_world_cam: SE3 (B,) camera poses; batch_size: poses per jitted call;
-    background: (3,) RGB; render_kwargs: forwarded to ``splat.render`` (e.g. tile_capacity).
+    render: the render settings (``splat.RenderConfig``: tile capacity, background, ...).
     """
+    if not isinstance(render, RenderConfig):
+        raise ValueError(f"render must be a RenderConfig, got {type(render).__name__}")
     if not isinstance(T_world_cam, SE3) or len(T_world_cam.batch_shape) != 1:
         raise ValueError("T_world_cam must be an SE3 with one batch axis (B,)")
     if not 0 <= obj_channel < gaussians.num_features:
@@ -93,8 +97,6 @@ def render_candidates(
     b = T_world_cam.batch_shape[0]
     q = np.asarray(T_world_cam.wxyz_xyz)
     bs = min(batch_size, b)
-    bg = jnp.asarray(background, gaussians.means.dtype)
-    kw = tuple(sorted(render_kwargs.items()))
     rgb, lab, alpha, ovf = [], [], [], []
     t0 = time.perf_counter()
     for s in range(0, b, bs):
@@ -102,7 +104,7 @@ def render_candidates(
         n = chunk.shape[0]
         if n < bs:  # pad with the last pose so every call has one shape (one compile)
             chunk = np.concatenate([chunk, np.repeat(chunk[-1:], bs - n, 0)])
-        out = _render_batch(gaussians, camera, SE3(jnp.asarray(chunk)), bg, obj_channel, kw)
+        out = _render_batch(gaussians, camera, SE3(jnp.asarray(chunk)), obj_channel, render)
         out = jax.device_get(out)
         rgb.append(out[0][:n]); lab.append(out[1][:n]); alpha.append(out[2][:n]); ovf.append(out[3][:n])
     secs = time.perf_counter() - t0
@@ -121,16 +123,15 @@ def score_candidates(
     matcher: Matcher | None = None,
     obj_channel: int = 0,
     batch_size: int = 32,
-    background=(0.0, 0.0, 0.0),
     min_mask_pixels: int = 4,
-    **render_kwargs,
+    render: RenderConfig = RenderConfig(),
 ) -> CandidateScores:
     """Render all candidates and score each by ``match_score`` against the demonstration image.
 
     demo_image: (H', W', 3) float in [0, 1] or uint8; demo_mask: (H', W') object mask of the demo;
     matcher: default ``SiftMatcher()``; a candidate whose rendered object mask has fewer than
     ``min_mask_pixels`` pixels scores 0 (nothing of the object to match); infeasible candidates are
-    not matched and score INFEASIBLE_SCORE.  Returns CandidateScores.
+    not matched and score INFEASIBLE_SCORE; render: the render settings.  Returns CandidateScores.
     """
     demo_image = np.asarray(demo_image)
     demo_mask = np.asarray(demo_mask)
@@ -140,7 +141,7 @@ def score_candidates(
         raise ValueError(f"demo_mask must have shape {demo_image.shape[:2]}, got {demo_mask.shape}")
     matcher = SiftMatcher() if matcher is None else matcher
     renders = render_candidates(gaussians, camera, candidates.T_world_cam, obj_channel=obj_channel,
-                                batch_size=batch_size, background=background, **render_kwargs)
+                                batch_size=batch_size, render=render)
     feasible = np.asarray(candidates.feasible, bool)
     scores = np.full((candidates.count,), INFEASIBLE_SCORE, np.float32)
     t0 = time.perf_counter()
@@ -160,4 +161,5 @@ def score_candidates(
     else:
         valid, reason = True, ""
     return CandidateScores(scores=scores, order=order, best_index=best, valid=valid, reason=reason,
-                           renders=renders, render_seconds=renders.seconds, match_seconds=match_secs)
+                           renders=renders, render_seconds=renders.seconds, match_seconds=match_secs,
+                           num_overflow=int(np.max(renders.num_overflow, initial=0)))
