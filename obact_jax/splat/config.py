@@ -94,7 +94,7 @@ class RenderConfig:
             raise ValueError(f"RenderConfig.mode must be one of {MODES}, got {self.mode!r}")
         near, far, eps2d = _real("near", self.near), _real("far", self.far), _real("eps2d", self.eps2d)
         if not (math.isfinite(near) and 0.0 <= near < far):
-            raise ValueError(f"RenderConfig.near and .far must satisfy 0 <= near < far (near finite), "
+            raise ValueError(f"RenderConfig.near and RenderConfig.far must satisfy 0 <= near < far (near finite), "
                              f"got near={self.near!r}, far={self.far!r}")
         if not (math.isfinite(eps2d) and eps2d >= 0.0):
             raise ValueError(f"RenderConfig.eps2d must be a finite number >= 0, got {self.eps2d!r}")
