@@ -43,7 +43,8 @@ from harness import RESULTS_DIR, Bench, Timing, write_json  # noqa: E402
 from obact_jax.geometry import host
 from obact_jax.active.pipeline import (  # noqa: E402
     PAPER_TABLE_III, STAGES, PipelineConfig, heldout_window, object_window, plan_view)
-from obact_jax.demo import CAPTURE, record_demo_view  # noqa: E402
+from obact_jax import robot  # noqa: E402
+from obact_jax.demo import CAPTURE  # noqa: E402
 from obact_jax.geometry import Camera  # noqa: E402
 from obact_jax.sim import motion, noise  # noqa: E402
 from obact_jax.sim.render import SceneRenderer  # noqa: E402
@@ -58,7 +59,7 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
     state = task.randomise(seed, ts.config)
     calib = noise.sample_calibration(jax.random.PRNGKey(seed))
     camera = Camera.d405(*CAPTURE)
-    demo = record_demo_view(task, ts, state, calib, renderer, camera)
+    demo = robot.record_demo_view(task, ts, state, calib, renderer, camera).obs
     data = task.reset(ts, state)
     t0 = time.perf_counter()
     plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=checker, seed=seed)

@@ -20,11 +20,10 @@ import jax
 import numpy as np
 
 from obact_jax._io import atomic_write_bytes
-from obact_jax.active import robot
+from obact_jax import robot
 from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, ViewPlan, plan_view
 from obact_jax.geometry import Camera
-from obact_jax.sim import motion, noise
-from obact_jax.sim.render import SceneRenderer
+from obact_jax.sim import noise
 from obact_jax.sim.sensor import SensorNoiseConfig
 from obact_jax.sim.tasks import get_task
 from obact_jax.sim.tasks.base import TaskConfig
@@ -32,20 +31,6 @@ from obact_jax.sim.tasks.base import TaskConfig
 DEFAULT_TASK = "pick_mug"
 DEFAULT_SEED = 0
 CAPTURE = (320, 240)
-
-
-def record_demo_view(task, ts, state, calib, renderer, camera: Camera) -> robot.Observation:
-    """The demonstration image: the observer's wrist camera at v*_demo (believed IK) in the reset scene.
-    Raises ValueError when the observer cannot reach v*_demo in this scene (the image would be from
-    elsewhere and every error measured against v*_demo meaningless)."""
-    data = task.reset(ts, state)
-    T_world_cam = state.T_world_obj @ task.demo_view(state.demo_mirror)
-    q_cmd, ok, pos_err, _ = robot.camera_ik(calib, state.observer, T_world_cam[None])
-    if not bool(np.asarray(ok).ravel()[0]):
-        raise ValueError(f"state (seed {state.seed}): the observer ({state.observer}) cannot reach v*_demo in this "
-                         f"scene (IK off by {100 * float(np.asarray(pos_err).ravel()[0]):.1f} cm); use another seed")
-    task.place_arm(ts, data, state.observer, robot.true_joints(calib, state.observer, q_cmd[0]))
-    return robot.capture(renderer, task, ts, data, calib, state.observer, camera)
 
 
 def _png(path: str, rgb: np.ndarray) -> None:
@@ -116,13 +101,13 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
     ts = task.build(cfg)
     state = task.randomise(seed, cfg)
     calib = noise.sample_calibration(jax.random.PRNGKey(seed))
-    renderer = SceneRenderer(ts.scene, sensor=sensor)
-    checker = motion.CollisionChecker(ts.scene)
+    tools = robot.SceneTools.open(ts, sensor)
+    renderer = tools.renderer
     camera = Camera.d405(*CAPTURE)
     say("recording the demonstration view v*_demo")
-    demo = record_demo_view(task, ts, state, calib, renderer, camera)
+    demo = robot.record_demo_view(task, ts, state, calib, renderer, camera).obs
     data = task.reset(ts, state)
-    plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=checker, seed=seed,
+    plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=tools.checker, seed=seed,
                      progress=say)
     say("writing pictures")
     pictures = write_pictures(out, demo, plan)

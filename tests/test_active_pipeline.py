@@ -12,7 +12,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from obact_jax.active import robot  # noqa: E402
+from obact_jax import robot  # noqa: E402
 from obact_jax.active.explore import Exploration  # noqa: E402
 from obact_jax.active.pipeline import PipelineConfig, centre_window, object_window, plan_view  # noqa: E402
 from obact_jax.active.roles import RoleAssignment  # noqa: E402
@@ -110,12 +110,12 @@ def test_plan_without_any_object_view_is_invalid_with_a_reason(mug):
 
 @pytest.fixture(scope="module")
 def mug_plan(mug):
-    from obact_jax.demo import record_demo_view
+    from obact_jax.robot import record_demo_view
     from obact_jax.sim.render import SceneRenderer
     task, ts, cfg, calib = mug
     state = task.randomise(0, cfg)
     renderer = SceneRenderer(ts.scene)
-    demo = record_demo_view(task, ts, state, calib, renderer, CAM)
+    demo = record_demo_view(task, ts, state, calib, renderer, CAM).obs
     data = task.reset(ts, state)
     plan = plan_view(task, ts, data, calib, demo, config=PipelineConfig.fast(), renderer=renderer)
     return demo, state, renderer, plan
@@ -164,7 +164,7 @@ def test_start_from_location_refines_from_the_located_demo_camera(mug, mug_plan)
 
 def _run_scenes(occluders: bool, n: int):
     import jax
-    from obact_jax.demo import record_demo_view
+    from obact_jax.robot import record_demo_view
     from obact_jax.evaluate.views import demo_view_error, nearer_arm
     from obact_jax.sim import motion, noise
     from obact_jax.sim.render import SceneRenderer
@@ -178,7 +178,7 @@ def _run_scenes(occluders: bool, n: int):
     for seed in seeds:
         state = task.randomise(seed, ts.config)
         calib = noise.sample_calibration(jax.random.PRNGKey(seed))
-        demo = record_demo_view(task, ts, state, calib, renderer, CAM)
+        demo = record_demo_view(task, ts, state, calib, renderer, CAM).obs
         data = task.reset(ts, state)
         plan = plan_view(task, ts, data, calib, demo, renderer=renderer, checker=checker, seed=seed)
         err = (demo_view_error(task, task.object_pose(ts, data), plan.reached.T_world_cam_true)
@@ -221,7 +221,7 @@ def test_acceptance_unoccluded_reached_view_near_the_demo_view():
 
 
 def test_demo_view_is_recorded_only_where_the_observer_reaches_it():
-    from obact_jax.demo import record_demo_view
+    from obact_jax.robot import record_demo_view
     from obact_jax.evaluate.views import demo_view_error
     from obact_jax.sim import noise
     from obact_jax.sim.render import SceneRenderer
@@ -235,7 +235,7 @@ def test_demo_view_is_recorded_only_where_the_observer_reaches_it():
     assert any(flags) and not all(flags)  # Pick Mug's full-circle yaw puts v*_demo out of reach in some scenes
     calib = noise.perfect_calibration()
     ok = states[flags.index(True)]
-    demo = record_demo_view(task, ts, ok, calib, renderer, Camera.d405(64, 48))
+    demo = record_demo_view(task, ts, ok, calib, renderer, Camera.d405(64, 48)).obs
     err = demo_view_error(task, ok.T_world_obj, demo.T_world_cam_true)
     assert err[0] < 0.01 and err[1] < 2.0  # the capture is at v*_demo
     # the handle is in view: visible key pixels agree with the fraction (x the part's pixels rendered alone)

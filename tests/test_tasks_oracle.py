@@ -175,7 +175,7 @@ def test_occluded_scenes_keep_every_exploration_view_reachable(name):
 @pytest.mark.parametrize("name", ["insert_coin", "pick_mug"])
 def test_the_observer_at_the_demo_view_does_not_touch_an_occluder(name):
     # the occluders hide the demonstration-like exploration views, but v*_demo itself must stay reachable
-    from obact_jax.active import robot
+    from obact_jax import robot
     from obact_jax.sim import motion, noise
 
     task = get_task(name)

@@ -15,7 +15,7 @@ import time
 import mujoco
 import numpy as np
 
-from obact_jax.active import robot
+from obact_jax import robot
 from obact_jax.geometry import Camera
 from obact_jax.sim import motion, noise
 from obact_jax.sim.render import SceneRenderer
@@ -64,8 +64,10 @@ def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibra
     camera: wrist intrinsics of the captures (e.g. ``Camera.d405(320, 240)``); seed: IK seeds.
     """
     t0 = time.perf_counter()
-    renderer = SceneRenderer(ts.scene) if renderer is None else renderer
-    checker = motion.CollisionChecker(ts.scene) if checker is None else checker
+    if renderer is None or checker is None:  # a one-off call: this scene's own handles
+        tools = robot.SceneTools.open(ts)
+        renderer = tools.renderer if renderer is None else renderer
+        checker = tools.checker if checker is None else checker
     poses, arms = exploration_poses()
     # start IK at the nominal solutions: the believed calibration is close to it, and a far IK branch
     # (forearm rolled by pi) would sweep the arm through the scene

@@ -41,7 +41,7 @@ import mujoco
 import numpy as np
 
 from obact_jax.geometry import host
-from obact_jax.active import robot
+from obact_jax import robot
 from obact_jax.active.candidates import CandidateConfig, Candidates, filter_feasible, hemisphere_candidates
 from obact_jax.active.explore import Exploration, explore
 from obact_jax.active.refine import RefineConfig, RefineResult, refine_views

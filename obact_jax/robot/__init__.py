@@ -1,0 +1,30 @@
+"""The robot layer between the simulator and the method: what the robot can do and what it believes.
+
+The method (``active``, ``evaluate``) reaches MuJoCo through this package:
+
+    tools = SceneTools.open(ts, sensor)                                  # renderer + collision checker
+    demo = record_demo_view(task, ts, state, calib, tools.renderer, camera)   # v*_demo: .obs, .data
+    q_cmd, ok, pos_err, rot_err = camera_ik(calib, arm, T_world_cam)     # believed IK: encoder readings
+    q = true_joints(calib, arm, q_cmd[0])                                 # where the joints really go
+    plans = plan_moves(tools.checker, data, {arm: q})                     # collision-checked paths
+    drive(task, ts, data, {arm: plans[arm].path})                        # through the physics, 50 Hz
+    obs = capture(tools.renderer, task, ts, data, calib, arm, camera)     # Observation, reported pose
+
+Calibration (``sim.noise``): IK and every reported pose use the *believed* hand-eye and base poses and the
+encoder readings; the simulator's truth only renders and scores (``Observation.T_world_cam_true``).
+"""
+
+from obact_jax.robot.capture import capture
+from obact_jax.robot.demo_view import DemoView, DemoViewUnreachable, record_demo_view
+from obact_jax.robot.kinematics import (
+    IK_LOCAL, believed_base_to_base, believed_ee_base, camera_ik, reported_camera_pose, true_camera_pose, true_joints,
+)
+from obact_jax.robot.motion import drive, plan_moves
+from obact_jax.robot.observation import Observation, object_label_ids
+from obact_jax.robot.scene import SceneTools
+
+__all__ = [
+    "Observation", "object_label_ids", "SceneTools",
+    "IK_LOCAL", "camera_ik", "true_joints", "reported_camera_pose", "true_camera_pose", "believed_ee_base",
+    "believed_base_to_base", "plan_moves", "drive", "capture", "DemoView", "DemoViewUnreachable", "record_demo_view",
+]
