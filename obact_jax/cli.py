@@ -1,13 +1,102 @@
 """The ``obact`` command: ``obact demo`` (the active-vision loop on an embedded scene) and ``obact eval``
-(the Table I grid)."""
+(the Table I grid).  The command line is parsed here, and only here: ``obact eval``'s options become one
+frozen ``evaluate.EvalConfig`` (``eval_config``), which is what the library sees."""
 
 from __future__ import annotations
 
 import argparse
 import os
 import sys
+from typing import Sequence
 
 import obact_jax
+from obact_jax.evaluate import paper as _paper
+from obact_jax.evaluate.config import OCCLUSION_NAMES, ROLE_METHODS, SENSOR_NOISE, EvalConfig
+
+EVAL_METHODS = ("tt",)  # what ``obact eval`` can run today ("bc" once issue 8/9's BC evaluation exists)
+
+
+def _csv(choices: Sequence[str], all_value: Sequence[str] | None = None):
+    def parse(text: str) -> list[str]:
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        if all_value is not None and items == ["all"]:
+            return list(all_value)
+        bad = [t for t in items if t not in choices]
+        if not items or bad:
+            raise argparse.ArgumentTypeError(f"expected a comma list of {list(choices)}"
+                                             + (" or 'all'" if all_value is not None else "") + f", got {text!r}")
+        if len(set(items)) != len(items):
+            raise argparse.ArgumentTypeError(f"duplicates in {text!r}")
+        return items
+    return parse
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard must be I/N with integers, got {text!r}") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"--shard I/N needs 0 <= I < N, got {text!r}")
+    return i, n
+
+
+def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
+    --method tt  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
+    --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
+    --reassign-actor  --roles location|match  --sensor-noise off|d405  --first-episode F  --shard I/N  --report.
+    ``eval_config`` turns the parsed options into an ``EvalConfig``."""
+    parser.add_argument("--method", type=_csv(EVAL_METHODS), default=["tt"], help="comma list of tt")
+    parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
+                        help="comma list of static, av")
+    parser.add_argument("--occlusion", type=_csv(tuple(OCCLUSION_NAMES)), default=list(OCCLUSION_NAMES),
+                        help="comma list of off, on")
+    parser.add_argument("--tasks", type=_csv(_paper.TASKS, _paper.TASKS), default=list(_paper.TASKS),
+                        help=f"'all' or a comma list of {', '.join(_paper.TASKS)}")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per cell")
+    parser.add_argument("--seed", type=int, default=0, help="grid seed; per-episode seeds derive from it")
+    parser.add_argument("--out", default="results/eval", help="output folder (episodes.jsonl, table.md, ...)")
+    parser.add_argument("--batch-size", type=int, default=8,
+                        help="episodes of one cell whose physics runs as one batched rollout (they are all "
+                             "prepared first, so an interrupted batch is rerun); 1: one episode at a time")
+    parser.add_argument("--unpaired", action="store_true",
+                        help="independent scenes per method/camera instead of shared (paired) ones")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--no-paper", action="store_true", help="leave the paper's numbers out of the table")
+    parser.add_argument("--perfect-calibration", action="store_true",
+                        help="no calibration error (default: one sampled error per run, the same robot throughout)")
+    parser.add_argument("--reassign-actor", action="store_true",
+                        help="let the observer execute when only it can reach the transferred trajectory "
+                             "(not in the paper)")
+    parser.add_argument("--roles", choices=ROLE_METHODS, default="location",
+                        help="observer choice: 'location' (default; the arm nearer to where registration puts the "
+                             "demo view, beyond the paper) or 'match' (the paper's aggregated match score)")
+    parser.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="off",
+                        help="wrist-camera noise: 'off' (default; exact renders) or 'd405' (stereo depth noise "
+                             "growing with distance squared, holes at depth edges, colour noise; sim.sensor)")
+    parser.add_argument("--first-episode", type=int, default=0,
+                        help="run episodes FIRST..EPISODES-1 of every cell only (seeds unchanged; for splitting a "
+                             "grid between machines)")
+    parser.add_argument("--report", action="store_true",
+                        help="run nothing: write the table, chart and summary from the episodes already in --out")
+    parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
+                        help="run only episodes I, I+N, ... of the grid (parallel processes, one --out each; "
+                             "concatenate their episodes.jsonl into one folder and write the merged table "
+                             "with --report)")
+    return parser
+
+
+def eval_config(args: argparse.Namespace) -> EvalConfig:
+    """The ``EvalConfig`` of parsed ``add_eval_arguments`` options (raises ValueError on a bad value, e.g.
+    ``--episodes 0``)."""
+    return EvalConfig(
+        out=args.out, methods=tuple(args.method), cameras=tuple(args.camera),
+        occlusions=tuple(OCCLUSION_NAMES[o] for o in args.occlusion), tasks=tuple(args.tasks),
+        episodes=args.episodes, seed=args.seed, paired=not args.unpaired, batch_size=args.batch_size,
+        first_episode=args.first_episode, shard=tuple(args.shard), progress=not args.no_progress,
+        paper=not args.no_paper, report=args.report, perfect_calibration=args.perfect_calibration,
+        reassign_actor=args.reassign_actor, roles=args.roles, sensor_noise=args.sensor_noise)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,9 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="scene and calibration seed (default: 0)")
     d.add_argument("--no-occluder", action="store_true", help="leave the occluders out")
     d.add_argument("--fast", action="store_true", help="a cheaper pipeline preset (fewer Gaussians and steps)")
-    d.add_argument("--sensor-noise", choices=("off", "d405"), default="off",
+    d.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="off",
                    help="wrist-camera noise: 'off' (default; exact renders) or 'd405' (sim.sensor)")
-    from obact_jax.evaluate.grid import add_eval_arguments
     add_eval_arguments(sub.add_parser("eval", help="run the Table I evaluation grid (trajectory transfer)"))
     return p
 
@@ -49,8 +137,12 @@ def main(argv: list[str] | None = None) -> int:
                  sensor=sensor_preset(args.sensor_noise, seed=args.seed))
         return 0
     if args.command == "eval":
+        try:
+            config = eval_config(args)
+        except ValueError as e:
+            parser.error(str(e))
         from obact_jax.evaluate.tt import run_eval
-        return int(run_eval(args))
+        return int(run_eval(config))
     parser.error(f"unknown command {args.command!r}")
     return 2
 

@@ -28,3 +28,22 @@ def test_bad_options_fail_with_a_message(capsys):
     assert "--task must be one of" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         build_parser().parse_args(["eval", "--camera", "moving"])
+    with pytest.raises(SystemExit):  # not offered until the BC evaluation exists
+        build_parser().parse_args(["eval", "--method", "bc"])
+    assert "bc" not in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # a value the config refuses is a usage error, not a traceback
+        main(["eval", "--episodes", "0", "--no-progress"])
+    assert "episodes must be an int >= 1" in capsys.readouterr().err
+
+
+def test_eval_options_become_one_eval_config():
+    from obact_jax.cli import eval_config
+    from obact_jax.evaluate import EvalConfig
+
+    a = build_parser().parse_args(["eval", "--camera", "av", "--occlusion", "on", "--tasks", "pick_mug",
+                                   "--episodes", "2", "--seed", "3", "--perfect-calibration", "--roles", "match"])
+    assert eval_config(a) == EvalConfig(cameras=("av",), occlusions=(True,), tasks=("pick_mug",), episodes=2,
+                                        seed=3, perfect_calibration=True, roles="match")
+    assert eval_config(a).run_settings() == {"seed": 3, "paired": True, "perfect_calibration": True,
+                                             "reassign_actor": False, "roles": "match", "sensor_noise": "off",
+                                             "pipeline_config": "None"}

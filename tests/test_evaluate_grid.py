@@ -1,15 +1,17 @@
 """The grid runner: seeds, resume after an interruption, batching, and the `obact eval` entry point."""
 
 import argparse
+import dataclasses
 import json
 import os
 import random
 
 import pytest
 
-from obact_jax.evaluate import paper
+from obact_jax.cli import add_eval_arguments, eval_config
+from obact_jax.evaluate import EvalConfig, paper
 from obact_jax.evaluate.grid import (
-    Cell, EpisodeSpec, add_eval_arguments, episode_seed, episode_specs, eval_main, expand_grid, run_grid,
+    Cell, EpisodeSpec, episode_seed, episode_specs, eval_main, expand_grid, run_grid,
 )
 from obact_jax.evaluate.results import EpisodeStore
 
@@ -165,22 +167,47 @@ def test_bad_episode_results_rejected(tmp_path):
         run_grid(None, CELLS[:1], 3, 0, tmp_path / "g.jsonl", progress=False, batch_episode_fn=lambda s: [])
 
 
-def _parse(argv):
+def _args(argv):
     return add_eval_arguments(argparse.ArgumentParser()).parse_args(argv)
 
 
+def _parse(argv) -> EvalConfig:
+    return eval_config(_args(argv))
+
+
 def test_eval_arguments():
-    a = _parse(["--method", "tt", "--camera", "static,av", "--occlusion", "off,on", "--tasks", "all",
+    a = _args(["--method", "tt", "--camera", "static,av", "--occlusion", "off,on", "--tasks", "all",
                 "--episodes", "100", "--seed", "0", "--out", "DIR"])
     assert a.method == ["tt"] and a.camera == ["static", "av"] and a.occlusion == ["off", "on"]
     assert a.tasks == list(paper.TASKS) and a.episodes == 100 and a.seed == 0 and a.out == "DIR"
-    assert _parse(["--tasks", "pick_mug,insert_coin"]).tasks == ["pick_mug", "insert_coin"]
+    assert _args(["--tasks", "pick_mug,insert_coin"]).tasks == ["pick_mug", "insert_coin"]
     assert a.roles == "location" and a.shard == (0, 1)
-    assert _parse(["--shard", "3/16", "--roles", "match"]).shard == (3, 16)
+    assert _args(["--shard", "3/16", "--roles", "match"]).shard == (3, 16)
     for bad in (["--camera", "static,moving"], ["--tasks", "pick_mugg"], ["--occlusion", "off,off"],
-                ["--shard", "16/16"], ["--shard", "a/2"], ["--roles", "nearest"]):
+                ["--shard", "16/16"], ["--shard", "a/2"], ["--roles", "nearest"], ["--method", "bc"]):
         with pytest.raises(SystemExit):
-            _parse(bad)
+            _args(bad)
+    # the parsed options become one frozen EvalConfig, the defaults the same as EvalConfig's own
+    c = eval_config(a)
+    assert (c.methods, c.cameras, c.occlusions, c.tasks) == (("tt",), ("static", "av"), (False, True), paper.TASKS)
+    assert (c.episodes, c.seed, c.out, c.paired, c.progress, c.report) == (100, 0, "DIR", True, True, False)
+    assert _parse(["--out", "DIR"]) == EvalConfig(out="DIR")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.seed = 1
+    assert _parse(["--unpaired", "--no-progress", "--shard", "1/4", "--sensor-noise", "d405"]) == EvalConfig(
+        paired=False, progress=False, shard=(1, 4), sensor_noise="d405")
+
+
+def test_eval_config_refuses_bad_values():
+    for bad, name in (({"episodes": 0}, "episodes"), ({"seed": -1}, "seed"), ({"methods": ("dp",)}, "methods"),
+                      ({"cameras": ()}, "cameras"), ({"occlusions": ("off",)}, "occlusions"),
+                      ({"shard": (2, 2)}, "shard"), ({"first_episode": 100}, "first_episode"),
+                      ({"roles": "nearest"}, "roles"), ({"batch_size": 0}, "batch_size"),
+                      ({"sensor_noise": "d435"}, "sensor_noise"), ({"paired": 1}, "paired")):
+        with pytest.raises(ValueError, match=name):
+            EvalConfig(**bad)
+    with pytest.raises(ValueError, match="EvalConfig"):
+        eval_main(_args(["--out", "DIR"]), fake_episode)  # a Namespace is not a config
 
 
 def test_eval_main_tiny_grid_writes_all_outputs(tmp_path, capsys):

@@ -11,13 +11,18 @@ import argparse
 import json
 import os
 
+import jax
 import mujoco
 import numpy as np
 import pytest
 
+from obact_jax.cli import add_eval_arguments, eval_config
 from obact_jax.geometry import host
-from obact_jax.evaluate import tt
-from obact_jax.evaluate.grid import Cell, EpisodeSpec, add_eval_arguments, episode_seed
+from obact_jax.geometry.host import pose_error
+from obact_jax.evaluate import EvalConfig, TTContext, TTRecord, tt
+from obact_jax.evaluate.grid import Cell, EpisodeSpec, episode_seed
+from obact_jax.evaluate.tt_demo import MIN_OBJECT_PIXELS, record_tt_demo
+from obact_jax.evaluate.tt_record import failure_label
 from obact_jax.sim import aloha
 from obact_jax.sim.sensor import SensorNoiseConfig
 from obact_jax.sim.tasks import _common as C
@@ -25,34 +30,46 @@ from obact_jax.sim.tasks import TaskConfig, get_task
 from obact_jax.sim.tasks.base import EXPLORATION_ARMS, exploration_joints
 
 TASK = "pick_mug"
+# The record of the episode below as /work/main (898c776) wrote it, before the TTRecord split (timings dropped)
+MAIN_RECORD = os.path.join(os.path.dirname(__file__), "data", "tt_static_perfect_ep1_898c776.json")
 
 
 @pytest.fixture(scope="module")
 def perfect():
-    calib = tt.run_calibration(0, perfect=True)
-    return calib, tt.record_tt_demo(TASK, calib)
+    ctx = TTContext(tt.run_calibration(0, perfect=True))
+    yield ctx, ctx.demo(TASK)
+    ctx.close()
 
 
 def _pose_err(a, b):
-    return tt.pose_error(a, b)
+    return pose_error(a, b)
+
+
+def _same(a, b):
+    return all(np.array_equal(np.asarray(x), np.asarray(y))
+               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
 def test_demo_record_is_consistent_and_cached(perfect):
-    calib, demo = perfect
+    ctx, demo = perfect
+    calib = ctx.calib
     assert demo.success and demo.task == TASK and {demo.observer, demo.actor} == set(aloha.ARMS)
-    assert demo.T_C_EA.shape == (len(demo.times), 4, 4) and demo.obs.obj_mask.sum() >= tt.MIN_OBJECT_PIXELS
+    assert demo.T_C_EA.shape == (len(demo.times), 4, 4) and demo.obs.obj_mask.sum() >= MIN_OBJECT_PIXELS
     # with zero calibration error the reported camera pose is the true (MuJoCo) one
     assert max(_pose_err(demo.obs.T_world_cam_reported, demo.obs.T_world_cam_true)) < 1e-4
     # the camera-frame trajectory is the true keyframes seen from the true demo camera
     want = host.inv(demo.obs.T_world_cam_true)[None] @ demo.T_world_EA_true
     dt, dr = _pose_err(demo.T_C_EA, want)
     assert dt < 1e-4 and dr < 0.02, (dt, dr)
-    assert tt.record_tt_demo(TASK, calib) is demo  # cached per (task, calibration)
+    assert ctx.demo(TASK) is demo  # kept by the context, per task
+    # record_tt_demo itself caches nothing: a fresh recording, the same demonstration
+    again = record_tt_demo(TASK, calib)
+    assert again is not demo and again.seed == demo.seed and np.array_equal(again.T_C_EA, demo.T_C_EA)
     # one sampled calibration per run seed (what ``obact eval`` uses), deterministic and not the perfect one
     noisy = tt.run_calibration(0)
-    assert tt._calib_fingerprint(noisy) != tt._calib_fingerprint(calib)
-    assert tt._calib_fingerprint(noisy) == tt._calib_fingerprint(tt.run_calibration(0))
-    assert tt._calib_fingerprint(noisy) != tt._calib_fingerprint(tt.run_calibration(1))
+    assert not _same(noisy, calib)
+    assert _same(noisy, tt.run_calibration(0))
+    assert not _same(noisy, tt.run_calibration(1))
 
 
 @pytest.mark.parametrize("observer", aloha.ARMS)
@@ -60,11 +77,12 @@ def test_frame_chain_matches_simulator_truth_for_both_role_assignments(perfect, 
     """Zero calibration error: true Delta^C from MuJoCo's camera and object poses, then the believed chain
     (our FK, hand-eye, bases) must land the demo keyframes rigidly on the moved object, in the actor's base
     as MuJoCo has it, whichever arm observes (one of the two is swapped w.r.t. the demo)."""
-    calib, demo = perfect
+    ctx, demo = perfect
+    calib = ctx.calib
     task = get_task(TASK)
     ts = task.build(TaskConfig())
     sc = ts.scene
-    renderer, _ = tt.scene_tools(ts)
+    renderer = ctx.tools(ts).renderer
     actor = [a for a in aloha.ARMS if a != observer][0]
     state = task.randomise(7)
     d = task.reset(ts, state)
@@ -72,7 +90,7 @@ def test_frame_chain_matches_simulator_truth_for_both_role_assignments(perfect, 
     qn, _ = exploration_joints()
     view = 1 if observer == "left" else 4
     task.place_arm(ts, d, observer, qn[view])
-    T_cam = tt.host.to_matrix(renderer.camera_pose(d, f"{observer}/wrist"))
+    T_cam = host.to_matrix(renderer.camera_pose(d, f"{observer}/wrist"))
     T_obj = task.object_pose(ts, d)
     delta = tt.true_delta_cam(demo.obs.T_world_cam_true, demo.T_world_obj, T_cam, T_obj)
     T_A_EA, T_world_EA = tt.transferred_in_world(calib, demo, delta, observer, actor, qn[view])
@@ -122,11 +140,28 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
     calibration; worst 2.1 cm / 7.5 deg).  The rotation error times the ~0.3 m camera distance dominates the
     Delta^C translation; the key-part centre, what the grasp needs, moved by at most 7 mm there (0.3-3.4 mm
     for static).  The bounds below are those measurements with margin."""
-    calib, demo = perfect
+    ctx, demo = perfect
     cell = Cell("tt", "static", False, TASK)
     spec = EpisodeSpec(cell, 1, episode_seed(0, cell, 1))
-    rec = tt.tt_episode(spec, calib=calib, demo=demo)
-    json.dumps(rec)  # JSON-able as returned
+    record = tt.tt_episode(spec, ctx, demo=demo)
+    assert isinstance(record, TTRecord) and record.success == record.execution.success
+    rec = record.to_json()
+    json.dumps(rec, allow_nan=False)  # JSON-able
+    # the same keys and values as the dict main wrote before the split (clocks aside)
+    with open(MAIN_RECORD) as f:
+        want = json.load(f)
+    assert set(rec["times"]) == set(want.pop("time_keys"))
+    assert set(rec) == set(want) | {"times", "total_s"}
+    for k, v in want.items():
+        got = json.loads(json.dumps(rec[k]))
+        if isinstance(v, float):
+            assert got == pytest.approx(v, rel=1e-6, abs=1e-9), k
+        elif isinstance(v, dict) and any(isinstance(x, list) for x in v.values()):
+            assert set(got) == set(v) and all(np.allclose(got[a], v[a], rtol=1e-6) for a in v), k
+        elif isinstance(v, list) and v and isinstance(v[0], float):
+            np.testing.assert_allclose(got, v, rtol=1e-6, atol=1e-12, err_msg=k)
+        else:
+            assert got == v, k
     assert rec["pose_valid"] and rec["num_inliers"] >= 6
     assert rec["delta_err_m"] < 0.02 and rec["delta_err_deg"] < 4.0, (rec["delta_err_m"], rec["delta_err_deg"])
     assert rec["key_point_err_m"] < 0.005, rec["key_point_err_m"]
@@ -141,31 +176,36 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
 def test_static_episode_with_d405_sensor_noise(perfect):
     """The same episode with D405-like camera noise on the demo and on every test capture
     (``tt_episode(sensor=...)``): the demo is its own recording, and the transfer still holds."""
-    calib, exact_demo = perfect
-    sensor = SensorNoiseConfig.d405()
-    demo = tt.record_tt_demo(TASK, calib, sensor=sensor)
-    assert demo is not exact_demo and tt.record_tt_demo(TASK, calib, sensor=sensor) is demo
+    exact, exact_demo = perfect
+    ctx = TTContext(exact.calib, sensor=SensorNoiseConfig.d405())
+    demo = ctx.demo(TASK)
+    assert demo is not exact_demo and ctx.demo(TASK) is demo
     assert np.array_equal(demo.obs.seg, exact_demo.obs.seg)
     assert not np.array_equal(demo.obs.rgb, exact_demo.obs.rgb)
     holes = (exact_demo.obs.depth > 0) & (demo.obs.depth == 0)
     assert 0.01 < holes.sum() / (exact_demo.obs.depth > 0).sum() < 0.2
     cell = Cell("tt", "static", False, TASK)
-    rec = tt.tt_episode(EpisodeSpec(cell, 1, episode_seed(0, cell, 1)), calib=calib, sensor=sensor)
-    assert rec["pose_valid"] and rec["num_inliers"] >= 6
-    assert rec["key_point_err_m"] < 0.01, rec["key_point_err_m"]
-    assert rec["success"], rec["failure"]
+    rec = tt.tt_episode(EpisodeSpec(cell, 1, episode_seed(0, cell, 1)), ctx)
+    ctx.close()
+    assert rec.pose.valid and rec.pose.num_inliers >= 6
+    assert rec.pose.key_point_err_m < 0.01, rec.pose.key_point_err_m
+    assert rec.success, rec.failure
 
 
-def _args(tmp_path, *extra):
+def _args(tmp_path, *extra) -> EvalConfig:
     p = add_eval_arguments(argparse.ArgumentParser())
-    return p.parse_args(["--method", "tt", "--camera", "static", "--occlusion", "off", "--tasks", TASK,
-                         "--episodes", "3", "--seed", "0", "--out", str(tmp_path), "--no-progress", *extra])
+    return eval_config(p.parse_args(["--method", "tt", "--camera", "static", "--occlusion", "off", "--tasks", TASK,
+                                     "--episodes", "3", "--seed", "0", "--out", str(tmp_path), "--no-progress",
+                                     *extra]))
 
 
 def test_tiny_grid_end_to_end_writes_all_outputs_and_resumes(tmp_path, perfect):
-    args = _args(tmp_path)
-    args.perfect_calibration = True  # reuses the module's demo (a sampled calibration records its own)
-    assert tt.run_eval(args) == 0
+    ctx, _ = perfect
+    args = _args(tmp_path, "--perfect-calibration")
+    assert tt.run_eval(args, ctx) == 0  # the module's context: its demo is reused
+    assert json.loads((tmp_path / "run.json").read_text())["perfect_calibration"] is True
+    with pytest.raises(ValueError, match="another robot"):  # a context of another calibration is refused
+        tt.run_eval(_args(tmp_path / "other"), ctx)
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     recs = [json.loads(x) for x in lines]
     assert len(recs) == 3 and sorted(r["episode"] for r in recs) == [0, 1, 2]
@@ -180,12 +220,11 @@ def test_tiny_grid_end_to_end_writes_all_outputs_and_resumes(tmp_path, perfect):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["cells"][0]["episodes"] == 3
     # a second run resumes: nothing new is run or appended
-    assert tt.run_eval(args) == 0
+    assert tt.run_eval(args, ctx) == 0
     assert (tmp_path / "episodes.jsonl").read_text().splitlines() == lines
     # the default runs the three executions as one batched rollout; one by one gives the same records
-    one = _args(tmp_path / "one", "--batch-size", "1")
-    one.perfect_calibration = True
-    assert tt.run_eval(one) == 0
+    one = _args(tmp_path / "one", "--batch-size", "1", "--perfect-calibration")
+    assert tt.run_eval(one, ctx) == 0
     clocks = ("times", "total_s", "wall_s")
     strip = lambda r: {k: v for k, v in r.items() if k not in clocks}  # noqa: E731
     singles = [json.loads(x) for x in (tmp_path / "one" / "episodes.jsonl").read_text().splitlines()]
@@ -194,17 +233,23 @@ def test_tiny_grid_end_to_end_writes_all_outputs_and_resumes(tmp_path, perfect):
 
 def test_bc_is_refused_clearly(tmp_path):
     p = add_eval_arguments(argparse.ArgumentParser())
-    args = p.parse_args(["--method", "tt,bc", "--out", str(tmp_path), "--no-progress"])
+    with pytest.raises(SystemExit):  # the command line does not offer it
+        p.parse_args(["--method", "tt,bc", "--out", str(tmp_path), "--no-progress"])
+    config = EvalConfig(out=str(tmp_path), methods=("tt", "bc"), progress=False)  # a Python caller
     with pytest.raises(ValueError, match="not implemented: issue 8/9"):
-        tt.run_eval(args)
+        tt.run_eval(config)
     assert not os.path.exists(tmp_path / "episodes.jsonl")
 
 
 def test_bad_camera_mode_raises(perfect):
-    calib, demo = perfect
+    ctx, demo = perfect
     cell = Cell("tt", "static", False, TASK)
     with pytest.raises(ValueError, match="camera_mode"):
-        tt.tt_episode(EpisodeSpec(cell, 0, 1), calib=calib, demo=demo, camera_mode="moving")
+        tt.tt_episode(EpisodeSpec(cell, 0, 1), ctx, demo=demo, camera_mode="moving")
+    with pytest.raises(ValueError, match="context"):  # neither a context nor a calibration
+        tt.tt_episode(EpisodeSpec(cell, 0, 1), demo=demo)
+    with pytest.raises(ValueError, match="from the context"):  # both: ambiguous
+        tt.tt_episode(EpisodeSpec(cell, 0, 1), ctx, calib=ctx.calib, demo=demo)
 
 
 @pytest.mark.slow
@@ -213,11 +258,11 @@ def test_av_episode_runs_end_to_end(perfect):
     fallback is flagged with the pipeline's reason."""
     from obact_jax.active.pipeline import PipelineConfig
 
-    calib, demo = perfect
+    ctx, demo = perfect
     cell = Cell("tt", "av", False, TASK)
-    rec = tt.tt_episode(EpisodeSpec(cell, 0, episode_seed(0, cell, 0)), calib=calib, demo=demo,
-                        pipeline_config=PipelineConfig.fast())
-    json.dumps(rec)
+    rec = tt.tt_episode(EpisodeSpec(cell, 0, episode_seed(0, cell, 0)), calib=ctx.calib, demo=demo,
+                        pipeline_config=PipelineConfig.fast()).to_json()  # a one-off call: its own context
+    json.dumps(rec, allow_nan=False)
     if rec["av_fallback"]:
         assert rec["av_reason"] and rec["test_view"].startswith("exploration")
     else:
@@ -228,14 +273,14 @@ def test_av_episode_runs_end_to_end(perfect):
 def test_failure_labels_follow_the_documented_order():
     ok = dict(success=False, roles_valid=True, pose_valid=True, test_view_ok=True, transfer_err_m=0.002,
               transfer_err_deg=1.0, ik_ok=1.0)
-    assert tt._failure({**ok, "success": True}) == ""
-    assert tt._failure({**ok, "roles_valid": False, "pose_valid": False}) == "roles"
-    assert tt._failure({**ok, "pose_valid": False}) == "pose"
-    assert tt._failure({**ok, "pose_valid": False, "test_view_ok": False}) == "view"
-    assert tt._failure({**ok, "transfer_err_m": 0.02, "ik_ok": 0.5}) == "transfer"
-    assert tt._failure({**ok, "transfer_err_deg": 9.0}) == "transfer"
-    assert tt._failure({**ok, "ik_ok": 0.9}) == "ik"
-    assert tt._failure(ok) == "physics"
+    assert failure_label(**{**ok, "success": True}) == ""
+    assert failure_label(**{**ok, "roles_valid": False, "pose_valid": False}) == "roles"
+    assert failure_label(**{**ok, "pose_valid": False}) == "pose"
+    assert failure_label(**{**ok, "pose_valid": False, "test_view_ok": False}) == "view"
+    assert failure_label(**{**ok, "transfer_err_m": 0.02, "ik_ok": 0.5}) == "transfer"
+    assert failure_label(**{**ok, "transfer_err_deg": 9.0}) == "transfer"
+    assert failure_label(**{**ok, "ik_ok": 0.9}) == "ik"
+    assert failure_label(**ok) == "physics"
 
 
 def test_pose_error_is_precise_near_identity_and_symmetric():
@@ -247,6 +292,6 @@ def test_pose_error_is_precise_near_identity_and_symmetric():
         R = Rotation.from_rotvec(axis / np.linalg.norm(axis) * ang).as_matrix()
         a, b = np.eye(4), np.eye(4)
         a[:3, :3], a[:3, 3] = R, [0.1, 0.0, 0.0]
-        dt, dr = tt.pose_error(a, b)
+        dt, dr = pose_error(a, b)
         assert dt == pytest.approx(0.1) and dr == pytest.approx(np.degrees(ang), rel=1e-6, abs=1e-9)
-        assert tt.pose_error(b, a) == pytest.approx((dt, dr))
+        assert pose_error(b, a) == pytest.approx((dt, dr))

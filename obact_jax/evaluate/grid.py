@@ -1,5 +1,6 @@
 """The evaluation grid: cells (method x camera x occlusion x task), per-episode seeds, a resumable runner
-with a progress bar, and the ``obact eval`` arguments and entry point.
+with a progress bar, and ``eval_main``, the run of one ``EvalConfig`` (the ``obact eval`` command line
+that builds it is ``cli.py``).
 
 An *episode function* runs one rollout: ``episode_fn(spec: EpisodeSpec) -> Mapping`` returning at least
 ``{"success": bool}`` plus any per-episode diagnostics (pose errors, roles, stage times; numpy/JAX scalars
@@ -10,7 +11,6 @@ and arrays are converted to JSON).  A *batch episode function* does the same for
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -20,10 +20,10 @@ import warnings
 from typing import Callable, Iterable, Mapping, Sequence
 
 from obact_jax.evaluate import paper as _paper
+from obact_jax.evaluate.config import RUN_SETTINGS, EvalConfig
 from obact_jax.evaluate.results import REQUIRED_FIELDS, EpisodeStore, atomic_write_bytes, record_key
 from obact_jax.evaluate.stats import Z95, tally, wilson_interval
 
-OCCLUSION_NAMES: dict[str, bool] = {"off": False, "on": True}
 SEED_BITS = 31  # per-episode seeds fit in int32: valid for jax.random.key without x64 and for numpy
 
 
@@ -227,94 +227,11 @@ def _batches(specs: list[EpisodeSpec], size: int) -> Iterable[list[EpisodeSpec]]
         yield batch
 
 
-# ---- command line -----------------------------------------------------------------------------------------
-
-def _csv(choices: Sequence[str], all_value: Sequence[str] | None = None):
-    def parse(text: str) -> list[str]:
-        items = [t.strip() for t in text.split(",") if t.strip()]
-        if all_value is not None and items == ["all"]:
-            return list(all_value)
-        bad = [t for t in items if t not in choices]
-        if not items or bad:
-            raise argparse.ArgumentTypeError(f"expected a comma list of {list(choices)}"
-                                             + (" or 'all'" if all_value is not None else "") + f", got {text!r}")
-        if len(set(items)) != len(items):
-            raise argparse.ArgumentTypeError(f"duplicates in {text!r}")
-        return items
-    return parse
-
-
-def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
-    --method tt[,bc]  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
-    --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
-    --reassign-actor  --roles location|match  --sensor-noise off|d405  --first-episode F  --shard I/N  --report."""
-    parser.add_argument("--method", type=_csv(_paper.METHODS), default=["tt"], help="comma list of tt, bc")
-    parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
-                        help="comma list of static, av")
-    parser.add_argument("--occlusion", type=_csv(tuple(OCCLUSION_NAMES)), default=list(OCCLUSION_NAMES),
-                        help="comma list of off, on")
-    parser.add_argument("--tasks", type=_csv(_paper.TASKS, _paper.TASKS), default=list(_paper.TASKS),
-                        help=f"'all' or a comma list of {', '.join(_paper.TASKS)}")
-    parser.add_argument("--episodes", type=int, default=100, help="episodes per cell")
-    parser.add_argument("--seed", type=int, default=0, help="grid seed; per-episode seeds derive from it")
-    parser.add_argument("--out", default="results/eval", help="output folder (episodes.jsonl, table.md, ...)")
-    parser.add_argument("--batch-size", type=int, default=8,
-                        help="episodes of one cell whose physics runs as one batched rollout (they are all "
-                             "prepared first, so an interrupted batch is rerun); 1: one episode at a time")
-    parser.add_argument("--unpaired", action="store_true",
-                        help="independent scenes per method/camera instead of shared (paired) ones")
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    parser.add_argument("--no-paper", action="store_true", help="leave the paper's numbers out of the table")
-    parser.add_argument("--perfect-calibration", action="store_true",
-                        help="no calibration error (default: one sampled error per run, the same robot throughout)")
-    parser.add_argument("--reassign-actor", action="store_true",
-                        help="let the observer execute when only it can reach the transferred trajectory "
-                             "(not in the paper)")
-    parser.add_argument("--roles", choices=("location", "match"), default="location",
-                        help="observer choice: 'location' (default; the arm nearer to where registration puts the "
-                             "demo view, beyond the paper) or 'match' (the paper's aggregated match score)")
-    parser.add_argument("--sensor-noise", choices=("off", "d405"), default="off",
-                        help="wrist-camera noise: 'off' (default; exact renders) or 'd405' (stereo depth noise "
-                             "growing with distance squared, holes at depth edges, colour noise; sim.sensor)")
-    parser.add_argument("--first-episode", type=int, default=0,
-                        help="run episodes FIRST..EPISODES-1 of every cell only (seeds unchanged; for splitting a "
-                             "grid between machines)")
-    parser.add_argument("--report", action="store_true",
-                        help="run nothing: write the table, chart and summary from the episodes already in --out")
-    parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
-                        help="run only episodes I, I+N, ... of the grid (parallel processes, one --out each; "
-                             "concatenate their episodes.jsonl into one folder and write the merged table "
-                             "with --report)")
-    return parser
-
-
-def _shard(text: str) -> tuple[int, int]:
-    try:
-        i, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--shard must be I/N with integers, got {text!r}") from None
-    if not 0 <= i < n:
-        raise argparse.ArgumentTypeError(f"--shard I/N needs 0 <= I < N, got {text!r}")
-    return i, n
-
+# ---- obact eval -------------------------------------------------------------------------------------------
 
 OUTPUT_FILES = {"episodes": "episodes.jsonl", "table": "table.md", "chart": "success.png",
                 "summary": "summary.json"}
 RUN_FILE = "run.json"
-# Options that change what an episode does (not which episodes run), with their defaults; a store's
-# episodes are only resumed under the same values.
-RUN_SETTINGS = {"seed": 0, "paired": True, "perfect_calibration": False, "reassign_actor": False,
-                "roles": "location", "sensor_noise": "off", "pipeline_config": "None"}
-
-
-def run_settings(args: argparse.Namespace) -> dict:
-    """The ``RUN_SETTINGS`` of parsed ``obact eval`` options (``pipeline_config`` as its repr)."""
-    got = {"seed": int(args.seed), "paired": not getattr(args, "unpaired", False),
-           "pipeline_config": repr(getattr(args, "pipeline_config", None))}
-    for k in ("perfect_calibration", "reassign_actor", "roles", "sensor_noise"):
-        got[k] = type(RUN_SETTINGS[k])(getattr(args, k, RUN_SETTINGS[k]))
-    return got
 
 
 def check_run_settings(out: str, settings: Mapping, store: EpisodeStore) -> None:
@@ -336,40 +253,38 @@ def check_run_settings(out: str, settings: Mapping, store: EpisodeStore) -> None
     atomic_write_bytes(path, (json.dumps(dict(settings), indent=1) + "\n").encode())
 
 
-def eval_main(args: argparse.Namespace, episode_fn: Callable[[EpisodeSpec], Mapping] | None = None, *,
+def eval_main(config: EvalConfig, episode_fn: Callable[[EpisodeSpec], Mapping] | None = None, *,
               batch_episode_fn: Callable[[list[EpisodeSpec]], Sequence[Mapping]] | None = None) -> int:
-    """Run ``obact eval`` from parsed ``add_eval_arguments`` options; returns the exit status (0).
+    """Run the grid of ``config`` (an ``EvalConfig``) through ``episode_fn`` / ``batch_episode_fn`` (see
+    ``run_grid``); returns the exit status (0).
 
-    Writes into ``args.out``: episodes.jsonl (every episode, appended as it finishes; a rerun resumes),
+    Writes into ``config.out``: episodes.jsonl (every episode, appended as it finishes; a rerun resumes),
     table.md (Table I shape, Wilson 95 % intervals, paper values), success.png (grouped bar chart) and
     summary.json (per-cell successes, episodes, rate, Wilson interval); the last three atomically; and
-    run.json, the settings the episodes run with (``RUN_SETTINGS``): a rerun with other settings into the
-    same folder raises instead of mixing episodes of two setups.
+    run.json, ``config.run_settings()``: a rerun with other settings into the same folder raises instead
+    of mixing episodes of two setups.  ``config.report``: run nothing, write the outputs from the store.
     """
-    if args.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.seed < 0:
-        raise ValueError(f"--seed must be >= 0, got {args.seed}")
-    cells = expand_grid(args.method, args.camera, [OCCLUSION_NAMES[o] for o in args.occlusion], args.tasks)
-    out = args.out
+    if not isinstance(config, EvalConfig):
+        raise ValueError(f"config must be an EvalConfig, got {type(config).__name__}")
+    cells = expand_grid(config.methods, config.cameras, config.occlusions, config.tasks)
+    out = config.out
     os.makedirs(out, exist_ok=True)
     store = EpisodeStore(os.path.join(out, OUTPUT_FILES["episodes"]))
-    if getattr(args, "report", False):
+    if config.report:
         # tables from what the store holds (e.g. merged shards or episode ranges), nothing run
-        order = {s.key(): (i, s.seed) for i, s in enumerate(episode_specs(cells, args.episodes, args.seed,
-                                                                         not args.unpaired))}
+        order = {s.key(): (i, s.seed) for i, s in enumerate(episode_specs(cells, config.episodes, config.seed,
+                                                                         config.paired))}
         recs = sorted((r for r in store.records() if order.get(record_key(r), (0, None))[1] == r["seed"]),
                       key=lambda r: order[record_key(r)][0])
         if not recs:
-            raise ValueError(f"--report: {store.path} holds no episode of this grid")
+            raise ValueError(f"report: {store.path} holds no episode of this grid")
     else:
-        check_run_settings(out, run_settings(args), store)
-        recs = run_grid(episode_fn, cells, args.episodes, args.seed, store, progress=not args.no_progress,
-                        batch_episode_fn=batch_episode_fn, batch_size=args.batch_size, paired=not args.unpaired,
-                        shard=tuple(getattr(args, "shard", (0, 1))),
-                        first_episode=int(getattr(args, "first_episode", 0)))
-    text = write_outputs(out, recs, methods=args.method, cameras=args.camera, tasks=args.tasks,
-                         paper=None if args.no_paper else _paper.PAPER_TABLE_I)
+        check_run_settings(out, config.run_settings(), store)
+        recs = run_grid(episode_fn, cells, config.episodes, config.seed, store, progress=config.progress,
+                        batch_episode_fn=batch_episode_fn, batch_size=config.batch_size, paired=config.paired,
+                        shard=config.shard, first_episode=config.first_episode)
+    text = write_outputs(out, recs, methods=list(config.methods), cameras=list(config.cameras),
+                         tasks=list(config.tasks), paper=_paper.PAPER_TABLE_I if config.paper else None)
     print(text)
     print(f"wrote {', '.join(os.path.join(out, f) for f in OUTPUT_FILES.values())}")
     return 0
@@ -397,6 +312,5 @@ def write_outputs(out: str | os.PathLike, records: Sequence[Mapping], *, methods
     return text
 
 
-__all__ = ["Cell", "EpisodeSpec", "OCCLUSION_NAMES", "OUTPUT_FILES", "REQUIRED_FIELDS", "RUN_FILE", "RUN_SETTINGS",
-           "add_eval_arguments", "check_run_settings", "episode_seed", "episode_specs", "eval_main", "expand_grid",
-           "run_grid", "run_settings", "write_outputs"]
+__all__ = ["Cell", "EpisodeSpec", "OUTPUT_FILES", "REQUIRED_FIELDS", "RUN_FILE", "check_run_settings", "episode_seed",
+           "episode_specs", "eval_main", "expand_grid", "run_grid", "write_outputs"]

@@ -1,0 +1,108 @@
+"""``EvalConfig``: everything one ``obact eval`` run is asked to do, built once (by ``cli.py`` from the
+command line, or directly in Python) and passed down to ``tt.run_eval`` and ``grid.eval_main``."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from obact_jax.evaluate import paper as _paper
+
+OCCLUSION_NAMES: dict[str, bool] = {"off": False, "on": True}
+ROLE_METHODS = ("location", "match")  # as active.roles.ROLE_METHODS (not imported: that pulls in JAX)
+SENSOR_NOISE = ("off", "d405")  # sim.sensor.sensor_preset names
+
+
+def _names(name: str, value, choices) -> tuple:
+    value = (value,) if isinstance(value, str) else tuple(value)
+    bad = [v for v in value if v not in choices]
+    if not value or bad or len(set(value)) != len(value):
+        raise ValueError(f"{name} must be a non-empty tuple of distinct values of {tuple(choices)}, got {value!r}")
+    return value
+
+
+def _int(name: str, value, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise ValueError(f"{name} must be an int >= {lo}, got {value!r}")
+    return value
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """One ``obact eval`` run.
+
+    Which episodes: methods ("tt"; "bc" is refused by ``run_eval`` until it exists), cameras ("static",
+    "av"), occlusions (bools), tasks (``paper.TASKS`` names): the grid's cells; episodes per cell; seed (the
+    grid seed, per-episode seeds derive from it); paired (static and AV, TT and BC of one (task, occlusion,
+    episode) share the scene); first_episode / shard (i, n): the part of the grid this process runs.
+    How they run (``run_settings()``, stored in run.json): seed, paired, perfect_calibration (no calibration
+    error; default one sampled error per run), reassign_actor (the observer may execute, not in the paper),
+    roles ("location" or the paper's "match"), sensor_noise ("off" or "d405"), pipeline_config (an
+    ``active.pipeline.PipelineConfig`` for the AV cells; None: its defaults).
+    Where: out (folder of episodes.jsonl, table.md, success.png, summary.json, run.json); batch_size
+    (episodes of one cell whose physics runs as one rollout; 1: one at a time); progress (a tqdm bar);
+    paper (the paper's numbers in the table); report (run nothing: write the outputs from ``out``'s store).
+    """
+
+    out: str = "results/eval"
+    methods: tuple = ("tt",)
+    cameras: tuple = _paper.CAMERAS
+    occlusions: tuple = (False, True)
+    tasks: tuple = _paper.TASKS
+    episodes: int = 100
+    seed: int = 0
+    paired: bool = True
+    batch_size: int = 8
+    first_episode: int = 0
+    shard: tuple = (0, 1)
+    progress: bool = True
+    paper: bool = True
+    report: bool = False
+    perfect_calibration: bool = False
+    reassign_actor: bool = False
+    roles: str = "location"
+    sensor_noise: str = "off"
+    pipeline_config: Any = None  # active.pipeline.PipelineConfig | None
+
+    def __post_init__(self):
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once here)
+        if not isinstance(self.out, str) or not self.out:
+            raise ValueError(f"out must be a non-empty path string, got {self.out!r}")
+        set_("methods", _names("methods", self.methods, _paper.METHODS))
+        set_("cameras", _names("cameras", self.cameras, _paper.CAMERAS))
+        set_("tasks", _names("tasks", self.tasks, _paper.TASKS))
+        occ = tuple(self.occlusions)
+        if not occ or any(not isinstance(o, bool) for o in occ) or len(set(occ)) != len(occ):
+            raise ValueError(f"occlusions must be a non-empty tuple of distinct bools, got {self.occlusions!r}")
+        set_("occlusions", occ)
+        _int("episodes", self.episodes, 1)
+        _int("seed", self.seed, 0)
+        _int("batch_size", self.batch_size, 1)
+        _int("first_episode", self.first_episode, 0)
+        if self.first_episode >= self.episodes:
+            raise ValueError(f"first_episode must be < episodes={self.episodes}, got {self.first_episode}")
+        shard = tuple(self.shard)
+        if (len(shard) != 2 or any(isinstance(x, bool) or not isinstance(x, int) for x in shard)
+                or not 0 <= shard[0] < shard[1]):
+            raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {self.shard!r}")
+        set_("shard", shard)
+        for k in ("paired", "progress", "paper", "report", "perfect_calibration", "reassign_actor"):
+            if not isinstance(getattr(self, k), bool):
+                raise ValueError(f"{k} must be a bool, got {getattr(self, k)!r}")
+        if self.roles not in ROLE_METHODS:
+            raise ValueError(f"roles must be one of {ROLE_METHODS}, got {self.roles!r}")
+        if self.sensor_noise not in SENSOR_NOISE:
+            raise ValueError(f"sensor_noise must be one of {SENSOR_NOISE}, got {self.sensor_noise!r}")
+
+    def run_settings(self) -> dict:
+        """What changes what an episode does (not which episodes run), as run.json stores it (JSON values;
+        ``pipeline_config`` as its repr): a store's episodes are only resumed under the same values."""
+        return {"seed": self.seed, "paired": self.paired, "perfect_calibration": self.perfect_calibration,
+                "reassign_actor": self.reassign_actor, "roles": self.roles, "sensor_noise": self.sensor_noise,
+                "pipeline_config": repr(self.pipeline_config)}
+
+
+# run.json's keys with their defaults (a run.json from before a key existed ran with its default)
+RUN_SETTINGS: dict = EvalConfig().run_settings()
+
+__all__ = ["EvalConfig", "OCCLUSION_NAMES", "RUN_SETTINGS"]
