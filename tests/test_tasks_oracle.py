@@ -156,7 +156,6 @@ def test_occluded_scenes_keep_every_exploration_view_reachable(name):
     # Occluders must hide views, not remove them: before EYE_CLEARANCE a quarter to a third of these tasks'
     # exploration views were unreachable (the box stood where the gripper goes).
     from obact_jax.active.explore import explore
-    from obact_jax.geometry import Camera
     from obact_jax.sim import noise
 
     task = get_task(name)
@@ -166,7 +165,7 @@ def test_occluded_scenes_keep_every_exploration_view_reachable(name):
     for seed in range(3):
         st = task.randomise(seed, cfg)
         d = task.reset(ts, st)
-        ex = explore(task, ts, d, noise.perfect_calibration(), Camera.d405(64, 48), seed=seed)
+        ex = explore(task, ts, d, noise.perfect_calibration(), aloha.wrist_camera(64, 48), seed=seed)
         reached += list(ex.reached)
     assert np.mean(reached) >= 17 / 18, reached
 
@@ -174,7 +173,7 @@ def test_occluded_scenes_keep_every_exploration_view_reachable(name):
 @pytest.mark.parametrize("name", ["insert_coin", "pick_mug"])
 def test_the_observer_at_the_demo_view_does_not_touch_an_occluder(name):
     # the occluders hide the demonstration-like exploration views, but v*_demo itself must stay reachable
-    from obact_jax.active import robot
+    from obact_jax import robot
     from obact_jax.sim import motion, noise
 
     task = get_task(name)
