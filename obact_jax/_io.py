@@ -1,10 +1,13 @@
-"""Atomic file writes: a long run that is interrupted leaves whole files only (DESIGN.md section 4)."""
+"""File I/O shared by the packages: atomic writes (an interrupted run leaves whole files only, DESIGN.md
+section 4) and reading an ``.npz`` whole, with one error for a truncated or corrupt file."""
 
 from __future__ import annotations
 
 import os
 import tempfile
 from typing import Callable
+
+import numpy as np
 
 
 def atomic_write(path: str | os.PathLike, write: Callable) -> None:
@@ -28,3 +31,19 @@ def atomic_write(path: str | os.PathLike, write: Callable) -> None:
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     atomic_write(path, lambda f: f.write(data))
+
+
+def load_npz(path: str | os.PathLike, what: str) -> dict[str, np.ndarray]:
+    """Read every array of the ``.npz`` at ``path`` (no pickles) -> {key: np.ndarray}.
+
+    A missing file raises FileNotFoundError; a truncated or corrupt one (BadZipFile, EOFError, CRC errors)
+    raises ValueError naming ``what`` (e.g. "checkpoint") and the path.
+    """
+    path = os.fspath(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: np.asarray(z[k]) for k in z.files}
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # BadZipFile, EOFError, CRC errors: a truncated or corrupt file
+        raise ValueError(f"{what} {path!r} is truncated or corrupt ({type(e).__name__}: {e})") from e

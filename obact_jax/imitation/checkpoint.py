@@ -19,9 +19,10 @@ import os
 import jax
 import numpy as np
 
-from obact_jax._io import atomic_write, atomic_write_bytes  # noqa: F401 (re-exported for dataset.py)
+from obact_jax._io import atomic_write_bytes, load_npz
 from obact_jax.imitation._tree import unflatten_params
 from obact_jax.imitation.act import ACTConfig, act_init
+from obact_jax.imitation.dataset import NormStats
 
 FORMAT = 1
 
@@ -69,16 +70,8 @@ def load_checkpoint(path: str | os.PathLike):
     metadata, or its parameters do not match the structure and shapes that the stored
     config implies.
     """
-    from obact_jax.imitation.dataset import NormStats  # local: dataset imports checkpoint's writer
-
     path = os.fspath(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: np.asarray(z[k]) for k in z.files}
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # BadZipFile, EOFError, CRC errors: a truncated or corrupt file
-        raise ValueError(f"checkpoint {path!r} is truncated or corrupt ({type(e).__name__}: {e})") from e
+    data = load_npz(path, "checkpoint")
     if "__meta__" not in data:
         raise ValueError(f"checkpoint {path!r} has no __meta__ entry (not an obact_jax ACT checkpoint)")
     try:

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from obact_jax.imitation.checkpoint import atomic_write, atomic_write_bytes
+from obact_jax._io import atomic_write, atomic_write_bytes, load_npz
 
 MIN_STD = 1e-2  # ACT clips the normalisation std at 1e-2
 
@@ -217,13 +217,7 @@ def save_episode_npz(path: str | os.PathLike, episode: Episode) -> None:
 
 
 def load_episode_npz(path: str | os.PathLike) -> Episode:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: np.asarray(z[k]) for k in z.files}
-    except FileNotFoundError:
-        raise
-    except Exception as e:
-        raise ValueError(f"episode file {os.fspath(path)!r} is truncated or corrupt: {e}") from e
+    d = load_npz(path, "episode file")
     for k in ("images", "proprio", "action"):
         if k not in d:
             raise ValueError(f"episode file {os.fspath(path)!r} lacks {k!r}")
