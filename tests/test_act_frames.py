@@ -7,6 +7,7 @@ import pytest
 
 from obact_jax.geometry.se3 import SE3, SO3
 from obact_jax.imitation import frames as F
+from obact_jax.imitation.transfer import camera_in_actor_base, trajectory_from_camera, trajectory_to_camera
 
 
 def _random_se3(rng, shape=()):
@@ -23,13 +24,13 @@ def test_eq6_matches_matrix_chain_and_round_trips(x64):
     rng = np.random.default_rng(0)
     ch = _chain(rng)
     T_A_EA = _random_se3(rng, (17,))
-    T_C_EA = F.actor_to_camera(T_A_EA, **ch)
+    T_C_EA = trajectory_to_camera(T_A_EA, **ch)
     m = {k: np.asarray(v.as_matrix()) for k, v in ch.items()}
     ref = np.linalg.inv(m["T_EO_C"]) @ np.linalg.inv(m["T_O_EO"]) @ m["T_O_A"] @ np.asarray(T_A_EA.as_matrix())
     np.testing.assert_allclose(T_C_EA.as_matrix(), ref, atol=1e-12)
-    back = F.camera_to_actor(T_C_EA, **ch)
+    back = trajectory_from_camera(T_C_EA, **ch)
     np.testing.assert_allclose(back.as_matrix(), T_A_EA.as_matrix(), atol=1e-12)
-    T_A_C = F.camera_in_actor_base(ch["T_O_A"], ch["T_O_EO"], ch["T_EO_C"])
+    T_A_C = camera_in_actor_base(ch["T_O_EO"], ch["T_EO_C"], ch["T_O_A"])
     np.testing.assert_allclose((T_A_C.inverse() @ T_A_EA).as_matrix(), ref, atol=1e-12)
 
 
@@ -65,12 +66,12 @@ def test_pose_action_layout(x64):
 def test_frame_modes_encode_decode(x64):
     rng = np.random.default_rng(3)
     ch = _chain(rng)
-    T_A_C = F.camera_in_actor_base(ch["T_O_A"], ch["T_O_EO"], ch["T_EO_C"])
+    T_A_C = camera_in_actor_base(ch["T_O_EO"], ch["T_EO_C"], ch["T_O_A"])
     T_A_EA = _random_se3(rng, (9,))
     grip = jnp.asarray(rng.uniform(0, 1, 9))
     vec, cam = F.encode_poses("camera", T_A_EA, grip, T_A_C)
     assert cam is None
-    np.testing.assert_allclose(vec, F.pose_action(F.actor_to_camera(T_A_EA, **ch), grip), atol=1e-12)
+    np.testing.assert_allclose(vec, F.pose_action(trajectory_to_camera(T_A_EA, **ch), grip), atol=1e-12)
     T_back, g_back = F.decode_actions("camera", vec, T_A_C)
     np.testing.assert_allclose(T_back.as_matrix(), T_A_EA.as_matrix(), atol=1e-12)
     np.testing.assert_allclose(g_back, grip)
@@ -93,5 +94,5 @@ def test_float32_round_trip_is_tight():
     rng = np.random.default_rng(4)
     ch = {k: SE3(v.wxyz_xyz.astype(jnp.float32)) for k, v in _chain(rng).items()}
     T_A_EA = SE3(_random_se3(rng, (32,)).wxyz_xyz.astype(jnp.float32))
-    back = jax.jit(lambda t: F.camera_to_actor(F.actor_to_camera(t, **ch), **ch))(T_A_EA)
+    back = jax.jit(lambda t: trajectory_from_camera(trajectory_to_camera(t, **ch), **ch))(T_A_EA)
     np.testing.assert_allclose(back.as_matrix(), T_A_EA.as_matrix(), atol=2e-6)

@@ -7,21 +7,18 @@ import pytest
 
 from obact_jax.geometry import SE3, SO3, Camera, project, rotation_angle
 from obact_jax.imitation.transfer import (
-    RelativePose,
     apply_displacement,
+    camera_in_actor_base,
     camera_in_base,
     displacement_to_actor_base,
-    lift_matches,
     object_displacement_in_base,
-    relative_object_pose,
-    sample_depth,
     trajectory_from_camera,
     trajectory_to_camera,
     transfer_in_camera,
     transfer_trajectory,
     transfer_trajectory_ambidextrous,
 )
-from obact_jax.vision import Matches
+from obact_jax.vision import Matches, RelativePose, lift_matches, relative_object_pose, sample_depth
 
 CAM = Camera.d405(320, 240)
 FAST = dict(num_hypotheses=128, max_matches=256)  # one compiled program shared by most tests
@@ -307,7 +304,10 @@ def test_frame_chain_agrees_with_eq6_in_frames_module():
     T_O_A = g["T_W_L"].inverse() @ g["T_W_R"]
     traj = random_se3(np.random.default_rng(9), (5,))
     a = trajectory_to_camera(traj, g["T_L_E_d"], g["T_EL_C"], T_O_A)
-    b = frames.actor_to_camera(traj, g["T_L_E_d"], g["T_EL_C"], T_O_A)
+    # the policy vectors of the camera-frame mode are eq. (6) through T_A_C
+    T_A_C = camera_in_actor_base(g["T_L_E_d"], g["T_EL_C"], T_O_A)
+    vec, _ = frames.encode_poses("camera", traj, jnp.zeros(5), T_A_C)
+    b, _ = frames.split_pose_action(vec)
     assert max(pose_err(a, b)) < 1e-5
     back = trajectory_from_camera(a, g["T_L_E_d"], g["T_EL_C"], T_O_A)
     assert max(pose_err(back, traj)) < 1e-5

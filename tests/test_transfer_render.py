@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from obact_jax.geometry import SE3, SO3, Camera, look_at, rotation_angle
-from obact_jax.imitation.transfer import relative_object_pose
+from obact_jax.vision import relative_object_pose
 from obact_jax.vision import SiftMatcher, match_score
 
 CAM = Camera.d405(320, 240)

@@ -41,7 +41,7 @@ from obact_jax.active import robot
 from obact_jax.active.explore import explore
 from obact_jax.active.roles import exploration_roles
 from obact_jax.geometry import SE3, Camera
-from obact_jax.imitation.transfer import relative_object_pose, trajectory_to_camera, transfer_trajectory_ambidextrous
+from obact_jax.imitation.transfer import trajectory_to_camera, transfer_trajectory_ambidextrous
 from obact_jax.sim import aloha, motion, noise
 from obact_jax.sim.kinematics import fk_ee, fk_ee_base
 from obact_jax.sim.render import SceneRenderer
@@ -50,7 +50,7 @@ from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, Trajectory, get_tas
 from obact_jax.sim.tasks.base import keyframes_feasible, solve_keyframes
 from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many
 from obact_jax.evaluate.views import pose_error
-from obact_jax.vision import SiftMatcher
+from obact_jax.vision import SiftMatcher, relative_object_pose
 
 DEMO_SEED = 1000  # the first seed tried for each task's one demonstration
 DEMO_MAX_TRIES = 10  # further seeds tried when the demo view is unreachable or the oracle fails

@@ -1,6 +1,13 @@
-"""Imitation learning (paper section III-D): ACT behaviour cloning with camera-frame actions.
+"""The actor (paper section III-D), both methods:
 
-    from obact_jax.imitation import ACTConfig, act_init, policy_step, train_act, TrainConfig
+* **trajectory transfer (TT)**: carry one demonstration's end-effector trajectory to the test scene through
+  the frame chain of eqs. (2)-(6) (:mod:`.transfer`), given the relative object pose from
+  ``obact_jax.vision.relative_object_pose``;
+* **behaviour cloning (BC)**: ACT trained on eq. (6) camera-frame actions (:mod:`.act`, :mod:`.train`,
+  :mod:`.dataset`, :mod:`.frames`; the robot-frame ablation of Table II is ``ACTConfig.action_frame``).
+
+    from obact_jax.imitation import trajectory_to_camera, transfer_trajectory_ambidextrous   # TT
+    from obact_jax.imitation import ACTConfig, ChunkDataset, TrainConfig, train_act, policy_step   # BC
 """
 
 from obact_jax.imitation.act import (
@@ -35,15 +42,20 @@ from obact_jax.imitation.dataset import (
     save_episode_npz,
     split_episodes,
 )
-from obact_jax.imitation.frames import (
-    POSE_ACTION_DIM,
-    actor_to_camera,
-    camera_in_actor_base,
-    camera_to_actor,
-    decode_actions,
-    encode_poses,
-)
+from obact_jax.imitation.frames import POSE_ACTION_DIM, decode_actions, encode_poses
 from obact_jax.imitation.train import TrainConfig, TrainResult, make_train_step, train_act
+from obact_jax.imitation.transfer import (
+    apply_displacement,
+    camera_in_actor_base,
+    camera_in_base,
+    displacement_to_actor_base,
+    object_displacement_in_base,
+    trajectory_from_camera,
+    trajectory_to_camera,
+    transfer_in_camera,
+    transfer_trajectory,
+    transfer_trajectory_ambidextrous,
+)
 
 __all__ = [
     "ACTConfig", "ACTOutput", "ChunkState", "EnsembleState", "act_apply", "act_init", "act_loss",
@@ -51,6 +63,10 @@ __all__ = [
     "param_count", "policy_step", "temporal_ensemble", "tiny_config", "load_resnet18_npz",
     "load_checkpoint", "save_checkpoint", "ChunkDataset", "Episode", "NormStats", "compute_norm_stats",
     "load_episode_hdf5", "load_episode_npz", "save_episode_hdf5", "save_episode_npz", "split_episodes",
-    "POSE_ACTION_DIM", "actor_to_camera", "camera_in_actor_base", "camera_to_actor", "decode_actions",
-    "encode_poses", "TrainConfig", "TrainResult", "make_train_step", "train_act",
+    "POSE_ACTION_DIM", "decode_actions", "encode_poses", "TrainConfig", "TrainResult", "make_train_step",
+    "train_act",
+    # trajectory transfer
+    "apply_displacement", "camera_in_actor_base", "camera_in_base", "displacement_to_actor_base",
+    "object_displacement_in_base", "trajectory_from_camera", "trajectory_to_camera", "transfer_in_camera",
+    "transfer_trajectory", "transfer_trajectory_ambidextrous",
 ]

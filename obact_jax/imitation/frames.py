@@ -1,15 +1,13 @@
-"""Camera-frame actions for AV behaviour cloning (paper eq. 6) and the robot-frame ablation.
+"""Camera-frame actions for AV behaviour cloning (paper eq. 6) as policy vectors, and the robot-frame ablation.
 
 Eq. (6) expresses the actor end-effector pose in the observer camera frame C:
 
     ^C T_{E_A} = ^C T_{E_O}  ^{E_O} T_O  ^O T_A  ^A T_{E_A}
 
-with ``T_EO_C`` the observer hand-eye calibration (camera in observer end-effector),
-``T_O_EO`` the observer end-effector pose in the observer base O, ``T_O_A`` the fixed
-transform of the actor base A in O, and ``T_A_EA`` the actor end-effector pose in A.
-The camera pose in the actor base is ``T_A_C = (T_O_A)^-1 T_O_EO T_EO_C`` and
-eq. (6) is ``T_C_EA = (T_A_C)^-1 T_A_EA``.  Predicted camera-frame actions map back
-with ``T_A_EA = T_A_C T_C_EA``.
+The frame chain itself lives in :mod:`obact_jax.imitation.transfer` (``trajectory_to_camera``,
+``trajectory_from_camera``, ``camera_in_actor_base``); this module takes its result, the camera pose
+in the actor base ``T_A_C = camera_in_actor_base(T_O_EO, T_EO_C, T_O_A)``, and writes eq. (6) as
+``T_C_EA = (T_A_C)^-1 T_A_EA``.  Predicted camera-frame actions map back with ``T_A_EA = T_A_C T_C_EA``.
 
 **Pose-action layout** (per arm, ``POSE_ACTION_DIM = 10`` numbers):
 ``[x, y, z, r11, r21, r31, r12, r22, r32, gripper]`` - translation in metres, the
@@ -34,21 +32,6 @@ Array = jax.Array
 
 POSE_ACTION_DIM = 10
 POSE_DIM = 9
-
-
-def camera_in_actor_base(T_O_A: SE3, T_O_EO: SE3, T_EO_C: SE3) -> SE3:
-    """T_A_C = (T_O_A)^-1 T_O_EO T_EO_C: the observer camera pose in the actor base. Batch shapes broadcast."""
-    return T_O_A.inverse() @ T_O_EO @ T_EO_C
-
-
-def actor_to_camera(T_A_EA: SE3, T_O_EO: SE3, T_EO_C: SE3, T_O_A: SE3) -> SE3:
-    """Eq. (6): T_C_EA = T_C_EO T_EO_O T_O_A T_A_EA. All SE3 with broadcastable batch shapes."""
-    return T_EO_C.inverse() @ T_O_EO.inverse() @ T_O_A @ T_A_EA
-
-
-def camera_to_actor(T_C_EA: SE3, T_O_EO: SE3, T_EO_C: SE3, T_O_A: SE3) -> SE3:
-    """Inverse of eq. (6): T_A_EA = T_A_O T_O_EO T_EO_C T_C_EA (predicted actions -> actor base)."""
-    return T_O_A.inverse() @ T_O_EO @ T_EO_C @ T_C_EA
 
 
 # --------------------------------------------------------------------------- vector layout

@@ -2,7 +2,7 @@ r"""Trajectory transfer (§III-D "AV Trajectory Transfer"): relative object pose
 
 Two parts, both pure functions that compose with jit/vmap:
 
-1. ``relative_object_pose``: matches between the demonstration image and the test image
+1. ``obact_jax.vision.relative_object_pose`` (it lives in vision: view planning uses it too): matches between the demonstration image and the test image
    (``uv_a`` = demo, ``uv_b`` = test) are lifted to 3-D with each image's depth and
    intrinsics and aligned with ``procrustes_ransac``.  The result is
    :math:`\Delta{}^C T_{obj}`: the rigid motion that maps object points expressed in the
@@ -49,12 +49,10 @@ calibration), never simulator truth.
 from __future__ import annotations
 
 from obact_jax.geometry.se3 import SE3
-# Part 1 lives in vision (view planning uses it too); re-exported here, where TT users look for it.
-from obact_jax.vision.registration import RelativePose, lift_matches, relative_object_pose, sample_depth
 
-__all__ = ["RelativePose", "lift_matches", "relative_object_pose", "sample_depth", "camera_in_base",
-           "object_displacement_in_base", "displacement_to_actor_base", "apply_displacement", "transfer_trajectory",
-           "trajectory_to_camera", "trajectory_from_camera", "transfer_in_camera", "transfer_trajectory_ambidextrous"]
+__all__ = ["camera_in_base", "camera_in_actor_base", "object_displacement_in_base", "displacement_to_actor_base",
+           "apply_displacement", "transfer_trajectory", "trajectory_to_camera", "trajectory_from_camera",
+           "transfer_in_camera", "transfer_trajectory_ambidextrous"]
 
 
 # --------------------------------------------------------------------------- frame chain
@@ -67,6 +65,12 @@ def _as_se3(name: str, x) -> SE3:
 def camera_in_base(T_O_EO: SE3, T_EO_C: SE3) -> SE3:
     """Camera pose in the observer base, ``T_O_C = T_O_EO @ T_EO_C``. Batch shapes broadcast."""
     return _as_se3("T_O_EO", T_O_EO) @ _as_se3("T_EO_C", T_EO_C)
+
+
+def camera_in_actor_base(T_O_EO: SE3, T_EO_C: SE3, T_O_A: SE3) -> SE3:
+    """Camera pose in the actor base, ``T_A_C = T_A_O T_O_EO T_EO_C`` (the ``T_A_C`` that
+    ``imitation.frames.encode_poses`` takes; eq. (6) is ``T_C_EA = T_A_C^-1 T_A_EA``). Batch shapes broadcast."""
+    return _as_se3("T_O_A", T_O_A).inverse() @ camera_in_base(T_O_EO, T_EO_C)
 
 
 def object_displacement_in_base(T_O_EO_demo: SE3, T_O_EO_test: SE3, T_EO_C: SE3, delta_C_T_obj: SE3) -> SE3:
