@@ -104,8 +104,7 @@ def test_cv2_bar_heights_follow_rates():
     assert h1 / h2 == pytest.approx(4.0, rel=0.05)
 
 
-def test_matplotlib_backend_if_available(tmp_path):
-    pytest.importorskip("matplotlib")
+def test_matplotlib_backend(tmp_path):  # matplotlib is in the test extra
     p = tmp_path / "chart.png"
     assert write_bar_chart(p, make_records(SPEC), size=(800, 400), backend="matplotlib") == "matplotlib"
     assert cv2.imread(str(p)).shape == (400, 800, 3)

@@ -110,7 +110,8 @@ def test_npz_round_trip_and_truncation(tmp_path):
 
 
 def test_act_hdf5_layout_round_trip(tmp_path):
-    h5py = pytest.importorskip("h5py")
+    import h5py  # in the test extra
+
     e = _episode(5, 1, n_cam=2)
     p = tmp_path / "episode_0.hdf5"
     D.save_episode_hdf5(p, e)
