@@ -2,9 +2,10 @@ r"""Trajectory transfer (§III-D "AV Trajectory Transfer"): relative object pose
 
 Two parts, both pure functions that compose with jit/vmap:
 
-1. ``obact_jax.vision.relative_object_pose`` (in vision: view planning uses it too): matches between
-   the demonstration image and the test image (``uv_a`` = demo, ``uv_b`` = test) are lifted to 3-D with each image's depth and
-   intrinsics and aligned with ``procrustes_ransac``.  The result is
+1. ``obact_jax.vision.relative_object_pose`` (in vision: view planning uses it too): matches
+   between the demonstration image and the test image (``uv_a`` = demo, ``uv_b`` = test) are
+   lifted to 3-D with each image's depth and intrinsics and aligned with ``procrustes_ransac``.
+   The result is
    :math:`\Delta{}^C T_{obj}`: the rigid motion that maps object points expressed in the
    *demo* camera frame to the same object points expressed in the *test* camera frame,
    ``p_Ctest = delta_C_T_obj @ p_Cdemo``, i.e.
