@@ -27,15 +27,16 @@ def main():
 
     batched = jax.jit(lambda T: render(scene, cam, T, tile_capacity=1024).rgb)
     mapped = jax.jit(jax.vmap(lambda T: render(scene, cam, T, tile_capacity=1024).rgb))
+    images = {}
     for name, f in (("one batched call", batched), ("jax.vmap(render)", mapped)):
         f(T_cam_world).block_until_ready()  # compile
         t0 = time.perf_counter()
-        images = f(T_cam_world).block_until_ready()
-        print(f"{name}: {images.shape} in {1e3 * (time.perf_counter() - t0):.0f} ms")
-    diff = float(jnp.max(jnp.abs(batched(T_cam_world) - mapped(T_cam_world))))
+        images[name] = f(T_cam_world).block_until_ready()
+        print(f"{name}: {images[name].shape} in {1e3 * (time.perf_counter() - t0):.0f} ms")
+    # on a CPU vmap computes both sides of the rasteriser's per-tile early exit: the batched call is the fast path
+    diff = float(jnp.max(jnp.abs(images["one batched call"] - images["jax.vmap(render)"])))
     print(f"max difference between the two: {diff:.2e}")
     assert np.isfinite(diff) and diff < 1e-4
-
 
 if __name__ == "__main__":
     main()
