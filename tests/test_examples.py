@@ -33,7 +33,7 @@ EXPECTED = {
                               r"held-out PSNR of the 3DGS fit: " + NUM + " dB", r"eq. 7 loss " + NUM + " -> " + NUM,
                               r"stage seconds: \{"],
 }
-SLOW = {"fit_rgbd_views.py", "train_act_tiny.py", "trajectory_transfer.py", "plan_view_pick_mug.py"}
+SLOW = {"refine_view.py", "fit_rgbd_views.py", "train_act_tiny.py", "trajectory_transfer.py", "plan_view_pick_mug.py"}
 
 
 def _run(args, tmp_path, timeout=1800):
