@@ -44,13 +44,13 @@ from obact_jax.evaluate.tt_record import (
 )
 from obact_jax.geometry import Camera, host
 from obact_jax.geometry.host import pose_error
-from obact_jax.imitation.transfer import relative_object_pose, transfer_trajectory_ambidextrous
+from obact_jax.imitation.transfer import transfer_trajectory_ambidextrous
 from obact_jax.sim import aloha, noise
 from obact_jax.sim.sensor import SensorNoiseConfig, active, sensor_preset
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, TaskState, Trajectory, get_task
 from obact_jax.sim.tasks.base import keyframes_feasible
 from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many
-from obact_jax.vision import SiftMatcher
+from obact_jax.vision import SiftMatcher, relative_object_pose
 
 INLIER_THRESHOLD = 0.005  # m, the paper's Procrustes-RANSAC setting (issue 7)
 CAMERA_MODES = ("static", "av")
