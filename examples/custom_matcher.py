@@ -12,7 +12,7 @@ import numpy as np
 
 from obact_jax.active import CandidateConfig, assign_roles, hemisphere_candidates, score_candidates
 from obact_jax.geometry import Camera, look_at
-from obact_jax.splat import Gaussians, render
+from obact_jax.splat import Gaussians, RenderConfig, render
 from obact_jax.vision import Matcher, Matches
 
 
@@ -45,7 +45,7 @@ def main():
     demo_rgb, demo_mask = np.asarray(demo.rgb), np.asarray(demo.features[..., 0]) > 0.5
 
     cands = hemisphere_candidates(np.zeros(3), CandidateConfig(radii=(0.36,), elevations_deg=(33.7,)))
-    sc = score_candidates(gaussians, cam, cands, demo_rgb, demo_mask, matcher=matcher, tile_capacity=1024)
+    sc = score_candidates(gaussians, cam, cands, demo_rgb, demo_mask, matcher=matcher, render=RenderConfig(tile_capacity=1024))
     print(f"best of {cands.count} candidates: azimuth {np.degrees(np.asarray(cands.azimuth)[sc.best_index]):.0f} "
           f"deg (the demo's is 0), score {sc.scores[sc.best_index]:.2f}")
 

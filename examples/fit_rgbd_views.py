@@ -9,10 +9,11 @@ rendered at a held-out view the fit never saw. This is gsplat's image fitting, w
 import jax
 import numpy as np
 
-from obact_jax.geometry import Camera, host
+from obact_jax.geometry import host
+from obact_jax.sim import aloha
 from obact_jax.sim.render import SceneRenderer
 from obact_jax.sim.tasks import TaskConfig, get_task
-from obact_jax.splat.fit import FitConfig, fit_gaussians, heldout_psnr
+from obact_jax.splat import FitConfig, RenderConfig, fit_gaussians, heldout_psnr
 
 
 def main():
@@ -21,7 +22,7 @@ def main():
     ts, state = task.build(cfg), task.randomise(0, cfg)
     data = task.reset(ts, state)
     centre = state.T_world_obj[:3, 3]
-    cam = Camera.d405(96, 72)
+    cam = aloha.wrist_camera(96, 72)
     renderer = SceneRenderer(ts.scene)
 
     poses, rgbs, depths = [], [], []
@@ -31,13 +32,13 @@ def main():
         view = renderer.render(data, T, intrinsics=cam, seg=False)
         poses.append(host.to_matrix(T)), rgbs.append(view.rgb), depths.append(view.depth)
 
-    config = FitConfig(num_gaussians=1500, steps=25, tile_capacity=512, lr_log_scales=0.03, lr_sh=0.03,
+    config = FitConfig(num_gaussians=1500, steps=25, render=RenderConfig(tile_capacity=512), lr_log_scales=0.03, lr_sh=0.03,
                        lr_opacity=0.1, scale_factor=0.7)
     result = fit_gaussians(jax.random.key(0), np.stack(rgbs[:3]), np.stack(depths[:3]),
                            host.to_se3(np.stack(poses[:3])), cam, config=config)
     print(f"fit: loss {float(result.losses[0]):.3f} -> {float(result.losses[-1]):.3f} over {config.steps} steps, "
           f"valid={bool(result.valid)}, tile overflow {int(result.num_overflow)}")
-    psnr = heldout_psnr(result, cam, rgbs[3], host.to_se3(poses[3]), tile_capacity=512)
+    psnr = heldout_psnr(result, cam, rgbs[3], host.to_se3(poses[3]), render=config.render)
     print(f"held-out PSNR: {float(psnr):.1f} dB")
 
 

@@ -10,9 +10,8 @@ refine the best by eq. 7 and drive the observer there: ``plan_view`` does stages
 import jax
 
 from obact_jax.active import PipelineConfig, plan_view
-from obact_jax.demo import record_demo_view
-from obact_jax.geometry import Camera
-from obact_jax.sim import noise
+from obact_jax.robot import record_demo_view
+from obact_jax.sim import aloha, noise
 from obact_jax.sim.render import SceneRenderer
 from obact_jax.sim.tasks import TaskConfig, get_task
 
@@ -22,7 +21,7 @@ def main():
     ts, state = task.build(cfg), task.randomise(0, cfg)
     calib = noise.sample_calibration(jax.random.PRNGKey(0))  # what the robot believes about its cameras and bases
     renderer = SceneRenderer(ts.scene)
-    demo = record_demo_view(task, ts, state, calib, renderer, Camera.d405(320, 240))  # the demo image at v*_demo
+    demo = record_demo_view(task, ts, state, calib, renderer, aloha.wrist_camera()).obs  # the demo image at v*_demo
     plan = plan_view(task, ts, task.reset(ts, state), calib, demo, config=PipelineConfig.fast(), renderer=renderer,
                      seed=0)
     print(f"observer {plan.observer}, actor {plan.actor}; plan {'valid' if plan.valid else 'invalid: ' + plan.reason}")

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from obact_jax.active import RefineConfig, refine_views
 from obact_jax.geometry import SE3, Camera, host, look_at
-from obact_jax.splat import Gaussians, render
+from obact_jax.splat import Gaussians, RenderConfig, render
 
 
 def scene(n_obj=1500, n_table=1500):
@@ -33,7 +33,7 @@ def main():
     demo = render(gaussians, cam, T_demo.inverse(), tile_capacity=1024)
     start = T_demo @ SE3.exp(jnp.array([0.02, -0.015, 0.015, 0.08, -0.08, 0.06]))  # about 3 cm, 8 deg off
 
-    config = RefineConfig(steps=40, tile_capacity=1024)
+    config = RefineConfig(steps=40, render=RenderConfig(tile_capacity=1024))
     res = refine_views(gaussians, cam, start, demo.rgb, demo.features[..., 0], config=config)
     for name, T in (("start", start), ("refined", res.pose)):
         dt, dr = host.pose_error(host.to_matrix(T), host.to_matrix(T_demo))

@@ -11,7 +11,7 @@ frame chain to the test scene and executes it. The record says how far each stag
 import jax
 
 from obact_jax.evaluate.grid import Cell, EpisodeSpec, episode_seed
-from obact_jax.evaluate.tt import record_tt_demo, tt_episode
+from obact_jax.evaluate import record_tt_demo, tt_episode
 from obact_jax.sim import noise
 
 
@@ -19,7 +19,7 @@ def main():
     calib = noise.sample_calibration(jax.random.PRNGKey(0))  # the robot's believed calibration (noisy)
     demo = record_tt_demo("pick_mug", calib)
     cell = Cell("tt", "static", False, "pick_mug")  # method, camera, occlusion, task
-    rec = tt_episode(EpisodeSpec(cell, 0, episode_seed(0, cell, 0)), calib=calib, demo=demo)
+    rec = tt_episode(EpisodeSpec(cell, 0, episode_seed(0, cell, 0)), calib=calib, demo=demo).to_json()
     print(f"matches {rec['num_matches']}, RANSAC inliers {rec['num_inliers']}, pose valid {rec['pose_valid']}")
     print(f"Delta^C error: {1e3 * rec['delta_err_m']:.1f} mm, {rec['delta_err_deg']:.2f} deg; "
           f"key-part error {1e3 * rec['key_point_err_m']:.1f} mm")
