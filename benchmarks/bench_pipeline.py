@@ -15,7 +15,7 @@ medians are over the rest.  Measured besides time, from the simulator's truth:
 - roles: whether the observer is the arm whose exploration cameras are nearer to v*_demo;
 - scenes are seeds whose v*_demo the observer can reach (the demonstration is captured there); the
   seeds passed over are listed (``skipped_seeds_demo_unreachable``);
-- held-out PSNR at the actor's view nearest the observer (``active.pipeline.heldout_metrics``, the arms'
+- held-out PSNR at the actor's view nearest the observer (``active.heldout.heldout_metrics``, the arms'
   pixels left out): at its reported pose, and after test-time pose alignment with the Gaussians frozen (the
   plan's ``heldout_psnr``; not part of the timed stages); each also on the surface the fit's views saw
   (``heldout_psnrs``);
@@ -41,8 +41,9 @@ import numpy as np  # noqa: E402
 from harness import RESULTS_DIR, Bench, Timing, write_json  # noqa: E402
 
 from obact_jax.geometry import host
-from obact_jax.active.pipeline import (  # noqa: E402
-    PAPER_TABLE_III, STAGES, PipelineConfig, heldout_window, object_window, plan_view)
+from obact_jax.active.heldout import heldout_window  # noqa: E402
+from obact_jax.active.images import Window  # noqa: E402
+from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, plan_view  # noqa: E402
 from obact_jax import robot  # noqa: E402
 from obact_jax.demo import CAPTURE  # noqa: E402
 from obact_jax.sim import aloha, motion, noise  # noqa: E402
@@ -71,29 +72,30 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
            "goal_source": plan.goal_source}
     if plan.candidates is not None:
         rec["feasible_candidates"] = plan.candidates.num_feasible
-    if plan.scores is not None:
+    init = plan.initialisation
+    if init is not None:
         n = plan.candidates.count
-        rec["candidate_renders_per_s"] = n / max(plan.scores.render_seconds, 1e-9)
-    if plan.fit is not None and plan.heldout_view >= 0:
+        rec["candidate_renders_per_s"] = n / max(init.scores.render_seconds, 1e-9)
+    if plan.fit is not None and plan.heldout is not None:
         rec.update(heldout_psnrs(plan, config))
-    if plan.fit is not None and len(set(plan.fit_views)) >= 2:
+    if plan.fit is not None and len(set(plan.reconstruction.views)) >= 2:
         # observer views relative to the first (the gauge-free error a registration among them can fix)
         rep, fitted = fit_pose_errors(plan)
         rec["fit_views_relative_error_reported"] = rep.tolist()
         rec["fit_views_relative_error_fitted"] = fitted.tolist()
     T_obj = task.object_pose(ts, data)
-    if plan.scores is not None and plan.scores.valid:
-        T_cand = host.to_matrix(plan.candidates.T_world_cam)[plan.scores.top_k(1)[0]]
+    if init is not None and init.scores.valid:
+        T_cand = host.to_matrix(plan.candidates.T_world_cam)[init.scores.top_k(1)[0]]
         rec["best_candidate_error_m"], rec["best_candidate_error_deg"] = demo_view_error(task, T_obj, T_cand)
-    if plan.T_world_cam_init is not None:
+    if init is not None and init.T_world_cam_init is not None:
         # believed robot frame vs the true object: includes the calibration error (about 1 cm)
-        rec["init_error_m"], rec["init_error_deg"] = demo_view_error(task, T_obj, plan.T_world_cam_init)
-        rec["init_source"] = plan.init_source
-    if plan.registration is not None:
-        rec["registration_inliers"] = plan.registration.num_inliers.tolist()
-        rec["registration_valid"] = plan.registration.valid.tolist()
-    if plan.T_world_cam_refined is not None:
-        rec["refined_error_m"], rec["refined_error_deg"] = demo_view_error(task, T_obj, plan.T_world_cam_refined)
+        rec["init_error_m"], rec["init_error_deg"] = demo_view_error(task, T_obj, init.T_world_cam_init)
+        rec["init_source"] = init.init_source
+    if init is not None and init.registration is not None:
+        rec["registration_inliers"] = init.registration.num_inliers.tolist()
+        rec["registration_valid"] = init.registration.valid.tolist()
+    if plan.refinement is not None:
+        rec["refined_error_m"], rec["refined_error_deg"] = demo_view_error(task, T_obj, plan.refinement.T_world_cam)
     if plan.refine is not None:
         rec["refine_loss_init"] = float(plan.refine.initial_losses[plan.refine.start])
         rec["refine_loss_final"] = float(plan.refine.loss)
@@ -129,18 +131,18 @@ def heldout_psnrs(plan, config: PipelineConfig) -> dict:
       how well the observed surface renders from the new view, apart from surface no view saw;
     - ``heldout_observed_fraction``: the share of the held-out window that is observed surface.
     Like the plan's, every region leaves out the arms' pixels where ``config.mask_arms``."""
-    v = plan.exploration.views[plan.heldout_view]
-    cam, img, dep, static = heldout_window(v, config)
+    v = plan.exploration.views[plan.heldout.view]
+    held = heldout_window(v, config)
+    cam, img, dep, static = held.camera, held.rgb, held.depth, held.static
     seeing = []
-    for i in dict.fromkeys(plan.fit_views):
+    for i in dict.fromkeys(plan.reconstruction.views):
         o = plan.exploration.views[i]
-        ox, oy = object_window(o.obj_mask, config.window)
-        window_depth = o.depth[oy:oy + config.window[1], ox:ox + config.window[0]]
-        seeing.append((window_depth, o.camera.crop(ox, oy, *config.window), o.T_world_cam_true))
+        win = Window.around_mask(o.obj_mask, config.window)
+        seeing.append((win.cut(o.depth), win.camera(o.camera), o.T_world_cam_true))
     observed = observed_surface_mask(dep, cam, v.T_world_cam_true, seeing)
     out = {"heldout_observed_fraction": float(observed.mean())}
     for name, T in (("reported", host.to_se3(v.T_world_cam_reported)),
-                    ("aligned", host.to_se3(plan.T_world_cam_heldout_aligned))):
+                    ("aligned", host.to_se3(plan.heldout.T_world_cam_aligned))):
         covered = static & (np.asarray(render_in_robot_frame(plan.fit, cam, T, render=config.render).alpha) > 0.5)
         both = jax.numpy.asarray(covered & observed)
         out[f"heldout_psnr_{name}_observed_db"] = (

@@ -14,7 +14,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from obact_jax import robot  # noqa: E402
 from obact_jax.active.explore import Exploration  # noqa: E402
-from obact_jax.active.pipeline import PipelineConfig, centre_window, object_window, plan_view  # noqa: E402
+from obact_jax.active.images import Window  # noqa: E402
+from obact_jax.active.pipeline import PipelineConfig, plan_view  # noqa: E402
 from obact_jax.active.roles import RoleAssignment  # noqa: E402
 from obact_jax.geometry import project  # noqa: E402
 from obact_jax.sim import aloha  # noqa: E402
@@ -39,15 +40,30 @@ def test_crop_camera_projects_like_the_full_image():
 
 
 def test_windows_centre_on_the_object_and_stay_inside():
-    assert centre_window(CAM, (112, 84)) == (104, 78)
+    assert Window.centred(CAM, (112, 84)) == Window(104, 78, 112, 84)
     m = np.zeros((240, 320), bool)
     m[100:120, 200:230] = True
-    x0, y0 = object_window(m, (96, 72))
-    assert abs((x0 + 48) - 214.5) <= 1 and abs((y0 + 36) - 109.5) <= 1
+    win = Window.around_mask(m, (96, 72))
+    assert abs((win.x0 + 48) - 214.5) <= 1 and abs((win.y0 + 36) - 109.5) <= 1
+    assert win.cut(m).shape == (72, 96) and win.cut(m).sum() == m.sum()  # the whole object is inside
+    assert win.camera(CAM) == CAM.crop(win.x0, win.y0, 96, 72)
     m[:] = False
     m[0:5, 315:320] = True  # a corner: the window is clamped inside the image
-    assert object_window(m, (96, 72)) == (320 - 96, 0)
-    assert object_window(np.zeros((240, 320), bool), (96, 72)) == (112, 84)  # empty: image centre
+    assert Window.around_mask(m, (96, 72)) == Window(320 - 96, 0, 96, 72)
+    assert Window.around_mask(np.zeros((240, 320), bool), (96, 72)) == Window(112, 84, 96, 72)  # empty: centre
+    with pytest.raises(ValueError, match="larger than"):
+        Window.centred(CAM, (400, 84))
+
+
+def test_point_window_centres_where_the_point_projects():
+    from obact_jax.geometry import look_at
+    T = np.asarray(look_at(jnp.array([0.3, 0.1, 0.4]), jnp.zeros(3)).as_matrix(), np.float64)
+    p = np.array([0.02, -0.01, 0.0])
+    uv, _, _ = project(CAM, jnp.asarray((np.linalg.inv(T) @ np.append(p, 1.0))[:3]))
+    win = Window.around_point(CAM, T, p, (96, 72))
+    assert abs(win.x0 + 48 - float(uv[0])) <= 0.5 + 1e-4 and abs(win.y0 + 36 - float(uv[1])) <= 0.5 + 1e-4
+    behind = Window.around_point(CAM, T, 2 * T[:3, 3] - 0.5 * T[:3, 2], (96, 72))  # behind: clamped, not NaN
+    assert 0 <= behind.x0 <= 320 - 96 and 0 <= behind.y0 <= 240 - 72
 
 
 def test_fit_init_with_per_view_crop_cameras_lifts_the_right_points():
@@ -106,7 +122,7 @@ def test_plan_without_any_object_view_is_invalid_with_a_reason(mug):
     demo = _blank_observation("left")
     plan = plan_view(task, ts, data, calib, demo, exploration=expl, roles=roles, config=PipelineConfig.fast())
     assert not plan.valid and "none of its exploration views" in plan.reason
-    assert plan.reached is None and not plan.moved
+    assert plan.reached is None and plan.move is None
 
 
 @pytest.fixture(scope="module")
@@ -128,18 +144,18 @@ def test_plan_view_end_to_end_on_pick_mug(mug_plan):
     demo, _, _, plan = mug_plan
     assert demo.obj_mask.sum() > 500
     assert plan.valid, plan.reason
-    assert plan.moved and plan.reached is not None
+    assert plan.move is not None and plan.reached is plan.move.observation
     assert plan.refine.loss <= plan.refine.initial_losses[plan.refine.start] + 1e-6
     # issue 6's reconstruction criterion, on the actor's view nearest the observer's (a novel view 60 deg from
     # the nearest training view), the arms' pixels left out; measured 21.6 dB aligned, 21.1 at the reported pose
     assert plan.heldout_psnr >= 20.0 and np.isfinite(plan.heldout_psnr_reported), plan.heldout_psnr
     assert plan.heldout_psnr >= plan.heldout_psnr_reported - 0.5  # with perfect calibration there is little to align
-    assert np.all(np.isfinite(plan.T_world_cam_goal))
+    assert np.all(np.isfinite(plan.move.T_world_cam_goal))
     assert plan.reached.key_visibility > 0.3 and plan.reached.key_pixels > 0
     assert set(plan.timings) >= {"exploration", "roles", "reconstruction", "initialisation", "refinement", "move"}
     # perfect calibration here: the registration of the observer views must keep exact poses exact (the
     # slow acceptance test checks it corrects noisy ones)
-    assert len(set(plan.fit_views)) >= 2
+    assert len(set(plan.reconstruction.views)) >= 2
     rep, fitted = fit_pose_errors(plan)
     assert np.all(rep[:, 0] < 1e-5) and np.all(fitted[:, 0] < 1e-3) and np.all(fitted[:, 1] < 0.1), fitted
     # every render of every stage was exact at the pipeline's tile capacity
@@ -166,11 +182,43 @@ def test_tile_overflow_reaches_the_plan_and_warns(mug, mug_plan):
                          renderer=renderer)
     assert plan.render_overflow["reconstruction"] == plan.fit.num_overflow > 0
     assert plan.render_overflow["heldout"] > 0
-    if plan.scores is not None:
-        assert plan.render_overflow["initialisation"] >= plan.scores.num_overflow > 0
+    if plan.initialisation is not None:
+        assert plan.render_overflow["initialisation"] >= plan.initialisation.scores.num_overflow > 0
     if plan.refine is not None:
         assert plan.render_overflow["refinement"] >= plan.refine.num_overflow > 0
     assert plan.max_render_overflow == max(plan.render_overflow.values())
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _CountingMatcher:
+    """SiftMatcher that records the size of every image b it is called on (hashable by identity)."""
+
+    inner: object
+    calls: list = dataclasses.field(default_factory=list)
+
+    def __call__(self, img_a, img_b, mask_a=None, mask_b=None):
+        self.calls.append(np.shape(img_b)[:2])
+        return self.inner(img_a, img_b, mask_a, mask_b)
+
+
+def test_the_matchers_of_the_config_are_the_ones_plan_view_calls(mug, mug_plan):
+    """PipelineConfig.matcher scores and registers the renders (window-sized images), role_matcher assigns the
+    roles on the real captures (full frames): plan_view builds no matcher of its own."""
+    from obact_jax.vision import SiftMatcher
+    task, ts, cfg, calib = mug
+    demo, state, renderer, done = mug_plan
+    renders, real = _CountingMatcher(SiftMatcher(max_features=500)), _CountingMatcher(SiftMatcher())
+    # only the matchers differ from the fast preset, so every jitted stage is the one mug_plan compiled
+    config = dataclasses.replace(PipelineConfig.fast(), matcher=renders, role_matcher=real)
+    data = task.reset(ts, state)
+    plan = plan_view(task, ts, data, calib, demo, exploration=done.exploration, config=config, renderer=renderer)
+    w, h = config.window
+    assert real.calls and set(real.calls) == {(240, 320)}  # the roles: exploration captures
+    assert plan.initialisation is not None, plan.reason
+    scored = int(np.sum(np.asarray(plan.initialisation.scores.scores) > 0))
+    assert len(renders.calls) >= max(scored, 1) and set(renders.calls) == {(h, w)}  # renders: windows only
+    with pytest.raises(ValueError, match="Matcher"):
+        PipelineConfig(matcher="sift")
 
 
 def test_start_from_location_refines_from_the_located_demo_camera(mug, mug_plan):
@@ -187,9 +235,9 @@ def test_start_from_location_refines_from_the_located_demo_camera(mug, mug_plan)
     plan = plan_view(task, ts, data, calib, demo, exploration=plan0.exploration, roles=plan0.roles,
                      config=dataclasses.replace(PipelineConfig.fast(), start_from_location=True), renderer=renderer)
     assert plan.valid, plan.reason
-    assert plan.init_source == "located"
-    np.testing.assert_allclose(plan.T_world_cam_init, loc.T_world_cam, atol=1e-9)
-    assert plan0.init_source != "located"  # off by default
+    assert plan.initialisation.init_source == "located"
+    np.testing.assert_allclose(plan.initialisation.T_world_cam_init, loc.T_world_cam, atol=1e-9)
+    assert plan0.initialisation.init_source != "located"  # off by default
 
 
 def _run_scenes(occluders: bool, n: int):
@@ -243,7 +291,7 @@ def test_acceptance_unoccluded_reached_view_near_the_demo_view():
     psnr = np.array([r["plan"].heldout_psnr for r in res])
     assert np.mean(psnr >= 20.0) >= 0.8 and np.median(psnr) >= 20.0, np.round(psnr, 1)
     for r in res:
-        if len(set(r["plan"].fit_views)) >= 2:
+        if len(set(r["plan"].reconstruction.views)) >= 2:
             rep, fitted = fit_pose_errors(r["plan"])
             assert np.all(fitted[:, 0] < rep[:, 0]), (rep, fitted)
     ok = np.mean([r["err"][0] <= 0.10 and r["err"][1] <= 20.0 for r in res])

@@ -1,5 +1,7 @@
 """Eq.-7 view refinement through the rasteriser on a synthetic scene (multi-start, vmapped, scanned)."""
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -145,3 +147,38 @@ def test_vmap_and_map_over_starts_agree(scene):
     # float32 reassociation under vmap, amplified by Adam's normalisation of near-zero gradients over
     # 12 steps, moves poses by a few 1e-4 (measured 3.6e-4); the losses agree to 2e-4
     np.testing.assert_allclose(np.asarray(a.iterates.wxyz_xyz), np.asarray(b.iterates.wxyz_xyz), atol=2e-3)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Luma:
+    """A minimal FeatureExtractor: one channel, the grey level (hashable, so a RefineConfig can carry it)."""
+
+    def __call__(self, image):
+        return jnp.mean(image, axis=-1, keepdims=True)
+
+
+def test_the_feature_extractor_of_the_config_is_phi(scene):
+    from obact_jax.active import demo_target, view_loss
+    from obact_jax.vision import DescriptorPyramid
+    g, cam, T_demo, rgb, mask = scene
+    assert CFG.features == DescriptorPyramid()  # the default: the descriptor pyramid
+    luma = dataclasses.replace(CFG, features=_Luma())
+    target = demo_target(rgb, mask, luma)
+    assert target.features.shape == (*mask.shape, 1)  # phi(I_demo * M_demo) is the plugged-in extractor's
+    np.testing.assert_allclose(np.asarray(target.features[..., 0]),
+                               np.asarray(jnp.mean(rgb * mask[..., None], -1)), atol=1e-6)
+    t = view_loss(g, cam, T_demo, target, jnp.zeros(mask.shape), luma)
+    assert bool(t.valid) and float(t.sim) > 0.8  # the demo view matches itself
+    assert float(t.sim) != pytest.approx(float(view_loss(g, cam, T_demo, demo_target(rgb, mask, CFG),
+                                                         jnp.zeros(mask.shape), CFG).sim), abs=1e-4)
+    with pytest.raises(ValueError, match="FeatureExtractor"):
+        RefineConfig(features="pyramid")
+    with pytest.raises(ValueError, match="hashable"):
+        RefineConfig(features=_Unhashable())
+
+
+class _Unhashable:
+    __hash__ = None
+
+    def __call__(self, image):
+        return image

@@ -1,6 +1,7 @@
 """Active vision (§III-B/C): exploration, role assignment, reconstruction, candidate views, scoring,
 gradient view refinement, moving the observer.  The robot side (capture, camera IK, driving the arms,
-``Observation``) is ``obact_jax.robot``.  The whole loop is ``plan_view`` (pipeline.py); the pieces:
+``Observation``) is ``obact_jax.robot``.  The whole loop is ``plan_view`` (pipeline.py: one function per
+stage, each returning a frozen record that ``ViewPlan`` composes); the pieces:
 
     cands = filter_feasible(hemisphere_candidates(centre), feasible_fn)     # static (B,) + mask
     sc = score_candidates(gaussians, camera, cands, demo_rgb, demo_mask)   # match score per view
@@ -10,7 +11,10 @@ gradient view refinement, moving the observer.  The robot side (capture, camera 
 """
 
 from obact_jax.active.explore import Exploration, explore
-from obact_jax.active.pipeline import PipelineConfig, ViewPlan, plan_view
+from obact_jax.active.heldout import HeldoutMetrics, heldout_metrics
+from obact_jax.active.images import Window
+from obact_jax.active.pipeline import (DemoWindow, Initialisation, PipelineConfig, Reached, Reconstruction, Refinement,
+                                       ViewPlan, plan_view)
 from obact_jax.active.candidates import CandidateConfig, Candidates, FeasibleFn, filter_feasible, hemisphere_candidates
 from obact_jax.active.refine import DemoTarget, LossTerms, RefineConfig, RefineResult, demo_target, refine_views, view_loss
 from obact_jax.active.roles import (DemoLocation, RoleAssignment, assign_roles, exploration_roles, locate_demo_view,
@@ -25,6 +29,8 @@ from obact_jax.active.score import (
 
 __all__ = [
     "plan_view", "PipelineConfig", "ViewPlan", "explore", "Exploration",
+    "Reconstruction", "HeldoutMetrics", "heldout_metrics", "DemoWindow", "Initialisation", "Refinement", "Reached",
+    "Window",
     "CandidateConfig", "Candidates", "FeasibleFn", "hemisphere_candidates", "filter_feasible",
     "CandidateRenders", "CandidateScores", "render_candidates", "score_candidates", "INFEASIBLE_SCORE",
     "RefineConfig", "RefineResult", "LossTerms", "DemoTarget", "demo_target", "view_loss", "refine_views",

@@ -3,10 +3,10 @@
     L(v) = -l1 * sim(phi(I(v) * M_obj(v)), phi(I_demo * M_demo)) + l2 * IoU(M_obj(v), M_grip)
 
 I(v), M_obj(v): the rendered image and soft object mask (label channel) at T_cam_world = v^-1;
-phi: the descriptor pyramid (DINOv2's stand-in); sim: mask-weighted cosine similarity.  As in the
-paper the rendered object is first re-centred in the image plane (onto the demo mask's centroid),
-so an error in the estimated object centre does not count as dissimilarity; the gripper IoU uses
-the un-shifted mask, since the gripper occludes where the object really is in the image.
+phi: ``RefineConfig.features`` (default the descriptor pyramid, DINOv2's stand-in); sim: mask-weighted
+cosine similarity.  As in the paper the rendered object is first re-centred in the image plane (onto the
+demo mask's centroid), so an error in the estimated object centre does not count as dissimilarity; the
+gripper IoU uses the un-shifted mask, since the gripper occludes where the object really is in the image.
 
 Beyond the paper: K starts (the top-k candidates) are refined in parallel (vmap; lax.map on CPU) and the best
 final loss wins.  The loop is one jitted ``lax.scan``; kinematic feasibility of the result is
@@ -28,7 +28,8 @@ from obact_jax.active.candidates import FeasibleFn
 from obact_jax.geometry import SE3, Camera
 from obact_jax import splat
 from obact_jax.splat import Gaussians, RenderConfig
-from obact_jax.vision import PyramidConfig, cosine_similarity, descriptor_pyramid, mask_centroid, recentre, soft_iou
+from obact_jax.vision import (DescriptorPyramid, FeatureExtractor, cosine_similarity, mask_centroid, recentre,
+                              soft_iou)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,7 +39,9 @@ class RefineConfig:
     to learning_rate (Adam steps are about lr per coordinate, so these set metres vs radians);
     lambda_sim, lambda_iou: eq. 7's l1, l2; recentre: re-centre the object before phi;
     min_mask_mass: object-mask mass (pixels) below which a view is invalid (object not seen);
-    obj_channel: label channel of the Gaussians; pyramid: phi's configuration;
+    obj_channel: label channel of the Gaussians; features: phi, any ``vision.FeatureExtractor`` (image (H, W, 3)
+    -> (h, w, C), pure JAX and differentiable; hashable, e.g. a frozen dataclass: the config is a static
+    argument); default the descriptor pyramid (DINOv2's stand-in);
     render: the settings of every render (``splat.RenderConfig``: tile capacity, background, ...);
     parallel: how the K starts run: "vmap" (vectorised; for accelerators), "map" (one after another
     with ``lax.map``: on a CPU this keeps the rasteriser's per-view early exit, which vmap turns
@@ -54,13 +57,21 @@ class RefineConfig:
     recentre: bool = True
     min_mask_mass: float = 4.0
     obj_channel: int = 0
-    pyramid: PyramidConfig = PyramidConfig()
+    features: FeatureExtractor = DescriptorPyramid()
     render: RenderConfig = RenderConfig()
     parallel: str = "auto"
 
     def __post_init__(self):
         if not isinstance(self.render, RenderConfig):
             raise ValueError(f"RefineConfig.render must be a RenderConfig, got {type(self.render).__name__}")
+        if not isinstance(self.features, FeatureExtractor):
+            raise ValueError(f"features must be a vision.FeatureExtractor (callable), got "
+                             f"{type(self.features).__name__}")
+        try:
+            hash(self.features)
+        except TypeError:
+            raise ValueError("features must be hashable (e.g. a frozen dataclass): RefineConfig is a static "
+                             "argument") from None
         if self.parallel not in ("auto", "vmap", "map"):
             raise ValueError(f"parallel must be 'auto', 'vmap' or 'map', got {self.parallel!r}")
         if self.steps < 1:
@@ -101,7 +112,7 @@ def demo_target(demo_image, demo_mask, config: RefineConfig = RefineConfig()) ->
         raise ValueError(f"demo_image must be (H, W, 3) and demo_mask (H, W); got {img.shape}, {m.shape}")
     c = mask_centroid(m)
     centre = jnp.array([img.shape[1] / 2.0, img.shape[0] / 2.0], img.dtype)
-    return DemoTarget(descriptor_pyramid(img * m[..., None], config.pyramid), m, jnp.where(c.valid, c.uv, centre))
+    return DemoTarget(config.features(img * m[..., None]), m, jnp.where(c.valid, c.uv, centre))
 
 
 def view_loss(gaussians: Gaussians, camera: Camera, T_world_cam: SE3, demo: DemoTarget, grip_mask,
@@ -116,7 +127,7 @@ def view_loss(gaussians: Gaussians, camera: Camera, T_world_cam: SE3, demo: Demo
         img_c, m_c = rc.image, rc.mask
     else:
         img_c, m_c = img, m
-    sim = cosine_similarity(descriptor_pyramid(img_c, config.pyramid), demo.features, m_c, demo.mask)
+    sim = cosine_similarity(config.features(img_c), demo.features, m_c, demo.mask)
     iou = soft_iou(m, grip_mask)
     loss = -config.lambda_sim * sim + config.lambda_iou * iou
     mass = jnp.sum(m)

@@ -40,10 +40,11 @@ def relative_pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
 
 def fit_pose_errors(plan) -> tuple[np.ndarray, np.ndarray]:
     """(reported, fitted): ``relative_pose_errors`` (U - 1, 2) of an ``active.ViewPlan``'s U distinct
-    reconstruction views (``plan.fit_views``; a repeated view counts once), from the poses the robot
-    reported and from the poses the reconstruction used (``plan.fit.T_world_cam``)."""
-    first = [plan.fit_views.index(i) for i in dict.fromkeys(plan.fit_views)]
-    views = [plan.exploration.views[plan.fit_views[k]] for k in first]
+    reconstruction views (``plan.reconstruction.views``; a repeated view counts once), from the poses the
+    robot reported and from the poses the reconstruction used (``plan.fit.T_world_cam``)."""
+    fit_views = plan.reconstruction.views
+    first = [fit_views.index(i) for i in dict.fromkeys(fit_views)]
+    views = [plan.exploration.views[fit_views[k]] for k in first]
     T_true = np.stack([v.T_world_cam_true for v in views])
     fitted = np.asarray(plan.fit.T_world_cam.as_matrix(), float)[first]
     return (relative_pose_errors(np.stack([v.T_world_cam_reported for v in views]), T_true),
