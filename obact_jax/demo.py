@@ -60,13 +60,14 @@ def write_pictures(out: str, demo: robot.Observation, plan: ViewPlan) -> list[st
         names.append(name)
 
     put("demo.png", demo.rgb)
-    if plan.demo_window is not None:
-        put("demo_window.png", plan.demo_window)
+    init = plan.initialisation
+    if init is not None:
+        put("demo_window.png", init.demo.rgb)
     for i, v in enumerate(plan.exploration.views):
         role = "observer" if v.arm == plan.observer else "actor"
         put(f"explore_{i}_{v.arm}_{role}.png", v.rgb)
-    for k, (rgb, m) in plan.renders.items():
-        put(f"3dgs_{k}.png", _overlay(rgb, plan.grip_mask, m))
+    for k, (rgb, m) in ({} if plan.refinement is None else plan.refinement.renders).items():
+        put(f"3dgs_{k}.png", _overlay(rgb, init.grip_mask, m))
     if plan.reached is not None:
         put("reached.png", plan.reached.rgb)
     return names
@@ -127,7 +128,9 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
         else plan.candidates.num_feasible, "candidates": None if plan.candidates is None else plan.candidates.count,
         "refine_initial_losses": None if plan.refine is None else plan.refine.initial_losses.tolist(),
         "refine_final_losses": None if plan.refine is None else plan.refine.final_losses.tolist(),
-        "goal_source": plan.goal_source, "key_visibility": {
+        "goal_source": plan.goal_source,
+        # stage -> the largest tile overflow of its renders (0 = exact; non-zero = truncated renders)
+        "render_overflow": dict(plan.render_overflow), "key_visibility": {
             "best_exploration_view": {"index": best, "visibility": vis_best, "key_pixels": px_best},
             "max_over_observer_views": vis_max, "reached_view": vis_reached, "reached_key_pixels": px_reached},
         "pictures": pictures, "wall_s": time.perf_counter() - t_start,
@@ -144,4 +147,7 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
           f"(128 x 96) {px_best} -> {px_reached}")
     print(f"held-out PSNR {plan.heldout_psnr:.1f} dB after test-time pose alignment ({plan.heldout_psnr_reported:.1f} dB "
           f"at the reported pose); outputs in {os.path.abspath(out)}")
+    if plan.max_render_overflow > 0:
+        print(f"WARNING: truncated renders (tile overflow by stage {plan.render_overflow}); raise "
+              f"PipelineConfig.render.tile_capacity (now {config.render.tile_capacity})", file=stream)
     return summary

@@ -267,6 +267,9 @@ def test_av_episode_runs_end_to_end(perfect):
     else:
         assert rec["test_view"] == "av" and rec["observer_moved"]
     assert "reconstruction" in rec["av_timings"]
+    # the plan's render overflow reaches the record (AV mode only), one non-negative int per stage that rendered
+    assert "reconstruction" in rec["av_render_overflow"]
+    assert all(isinstance(v, int) and v >= 0 for v in rec["av_render_overflow"].values())
 
 
 def test_failure_labels_follow_the_documented_order():

@@ -152,7 +152,7 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
     task, ts, data, tools, state = scene.task, scene.ts, scene.data, scene.tools, scene.state
     observer, actor = roles.observer, roles.actor
     test = None
-    av_valid, av_reason, av_fallback, av_timings, av_goal = None, "", False, None, None
+    av_valid, av_reason, av_fallback, av_timings, av_goal, av_overflow = None, "", False, None, None, None
     if camera_mode == "av":
         from obact_jax.active.pipeline import PipelineConfig, plan_view
         plan = plan_view(task, ts, data, context.calib, demo.obs, exploration=expl, roles=roles,
@@ -161,13 +161,14 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
                          renderer=tools.renderer, checker=tools.checker, seed=scene.seed)
         av_valid, av_reason = bool(plan.valid), str(plan.reason)
         av_timings, av_goal = {k: float(v) for k, v in plan.timings.items()}, plan.goal_source
+        av_overflow = {k: int(v) for k, v in plan.render_overflow.items()}
         if plan.valid and plan.reached is not None:
             test = plan.reached
             moves = robot.plan_moves(tools.checker, data, {actor: aloha.HOME_JOINTS.copy()})
             go = {a: p.path for a, p in moves.items() if p.valid}
             if go:
                 robot.drive(task, ts, data, go)
-            where, moved, home = "av", bool(plan.moved), actor in go
+            where, moved, home = "av", plan.move is not None, actor in go
         else:
             av_fallback = True
     if test is None:
@@ -180,6 +181,7 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
     rec = ViewStage(
         camera_mode=camera_mode, test_view=where, observer_moved=moved, actor_home=home, av_valid=av_valid,
         av_reason=av_reason, av_fallback=av_fallback, av_timings=av_timings, av_goal_source=av_goal,
+        av_render_overflow=av_overflow,
         view_err_m=view_err[0], view_err_deg=view_err[1], key_visibility=float(test.key_visibility),
         object_pixels=int(test.obj_mask.sum()),
         object_moved_m=float(np.linalg.norm(T_world_obj_test[:3, 3] - state.T_world_obj[:3, 3])),

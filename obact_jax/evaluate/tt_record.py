@@ -54,6 +54,9 @@ class ViewStage:
     av_fallback: bool  # AV mode fell back to the static exploration view
     av_timings: Mapping[str, float] | None  # AV mode only: the pipeline's stage -> wall s
     av_goal_source: str | None  # AV mode only: where the AV goal pose came from (``ViewPlan.goal_source``)
+    # AV mode only: the pipeline's stage -> largest tile overflow of its renders (``ViewPlan.render_overflow``;
+    # non-zero = truncated renders)
+    av_render_overflow: Mapping[str, int] | None
     view_err_m: float  # truth: test camera vs demo camera, both in their object frames, metres
     view_err_deg: float  # truth: the same, degrees
     key_visibility: float  # truth: key-part visibility 0..1 at the test view
@@ -64,7 +67,8 @@ class ViewStage:
     def to_json(self) -> dict:
         out = {}
         if self.camera_mode == "av":
-            out.update(av_timings=dict(self.av_timings or {}), av_goal_source=self.av_goal_source)
+            out.update(av_timings=dict(self.av_timings or {}), av_goal_source=self.av_goal_source,
+                       av_render_overflow=dict(self.av_render_overflow or {}))
         out.update(test_view=self.test_view, observer_moved=self.observer_moved, actor_home=self.actor_home,
                    view_err_m=self.view_err_m, view_err_deg=self.view_err_deg, av_valid=self.av_valid,
                    av_reason=self.av_reason, av_fallback=self.av_fallback, key_visibility=self.key_visibility,
