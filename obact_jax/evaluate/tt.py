@@ -290,7 +290,9 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
     pipeline_config: ``active.pipeline.PipelineConfig`` for 'av' (default its defaults); reassign_actor:
     see ``transfer_stage`` (not in the paper, which always executes on the actor; off by default);
     roles_method: ``active.roles.exploration_roles``'s method ("location", the default, or the paper's
-    "match"); matcher: demo-test matcher (default ``SiftMatcher()``).
+    "match"); matcher: the demo-test matcher of the roles and the relative object pose (default
+    ``SiftMatcher()``).  The AV plan's candidate scoring and registration use ``pipeline_config.matcher``
+    (window-sized renders, a different job): to plug one model in everywhere, set both.
     """
     ctx, own = _context(context, calib, camera, sensor)
     try:
