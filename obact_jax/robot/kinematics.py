@@ -10,14 +10,13 @@ Host-side numpy (4, 4) float64 poses, like ``sim.tasks``; the jitted part is the
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from obact_jax.geometry import SE3, host
 from obact_jax.sim import aloha, ik, noise
 from obact_jax.sim.kinematics import fk_ee_base
-from obact_jax.sim.tasks.base import IK_CAMERA, CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG
+from obact_jax.sim.tasks.base import IK_CAMERA, camera_ik_batch
 
 IK_LOCAL = ik.IKConfig(n_seeds=1, n_iters=100)  # only from q_init: stays on its IK branch
 
@@ -46,10 +45,8 @@ def camera_ik(calib: noise.Calibration, arm: str, T_world_cam: np.ndarray, seed:
 
 
 def _camera_ik(calib, arm, T, seed, q_init, config):
-    r = ik.solve_ik(jax.random.PRNGKey(seed), host.to_se3(T), calib.believed[arm], frame="camera", q_init=q_init,
-                    config=config)
-    pe, re = np.asarray(r.pos_err, np.float64), np.degrees(np.asarray(r.rot_err, np.float64))
-    return np.asarray(r.q, np.float64), (pe <= CAMERA_POS_TOL) & (re <= CAMERA_ROT_TOL_DEG), pe, re
+    # the tasks' camera IK (one front end) with the believed kinematics instead of the nominal ones
+    return camera_ik_batch(arm, T, seed, params=calib.believed[arm], q_init=q_init, config=config)
 
 
 def true_joints(calib: noise.Calibration, arm: str, q_command: np.ndarray) -> np.ndarray:

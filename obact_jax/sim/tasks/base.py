@@ -291,10 +291,16 @@ def plan_travel(q: np.ndarray) -> float:
     return float(np.abs(np.diff(np.concatenate([aloha.HOME_JOINTS[None], q]), axis=0)).sum())
 
 
-def camera_ik_batch(arm: str, T_world_cam: np.ndarray, seed: int = 0):
-    """camera_ik for (N, 4, 4) poses in one call -> q (N, 6), reachable (N,), pos_err (N,) m, rot_err (N,) deg."""
-    r = ik.solve_ik(jax.random.PRNGKey(seed), host.to_se3(np.asarray(T_world_cam)), kinematics.arm_params(arm),
-                    frame="camera", config=IK_CAMERA)
+def camera_ik_batch(arm: str, T_world_cam: np.ndarray, seed: int = 0, *, params: kinematics.ArmParams | None = None,
+                    q_init: np.ndarray | None = None, config: ik.IKConfig = IK_CAMERA):
+    """camera_ik for (N, 4, 4) poses in one call -> q (N, 6), reachable (N,), pos_err (N,) m, rot_err (N,) deg.
+
+    params: the arm's kinematics (default the nominal ones; ``robot.camera_ik`` passes the believed
+    calibration's); q_init: (N, 6) IK starts (default ``config``'s seeds); reachable means within
+    CAMERA_POS_TOL m and CAMERA_ROT_TOL_DEG of the target under ``params``."""
+    params = kinematics.arm_params(arm) if params is None else params
+    r = ik.solve_ik(jax.random.PRNGKey(seed), host.to_se3(np.asarray(T_world_cam)), params, frame="camera",
+                    q_init=q_init, config=config)
     pe, re = np.asarray(r.pos_err, np.float64), np.degrees(np.asarray(r.rot_err, np.float64))
     return np.asarray(r.q, np.float64), (pe <= CAMERA_POS_TOL) & (re <= CAMERA_ROT_TOL_DEG), pe, re
 
