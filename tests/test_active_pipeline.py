@@ -163,9 +163,12 @@ def test_plan_view_end_to_end_on_pick_mug(mug_plan):
     assert plan.max_render_overflow == 0, plan.render_overflow
 
 
+@pytest.mark.slow
 def test_tile_overflow_reaches_the_plan_and_warns(mug, mug_plan):
     """A tiny tile capacity truncates the renders: each stage's largest overflow reaches the plan and
-    plan_view warns, naming the stage and the knob."""
+    plan_view warns, naming the stage and the knob.  Slow (about 100 s: a new static render config
+    recompiles every stage); the stages' own overflow counts are tested in the default suite (test_splat_fit,
+    test_active_score, test_active_refine) and the end-to-end test checks the plan's zero overflow."""
     from obact_jax.active.candidates import CandidateConfig
     from obact_jax.splat import RenderConfig, RenderOverflowWarning
     task, ts, cfg, calib = mug

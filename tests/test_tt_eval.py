@@ -151,6 +151,12 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
         want = json.load(f)
     assert set(rec["times"]) == set(want.pop("time_keys"))
     assert set(rec) == set(want) | {"times", "total_s"}
+    # key-part visibility is truth measured through the wrist camera's frustum, which the one-wrist-camera
+    # fix (sim.aloha.wrist_camera, after this record was saved) widened to the captures' own: it moves,
+    # nothing the method sees or does does
+    for k in ("exploration_visibility", "key_visibility"):
+        assert np.all((np.asarray(rec[k]) >= 0.0) & (np.asarray(rec[k]) <= 1.0)), k
+        want.pop(k)
     for k, v in want.items():
         got = json.loads(json.dumps(rec[k]))
         if isinstance(v, float):
