@@ -61,24 +61,19 @@ def mat_to_quat(R: np.ndarray) -> np.ndarray:
     largest of the four diagonal combinations is the divisor, so no branch divides by a small number)."""
     R = np.asarray(R, np.float64)
     m = R.reshape(-1, 3, 3)
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], -1)
-    k = np.argmax(cand, -1)
-    q = np.zeros((m.shape[0], 4))
-    for i in range(m.shape[0]):
-        r = m[i]
-        if k[i] == 0:
-            s = 2.0 * math.sqrt(max(1.0 + tr[i], 0.0))
-            q[i] = (0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s)
-        elif k[i] == 1:
-            s = 2.0 * math.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0))
-            q[i] = ((r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s)
-        elif k[i] == 2:
-            s = 2.0 * math.sqrt(max(1.0 - r[0, 0] + r[1, 1] - r[2, 2], 0.0))
-            q[i] = ((r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s)
-        else:
-            s = 2.0 * math.sqrt(max(1.0 - r[0, 0] - r[1, 1] + r[2, 2], 0.0))
-            q[i] = ((r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s)
+    r = lambda i, j: m[:, i, j]  # noqa: E731
+    tr = r(0, 0) + r(1, 1) + r(2, 2)
+    k = np.argmax(np.stack([tr, r(0, 0), r(1, 1), r(2, 2)], -1), -1)
+    # the four candidate quaternions, each (N, 4) before scaling by 1/s; the row chosen per matrix is the
+    # one whose divisor s is largest
+    diag = np.stack([1.0 + tr, 1.0 + r(0, 0) - r(1, 1) - r(2, 2), 1.0 - r(0, 0) + r(1, 1) - r(2, 2),
+                     1.0 - r(0, 0) - r(1, 1) + r(2, 2)], -1)
+    s = 2.0 * np.sqrt(np.maximum(np.take_along_axis(diag, k[:, None], -1)[:, 0], 1e-300))
+    wx, wy, wz = r(2, 1) - r(1, 2), r(0, 2) - r(2, 0), r(1, 0) - r(0, 1)
+    xy, xz, yz = r(0, 1) + r(1, 0), r(0, 2) + r(2, 0), r(1, 2) + r(2, 1)
+    cand = np.stack([np.stack([0.25 * s * s, wx, wy, wz], -1), np.stack([wx, 0.25 * s * s, xy, xz], -1),
+                     np.stack([wy, xy, 0.25 * s * s, yz], -1), np.stack([wz, xz, yz, 0.25 * s * s], -1)], 1)
+    q = cand[np.arange(len(m)), k] / s[:, None]
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)
     return q.reshape(*R.shape[:-2], 4)
