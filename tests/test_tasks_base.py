@@ -157,3 +157,104 @@ def test_demo_views_vary_around_the_demo_view():
         assert T[2, 3] > tgt[2]
     m = task.demo_view(mirror=True)
     np.testing.assert_allclose(m[:3, 3] * [1, -1, 1], task.demo_view()[:3, 3], atol=1e-12)
+
+
+def test_occluder_placement_never_reads_the_demo_view():
+    # The fair protocol (issue 21): the placement's inputs are the object, the actor's corridor and the ring.
+    import inspect
+
+    from obact_jax.sim.tasks import occluders as occ
+
+    params = set(inspect.signature(occ.place_occluders).parameters)
+    assert not any("demo" in p or "eye" in p for p in params), params
+    task = get_task("pick_mug")
+
+    class Blind(type(task)):
+        def demo_view(self, mirror=False):
+            raise AssertionError("the occluder placement read the demo view")
+
+        def demo_view_at(self, *a, **k):
+            raise AssertionError("the occluder placement read the demo view")
+
+        def demo_views(self, *a, **k):
+            raise AssertionError("the occluder placement read the demo view")
+
+    T, _ = task.placement(3)
+    a = Blind().place_occluders(np.random.default_rng(5), T, "left", 2)
+    b = task.place_occluders(np.random.default_rng(5), T, "left", 2)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert (a[1] >= 0).any()
+
+    # randomise with the actor forced: moving the demo view moves no occluder
+    class Elsewhere(type(task)):
+        demo_azimuth_deg = -60.0
+        demo_elevation_deg = 30.0
+
+    cfg = TaskConfig(occluders=True, actor="right")
+    s0, s1 = task.randomise(4, cfg), Elsewhere().randomise(4, cfg)
+    assert s0.actor == s1.actor == "right"
+    np.testing.assert_array_equal(s0.occluder_poses, s1.occluder_poses)
+    np.testing.assert_array_equal(s0.occluded_views, s1.occluded_views)
+
+
+def test_occluded_views_vary_with_the_seed_and_face_the_object():
+    from obact_jax.sim.tasks import occluders as occ
+
+    task = get_task("pick_mug")
+    views = exploration_poses()[0]
+    seen = set()
+    for s in range(6):
+        T, _ = task.placement(s)
+        key_c = T[:3, :3] @ task.key_centre_obj() + T[:3, 3]
+        _, v = task.place_occluders(np.random.default_rng(s), T, "left", 2)
+        facing = set(occ.facing_views(views, key_c).tolist())
+        assert set(v[v >= 0].tolist()) <= facing
+        seen.add(tuple(sorted(v.tolist())))
+    assert len(seen) >= 3, seen
+
+
+def test_demo_view_occluded_is_the_sight_line_truth():
+    from obact_jax.sim.tasks import occluders as occ
+
+    task = get_task("hammer_nail")
+    cfg = TaskConfig(occluders=True)
+    flags = []
+    for s in range(6):
+        st = task.randomise(s, cfg)
+        key_c = st.T_world_obj[:3, :3] @ task.key_centre_obj() + st.T_world_obj[:3, 3]
+        eye = (st.T_world_obj @ task.demo_view(st.demo_mirror))[:3, 3]
+        assert st.demo_view_occluded == occ.sight_line_blocked(eye, key_c, st.occluder_poses)
+        flags.append(st.demo_view_occluded)
+    assert not task.randomise(0, TaskConfig()).demo_view_occluded  # no occluders, nothing occluded
+    assert any(flags) and not all(flags), flags  # the placement no longer keeps v*_demo clear, nor targets it
+    # a box straight on the sight line is seen; the same box parked far away is not
+    st = task.randomise(0, cfg)
+    key_c = np.array([0.0, 0.5, 0.05])
+    eye = key_c + np.array([0.0, -0.3, 0.2])
+    mid = host.pose(None, (0.0, 0.35, occ.OCC_HALF[2]))
+    assert occ.sight_line_blocked(eye, key_c, mid[None])
+    assert not occ.sight_line_blocked(eye, key_c, host.pose(None, (0.6, 0.1, occ.OCC_HALF[2]))[None])
+
+
+def test_tool_arm_is_drawn_at_random_among_the_feasible_arms():
+    from obact_jax.sim.tasks.base import camera_ik_batch
+
+    task = get_task("hammer_nail")
+    cfg, old = TaskConfig(), TaskConfig(actor_rule="travel")
+    with pytest.raises(ValueError, match="actor_rule"):
+        TaskConfig(actor_rule="nearest")
+    actors = []
+    for s in range(8):
+        st = task.randomise(s, cfg)
+        assert st.actor_rule == "random"
+        T = st.T_world_obj
+        views = np.stack([T @ task.demo_view(m) for m in (False, True)])
+        qualify = [a for a in aloha.ARMS if task.plan_cost(a, T) < 100.0
+                   and camera_ik_batch([b for b in aloha.ARMS if b != a][0], views)[1].any()]
+        if qualify:
+            assert st.actor in qualify, (s, st.actor, qualify)
+            travel = task.randomise(s, old)
+            assert travel.actor == min(qualify, key=lambda a: task.plan_cost(a, T))  # the old rule, kept
+        actors.append(st.actor)
+    assert set(actors) == set(aloha.ARMS), actors

@@ -5,6 +5,8 @@ The default run uses 3 seeds a task; the issue's 19-of-20 check per task (with a
 is marked slow (``pytest -m slow``).
 """
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -170,27 +172,29 @@ def test_occluded_scenes_keep_every_exploration_view_reachable(name):
     assert np.mean(reached) >= 17 / 18, reached
 
 
-@pytest.mark.parametrize("name", ["insert_coin", "pick_mug"])
-def test_the_observer_at_the_demo_view_does_not_touch_an_occluder(name):
-    # the occluders hide the demonstration-like exploration views, but v*_demo itself must stay reachable
-    from obact_jax import robot
-    from obact_jax.sim import motion, noise
+@pytest.mark.parametrize("name", ["hammer_nail", "pick_mug"])
+def test_demo_view_occluded_agrees_with_the_renderer(name):
+    # The placement no longer keeps v*_demo clear (issue 21): the scene's truth flag says whether a box
+    # stands on its sight lines, and the renders agree (the key part's visibility from v*_demo drops
+    # when the boxes are in place, and does not where the flag is off).
+    from obact_jax.sim.tasks.occluders import PARK_X, PARK_Y, OCC_HALF
+    from obact_jax.geometry import host
 
     task = get_task(name)
     cfg = TaskConfig(occluders=True)
     ts = task.build(cfg)
-    checker = motion.CollisionChecker(ts.scene)
-    checked = 0
+    flagged = 0
     for seed in range(8):
         st = task.randomise(seed, cfg)
-        if not st.demo_reachable:
-            continue
-        d = task.reset(ts, st)
-        q, ok, _, _ = robot.camera_ik(noise.perfect_calibration(), st.observer,
-                                      (st.T_world_obj @ task.demo_view(st.demo_mirror))[None])
-        qpos = d.qpos.copy()
-        qpos[ts.scene.arm_qpos_adr[st.observer]] = q[0]
-        touching = [(a, b) for a, b, _ in checker.contacts(qpos) if "occluder" in a + b]
-        assert not touching, f"{name} seed {seed}: {touching}"
-        checked += 1
-    assert checked >= 4
+        T_cam = st.T_world_obj @ task.demo_view(st.demo_mirror)
+        vis = task.key_visibility(ts, task.reset(ts, st), T_cam)
+        parked = np.stack([host.pose(None, (PARK_X[i % 2], PARK_Y + 0.2 * i, OCC_HALF[2]))
+                           for i in range(len(st.occluder_poses))])
+        st0 = dataclasses.replace(st, occluder_poses=parked)
+        vis0 = task.key_visibility(ts, task.reset(ts, st0), T_cam)
+        if st.demo_view_occluded:
+            assert vis < vis0 - 0.05, f"{name} seed {seed}: {vis:.2f} vs {vis0:.2f} unoccluded"
+            flagged += 1
+        else:
+            assert vis >= vis0 - 0.05, f"{name} seed {seed}: {vis:.2f} vs {vis0:.2f} unoccluded"
+    assert flagged >= 1

@@ -46,6 +46,10 @@ IK_DENSE = ik.IKConfig(n_seeds=1, n_iters=12, pos_tol=2e-3, rot_tol_deg=1.0)
 IK_CHUNK = 256  # dense IK runs on fixed-size chunks so it compiles once per process
 IK_CAMERA = ik.IKConfig(n_seeds=64, n_iters=100)  # camera placement: one-off, many seeds
 CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG = 0.005, 2.0  # a view is reachable within these
+# How the task picks its actor among the qualifying arms (``Task.assign_roles``): "random" (seeded by the scene;
+# the default, so welded-tool tasks test both arms) or "travel" (the least oracle joint travel: the rule before
+# the fair protocol, kept for comparisons).
+ACTOR_RULES = ("random", "travel")
 
 
 def exploration_poses() -> tuple[np.ndarray, tuple[str, ...]]:
@@ -75,7 +79,8 @@ class TaskConfig:
     distractors: add two small harmless objects away from the task object.
     max_yaw_deg: yaw half-range around the task's nominal yaw (180: the full circle).
     x_range, y_range: object position range on the table (m, world), in front of both arms.
-    actor: 'left' / 'right', or None to let the task choose (the better placed arm).
+    actor: 'left' / 'right', or None to let the task choose (``actor_rule`` among the arms that qualify).
+    actor_rule: ``ACTOR_RULES``: "random" (default) or "travel" (the least joint travel; the old rule).
     """
 
     occluders: bool = False
@@ -85,6 +90,7 @@ class TaskConfig:
     y_range: tuple[float, float] = (0.42, 0.58)
     actor: str | None = None
     n_occluded_views: int = 2
+    actor_rule: str = "random"
     scene: aloha.SceneConfig = aloha.SceneConfig()
 
     def __post_init__(self):
@@ -97,6 +103,8 @@ class TaskConfig:
                 raise ValueError(f"{n} must be (lo, hi) with lo <= hi, got {r}")
         if not 0 <= self.n_occluded_views <= 6:
             raise ValueError(f"n_occluded_views must be in [0, 6], got {self.n_occluded_views}")
+        if self.actor_rule not in ACTOR_RULES:
+            raise ValueError(f"actor_rule must be one of {ACTOR_RULES}, got {self.actor_rule!r}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -104,7 +112,10 @@ class TaskState:
     """A seeded reset: T_world_obj (4, 4), yaw (rad), actor/observer arm names, occluder poses (k, 4, 4)
     and the exploration view each hides (k,), distractor poses (m, 4, 4), demo_mirror, and whether the
     observer's wrist camera can reach that v*_demo (nominal kinematics): where it cannot, no real capture at
-    v*_demo exists in this scene (``record_demo_view`` refuses it)."""
+    v*_demo exists in this scene (``record_demo_view`` refuses it).  demo_view_occluded: truth, computed
+    after the placement (which never reads it): an occluder crosses a sight line from that v*_demo
+    (``T_world_obj @ demo_view(demo_mirror)``) to the key part (``occluders.sight_line_blocked``).
+    actor_rule: the rule that chose the actor (``TaskConfig.actor_rule``)."""
 
     seed: int
     T_world_obj: np.ndarray
@@ -116,6 +127,8 @@ class TaskState:
     distractor_poses: np.ndarray
     demo_mirror: bool = False  # which of the two mirror demo views the observer takes
     demo_reachable: bool = True
+    demo_view_occluded: bool = False
+    actor_rule: str = "random"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -401,18 +414,16 @@ class Task(abc.ABC):
         """Seeded reset state.  seed: int, numpy Generator, or a jax PRNG key."""
         seed_int, rng = _rng(seed)
         T, yaw = self._draw_placement(rng, config)
-        actor, mirror, demo_ok = self._split_roles(T, config.actor)
+        actor, mirror, demo_ok = self._split_roles(T, config.actor, rng, config.actor_rule)
         observer = [a for a in aloha.ARMS if a != actor][0]
         key_c = T[:3, :3] @ self.key_centre_obj() + T[:3, 3]
-        demo_eyes = np.stack([(T @ self.demo_view(m))[:3, 3] for m in (False, True)])
-        if config.occluders and config.n_occluded_views > 0:
-            poses, views = occ.place_occluders(rng, T, self.footprint_radius, key_c, self.keepout(T, actor), demo_eyes,
-                                               exploration_poses()[0], config.n_occluded_views)
-        else:
-            poses, views = np.zeros((0, 4, 4)), np.zeros(0, np.int64)
+        poses, views = self.place_occluders(rng, T, actor, config.n_occluded_views if config.occluders else 0)
         dposes = (occ.place_distractors(rng, T, self.footprint_radius, actor, poses, 2) if config.distractors
                   else np.zeros((0, 4, 4)))
-        return TaskState(seed_int, T, yaw, actor, observer, poses, views, dposes, mirror, demo_ok)
+        # truth diagnostic, after the placement: did a box end up on v*_demo's sight lines?
+        demo_occ = bool(len(poses)) and occ.sight_line_blocked((T @ self.demo_view(mirror))[:3, 3], key_c, poses)
+        return TaskState(seed_int, T, yaw, actor, observer, poses, views, dposes, mirror, demo_ok, demo_occ,
+                         config.actor_rule)
 
     def placement(self, seed, config: TaskConfig = TaskConfig()) -> tuple[np.ndarray, float]:
         """The object pose ``randomise(seed, config)`` draws, alone (no roles' IK, no occluders): T_world_obj
@@ -426,32 +437,57 @@ class Task(abc.ABC):
         yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
         return host.pose(host.rot_z(yaw), (x, y, 0.0)), yaw
 
-    def assign_roles(self, T_world_obj: np.ndarray, actor: str | None) -> tuple[str, bool]:
+    def assign_roles(self, T_world_obj: np.ndarray, actor: str | None, rng: np.random.Generator,
+                     rule: str = "random") -> tuple[str, bool]:
         """(actor, demo mirror flag).
 
-        The actor must be able to execute the oracle: arms whose oracle keyframes all have an IK solution
-        (``plan_cost`` < 100) qualify.  The observer (the other arm) must reach v*_demo or its mirror
-        with its wrist camera; among qualifying splits the one with the cheaper plan is kept.  ``actor``
-        forces the actor.  When nothing qualifies the cheapest plan wins (and recording will refuse).
+        An arm qualifies as actor when it can execute the oracle (all its oracle keyframes have an IK
+        solution: ``plan_cost`` < 100) and the other arm, the observer, reaches v*_demo or its mirror with
+        its wrist camera.  rule "random": one qualifying arm drawn from ``rng`` (the scene's); "travel": the
+        one with the least joint travel (the rule before the fair protocol, which always picked the
+        better-placed arm).  ``actor`` forces the actor.  When no arm qualifies, the least infeasible plan
+        wins under either rule (and recording will refuse).  One uniform is drawn from ``rng`` whatever
+        the rule and outcome, so the rest of the scene's draws do not depend on them.
         """
-        actor, mirror, _ = self._split_roles(T_world_obj, actor)
+        actor, mirror, _ = self._split_roles(T_world_obj, actor, rng, rule)
         return actor, mirror
 
-    def _split_roles(self, T_world_obj: np.ndarray, actor: str | None) -> tuple[str, bool, bool]:
+    def _split_roles(self, T_world_obj: np.ndarray, actor: str | None, rng: np.random.Generator,
+                     rule: str = "random") -> tuple[str, bool, bool]:
         """``assign_roles`` plus whether the observer reaches the chosen demo view."""
+        if rule not in ACTOR_RULES:
+            raise ValueError(f"rule must be one of {ACTOR_RULES}, got {rule!r}")
         other = lambda a: [b for b in aloha.ARMS if b != a][0]  # noqa: E731
         cands = [actor] if actor is not None else list(aloha.ARMS)
         cost = {a: self.plan_cost(a, T_world_obj) for a in cands}
         views = np.stack([T_world_obj @ self.demo_view(m) for m in (False, True)])
-        best = None
-        for a in sorted(cands, key=lambda a: cost[a]):
+        split = {}  # arm -> (mirror, the observer reaches that demo view, it reaches either)
+        for a in cands:
             _, ok, pe, _ = camera_ik_batch(other(a), views)
             mirror = bool(ok[1] and (not ok[0] or pe[1] < pe[0])) if ok.any() else bool(pe[1] < pe[0])
-            # Feasible plans first; among infeasible ones the least infeasible; then a reachable demo view.
-            score = (cost[a] >= 100.0, cost[a] if cost[a] >= 100.0 else 0.0, not ok.any(), cost[a])
-            if best is None or score < best[0]:
-                best = (score, a, mirror, bool(ok[int(mirror)]))
-        return best[1], best[2], best[3]
+            split[a] = (mirror, bool(ok[int(mirror)]), bool(ok.any()))
+        u = float(rng.uniform())
+        qualify = [a for a in cands if cost[a] < 100.0 and split[a][2]]
+        if rule == "random" and qualify:
+            a = qualify[min(int(u * len(qualify)), len(qualify) - 1)]
+        else:
+            # Feasible plans first; among infeasible ones the least infeasible; then a reachable demo view;
+            # then the least travel (ties: ARMS order).
+            a = min(cands, key=lambda a: (cost[a] >= 100.0, cost[a] if cost[a] >= 100.0 else 0.0, not split[a][2],
+                                          cost[a]))
+        return a, split[a][0], split[a][1]
+
+    def place_occluders(self, rng: np.random.Generator, T_world_obj: np.ndarray, actor: str,
+                        k: int) -> tuple[np.ndarray, np.ndarray]:
+        """k occluders for the object at T_world_obj (4, 4) with ``actor`` acting: their poses (k, 4, 4) and
+        the exploration view (k,) each hides (``occluders.place_occluders``).  It reads the object pose, the
+        footprint, the key part, the actor's corridor (``keepout``) and the exploration ring, never the demo
+        view (the paper's occluded scenario, not one built around the demonstration)."""
+        if k == 0:
+            return np.zeros((0, 4, 4)), np.zeros(0, np.int64)
+        key_c = T_world_obj[:3, :3] @ self.key_centre_obj() + T_world_obj[:3, 3]
+        return occ.place_occluders(rng, T_world_obj, self.footprint_radius, key_c, self.keepout(T_world_obj, actor),
+                                   exploration_poses()[0], k)
 
     def keepout(self, T_world_obj: np.ndarray, actor: str) -> list:
         """Segments [(a (2,), b (2,)), ...] on the table that occluders keep clear of: the actor's reach."""

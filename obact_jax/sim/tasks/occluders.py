@@ -1,9 +1,14 @@
-"""Occluders (tall boxes that hide the key part from chosen exploration views) and harmless distractors.
+"""Occluders (tall boxes that hide the key part from exploration views drawn at random) and harmless distractors.
 
-Occluders stand between the key part and the exploration cameras most like the demonstration view, on the
-table, clear of the task object's footprint, of the actor's reach corridor (the task's keep-out segments, e.g.
-object -> actor base) and of the demonstration cameras' sight lines (both mirror demo views), so they make
-the static views worse without hiding the key part from v*_demo or making the task physically impossible.
+The paper's occluded scenario: something stands between the fixed cameras and the task object.  The
+placement knows only the object (its pose, footprint and key part), the actor's reach corridor (the task's
+keep-out segments, e.g. object -> actor base) and the exploration ring: the k hidden views are drawn at
+random (the scene's seeded rng) among the ring views that face the object, and each box goes on the sight
+line from its view to the key part.  It never sees the demonstration (v*_demo, the demo cameras or their
+sight lines), so a box may hide v*_demo too, or stand where the observer's gripper goes there, as a box on
+a real table would: the occluded gain is not built into the scenes.  Whether v*_demo ended up occluded is
+a truth diagnostic computed after the placement (``sight_line_blocked``, ``TaskState.demo_view_occluded``),
+never an input to it.
 """
 
 from __future__ import annotations
@@ -18,19 +23,12 @@ from obact_jax.sim import aloha
 OCC_HALF = (0.05, 0.012, 0.14)  # half sizes (m): 10 cm wide, 28 cm tall
 OCC_MASS = 0.4
 CORRIDOR_HALF_WIDTH = 0.10  # keep occluders this far from the object -> actor-base segment (m)
-DEMO_MARGIN = 0.01  # occluders keep this far (m) off the demo cameras' sight lines to the key part
 KEY_RADIUS = 0.02  # sight lines are checked to the key part's centre and to points this far around it (m)
+FACING_DEG = 35.0  # a ring view faces the object when the key part is within this of its optical axis
 # Occluder centres keep this far (horizontally) from every exploration camera, so the wrist, fingers and the
 # arm's approach stay clear: without it, 25-35 % of Pick Mug / Retrieve Pack exploration views became
 # unreachable (the box stood where the gripper goes) instead of showing the occluder.
 EYE_CLEARANCE = 0.15
-# ... and clear of the gripper of a wrist camera at v*_demo: a segment from the demo eye GRIPPER_REACH along its
-# line of sight, inflated by GRIPPER_MARGIN (the fingers sit ahead of and below the camera).  Without it the
-# occluder kept v*_demo's view clear but stood where its gripper goes: the observer at v*_demo touched an
-# occluder in 12 of 15 occluded Insert Coin scenes (2/20 Hammer Nail, 1/10 Pick Mug), and on Pick Mug 3 of 10
-# refined views 1-3 cm from v*_demo were unreachable, so the observer fell back to a candidate 15-18 cm away.
-# 0.16 / 0.04 is the smallest setting tried that clears every demo pose (seeds 0-19).
-GRIPPER_REACH, GRIPPER_MARGIN = 0.16, 0.04
 PARK_X, PARK_Y = (-0.78, 0.78), 0.12  # far table corners for occluders no view admits
 _DISTRACTOR_GEOMS = (
     aloha.GeomSpec("sphere", (0.022,), rgba=(0.2, 0.6, 0.9, 1.0), mass=0.05),
@@ -90,39 +88,54 @@ def _occluder_pose(c: np.ndarray, eye: np.ndarray) -> np.ndarray:
     return host.pose(host.rot_z(yaw), (c[0], c[1], OCC_HALF[2]))
 
 
-def place_occluders(rng: np.random.Generator, T_world_obj: np.ndarray, footprint: float, key_c: np.ndarray,
-                    keepout: list, demo_eyes: np.ndarray, views: np.ndarray, k: int):
-    """Poses (k, 4, 4) of k occluders and the exploration view (k,) each hides.
+def facing_views(views: np.ndarray, key_c: np.ndarray, max_deg: float = FACING_DEG) -> np.ndarray:
+    """Indices (n,) of the camera poses ``views`` (V, 4, 4) whose optical axis points within ``max_deg`` of
+    the key part's centre ``key_c`` (3,) and whose eye is at least 0.1 m from it horizontally."""
+    out = []
+    for v, T in enumerate(np.asarray(views, float)):
+        d = np.asarray(key_c, float) - T[:3, 3]
+        if np.linalg.norm(d[:2]) >= 0.1 and _angle_deg(T[:3, 2], d) <= max_deg:
+            out.append(v)
+    return np.array(out, np.int64)
 
-    The views most like the demonstration (smallest horizontal angle to a demo camera, as seen from the
-    key part) are blocked first: those are the views a static camera would use, so the occluders sit "in
-    front of the demonstration-like direction" while the demo views themselves stay clear.  For each
-    view in that order the occluder goes on the horizontal line from the key part towards the camera, at
-    the nearest distance that clears the object footprint, crosses the line of sight below its top, keeps
-    ``DEMO_MARGIN`` off every demo camera's sight lines to the key part and ``GRIPPER_MARGIN`` off the gripper of
-    a wrist camera there, ``EYE_CLEARANCE`` from every exploration camera, and stays clear of the actor's
-    corridor (relaxed in steps when too few views remain).  Ties are broken by ``rng``.  An occluder no
-    view admits is parked on a far table corner, with view index -1.
-    """
-    obj = T_world_obj[:2, 3]
-    eyes = np.reshape(demo_eyes, (-1, 3))
-    demo_dirs = [e[:2] - key_c[:2] for e in eyes]
-    top = 2 * OCC_HALF[2] - 0.03
-    angle = [min(_angle_deg(v[:2, 3] - key_c[:2], dd) for dd in demo_dirs) for v in views]
-    order = sorted(range(len(views)), key=lambda v: (angle[v], rng.uniform()))
-    # sight lines of the demo cameras to the key part's centre and to points around it
+
+def sight_line_blocked(eye: np.ndarray, key_c: np.ndarray, occluder_poses: np.ndarray, margin: float = 0.0) -> bool:
+    """Whether any occluder box (poses (k, 4, 4), half sizes ``OCC_HALF``) crosses a sight line from ``eye``
+    (3,) to the key part's centre ``key_c`` (3,) or to the four points ``KEY_RADIUS`` around it (horizontally),
+    within ``margin`` (m).  Geometry only: the truth diagnostic of a camera pose being occluded."""
     ring = [np.zeros(3)] + [np.array([dx, dy, 0.0]) for dx, dy in ((KEY_RADIUS, 0), (-KEY_RADIUS, 0),
                                                                   (0, KEY_RADIUS), (0, -KEY_RADIUS))]
-    # Only the corridor is relaxed: keeping just the centre's sight line clear left v*_demo 36-54 % of the
-    # drawer handle (Open Drawer), so an occluder that cannot keep them all clear is parked instead.
+    eye, key_c = np.asarray(eye, float), np.asarray(key_c, float)
+    return any(_segment_hits_box(key_c + o, eye, T, OCC_HALF, margin) for T in np.asarray(occluder_poses)
+               for o in ring)
+
+
+def place_occluders(rng: np.random.Generator, T_world_obj: np.ndarray, footprint: float, key_c: np.ndarray,
+                    keepout: list, views: np.ndarray, k: int):
+    """Poses (k, 4, 4) of k occluders and the exploration view (k,) each hides.
+
+    T_world_obj (4, 4), footprint (m, the object's bounding circle), key_c (3,) the key part's centre
+    (world), keepout [(a (2,), b (2,)), ...] the actor's corridor segments, views (V, 4, 4) the exploration
+    ring's camera poses.  Nothing about the demonstration goes in (see the module docstring).
+
+    The views facing the object (``facing_views``) are taken in a random order drawn from ``rng``; for each
+    the occluder goes on the horizontal line from the key part towards the camera, at the nearest distance
+    that clears the object footprint, crosses the line of sight below its top, keeps ``EYE_CLEARANCE`` from
+    every exploration camera (so the arms' approach to the ring stays free) and stays clear of the actor's
+    corridor (relaxed in steps when too few views admit a box).  The first k views of that order that admit
+    one are hidden.  An occluder no view admits is parked on a far table corner, with view index -1.
+    """
+    obj = T_world_obj[:2, 3]
+    views = np.asarray(views, float)
+    top = 2 * OCC_HALF[2] - 0.03
+    facing = facing_views(views, key_c)
+    order = [int(v) for v in rng.permutation(facing)]
     for corridor in (CORRIDOR_HALF_WIDTH, 0.08, 0.07):
         placed, chosen, poses = [], [], []
         for v in order:
             eye = views[v][:3, 3]
             d = eye[:2] - key_c[:2]
             D = float(np.linalg.norm(d))
-            if D < 0.1:
-                continue
             d = d / D
             for s in np.arange(0.05, 0.26, 0.01):
                 c = key_c[:2] + s * d
@@ -135,15 +148,9 @@ def place_occluders(rng: np.random.Generator, T_world_obj: np.ndarray, footprint
                     break
                 if min(np.linalg.norm(c - w[:2, 3]) for w in views) < EYE_CLEARANCE:
                     continue
-                T = _occluder_pose(c, eye)
-                if any(_segment_hits_box(key_c + o, e, T, OCC_HALF, DEMO_MARGIN) for e in eyes for o in ring):
-                    continue  # farther out the box covers a smaller angle: it may clear the demo view there
-                if any(_segment_hits_box(e, e + GRIPPER_REACH * (key_c - e) / np.linalg.norm(key_c - e), T, OCC_HALF,
-                                         GRIPPER_MARGIN) for e in eyes):
-                    continue
                 placed.append(c)
-                chosen.append(int(v))
-                poses.append(T)
+                chosen.append(v)
+                poses.append(_occluder_pose(c, eye))
                 break
             if len(chosen) == k:
                 break
