@@ -37,7 +37,7 @@ def test_table_cells_sums_and_paper_rows():
     rows = _rows(md)
     header = rows[0]
     assert header == ["Method", "Pick Mug no occ", "Pick Mug occ", "Retrieve Pack no occ †", "Retrieve Pack occ",
-                      "Sum no occ", "Sum occ"]
+                      "Sum no occ", "Sum occ", "Sum occ w/o Retrieve Pack"]
     by_label = {}
     for r in rows[2:]:
         by_label.setdefault(r[0], []).append(r)
@@ -47,9 +47,10 @@ def test_table_cells_sums_and_paper_rows():
     # Sums leave out the column the paper lacks (Retrieve Pack no occ): no occ = Pick Mug only.
     assert static[5] == format_cell(Tally(1, 4)) and static[6] == format_cell(Tally(1, 8))
     assert av[5] == format_cell(Tally(3, 4)) and av[6] == format_cell(Tally(6, 8))
+    assert static[7] == format_cell(Tally(0, 4)) and av[7] == format_cell(Tally(4, 4))  # occ, Pick Mug alone
     papers = by_label["↳ paper"]
     assert papers[0][1:] == ["5/10 [24-76 %]", "3/10 [11-60 %]", "N/A", "1/10 [2-40 %]",
-                             "5/10 [24-76 %]", "4/20 [8-42 %]"]
+                             "5/10 [24-76 %]", "4/20 [8-42 %]", "3/10 [11-60 %]"]
     assert papers[1][3] == "N/A" and papers[1][4] == "9/10 [60-98 %]"
     assert "† not in the paper" in md
     # Relative gain table: ours occ 1/8 -> 6/8 = +500 %, paper occ over these two tasks 4/20 -> 17/20.
@@ -57,6 +58,16 @@ def test_table_cells_sums_and_paper_rows():
     assert gain == ["TT", "+200 %", "+500 %"]
     pgain = [r for r in rows if r[0] == "↳ paper" and len(r) == 3][0]
     assert pgain == ["↳ paper", "+60 %", "+325 %"]
+    # Paired rows (make_records pairs episode e of both cameras, success = e < k): Pick Mug occ static 0/4,
+    # AV 4/4 -> 4 AV-only, 0 static-only, p = 2/16; Retrieve Pack no occ 2/4 vs 4/4 -> 2 / 0, p = 0.5.
+    paired = [r for r in rows if r[0] == "TT" and len(r) == 8][0]
+    assert paired[1] == "2 / 0, p = 0.5"  # Pick Mug no occ: 1/4 vs 3/4
+    assert paired[2] == "4 / 0, p = 0.125"
+    assert paired[3] == "2 / 0, p = 0.5"
+    assert paired[4] == "1 / 0, p = 1"  # Retrieve Pack occ: 1/4 vs 2/4
+    assert paired[5] == "2 / 0, p = 0.5"  # Sum no occ: the paper's columns (Pick Mug) only
+    assert paired[6] == "5 / 0, p = 0.0625"  # Sum occ, 2 / 32
+    assert paired[7] == "4 / 0, p = 0.125"  # Sum occ w/o Retrieve Pack
 
 
 def test_table_without_paper_and_missing_cells():

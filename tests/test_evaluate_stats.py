@@ -89,3 +89,40 @@ def test_paper_table_shape():
     assert paper.PAPER_TABLE_I[("tt", "av", False, "hammer_nail")] == (10, 10)
     assert not paper.paper_task_has(False, "retrieve_pack") and paper.paper_task_has(True, "retrieve_pack")
     assert not paper.paper_has("act", "av", True, "pick_mug")
+
+
+def test_mcnemar_exact_hand_values():
+    from obact_jax.evaluate.stats import mcnemar_exact
+
+    # p = min(1, 2 P(X <= min(b, c))), X ~ Bin(b + c, 1/2), by hand:
+    assert mcnemar_exact(3, 0) == pytest.approx(2 * (1 / 8))          # 0.25
+    assert mcnemar_exact(0, 3) == pytest.approx(0.25)                 # symmetric
+    assert mcnemar_exact(5, 1) == pytest.approx(2 * (1 + 6) / 64)     # 0.21875
+    assert mcnemar_exact(10, 0) == pytest.approx(2 / 1024)            # 0.001953125
+    assert mcnemar_exact(6, 2) == pytest.approx(2 * (1 + 8 + 28) / 256)  # 0.2890625
+    assert mcnemar_exact(2, 2) == 1.0 and mcnemar_exact(0, 0) == 1.0  # capped at 1; nothing discordant
+    # the unoccluded v6 sum, 30 AV-only vs 23 static-only: "p about 0.4"
+    assert 0.35 < mcnemar_exact(30, 23) < 0.45
+    for bad in ((-1, 2), (1.5, 2), (True, 1)):
+        with pytest.raises(ValueError):
+            mcnemar_exact(*bad)
+
+
+def test_paired_outcomes_count_only_true_pairs():
+    from obact_jax.evaluate.stats import Paired, paired_outcomes, sum_paired
+
+    def rec(cam, ep, ok, seed=None, occ=False, task="pick_mug"):
+        return dict(method="tt", camera=cam, occlusion=occ, task=task, episode=ep, seed=ep if seed is None else seed,
+                    success=ok)
+    recs = [rec("av", 0, True), rec("static", 0, False),   # av only
+            rec("av", 1, False), rec("static", 1, True),   # static only
+            rec("av", 2, True), rec("static", 2, True),    # both
+            rec("av", 3, False), rec("static", 3, False),  # neither
+            rec("av", 4, True),                            # no partner
+            rec("av", 5, True), rec("static", 5, False, seed=99),  # another scene (unpaired grid)
+            rec("av", 0, True, occ=True), rec("static", 0, False, occ=True)]
+    pr = paired_outcomes(recs)
+    assert pr[("tt", False, "pick_mug")] == Paired(1, 1, 1, 1)
+    assert pr[("tt", True, "pick_mug")] == Paired(1, 0, 0, 0)
+    s = sum_paired(pr.values())
+    assert s == Paired(2, 1, 1, 1) and s.pairs == 5 and s.p_value == pytest.approx(1.0)

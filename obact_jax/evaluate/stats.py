@@ -1,4 +1,5 @@
-"""Binomial statistics for success rates: Wilson score intervals, relative gains, tallies of episode records."""
+"""Binomial statistics for success rates: Wilson score intervals, relative gains, tallies of episode records, and
+paired AV-vs-static outcomes with the exact McNemar test."""
 
 from __future__ import annotations
 
@@ -80,3 +81,66 @@ def sum_tallies(tallies: Iterable[Tally]) -> Tally:
         k += t.successes
         n += t.episodes
     return Tally(k, n)
+
+
+class Paired(NamedTuple):
+    """Paired outcomes of two cameras on the same scenes (one (method, occlusion, task, episode) each):
+    successes of ``av`` alone, of ``static`` alone, of both, of neither."""
+    av_only: int
+    static_only: int
+    both: int
+    neither: int
+
+    @property
+    def pairs(self) -> int:
+        return self.av_only + self.static_only + self.both + self.neither
+
+    @property
+    def p_value(self) -> float:
+        """Exact two-sided McNemar p-value of the discordant pairs (``mcnemar_exact``)."""
+        return mcnemar_exact(self.av_only, self.static_only)
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Exact two-sided McNemar test: under H0 each of the b + c discordant pairs is b-type with probability
+    1/2, so p = min(1, 2 P(X <= min(b, c))), X ~ Binomial(b + c, 1/2); 1.0 without discordant pairs.
+    E.g. (3, 0) -> 0.25, (5, 1) -> 14/64, (10, 0) -> 2/1024.  Raises ValueError on a negative or
+    non-integer count."""
+    for name, v in (("b", b), ("c", c)):
+        if isinstance(v, bool) or int(v) != v or v < 0:
+            raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
+    b, c = int(b), int(c)
+    if b + c == 0:
+        return 1.0
+    from scipy.stats import binom
+    return float(min(1.0, 2.0 * binom.cdf(min(b, c), b + c, 0.5)))
+
+
+def paired_outcomes(records: Iterable[Mapping], a: str = "av", b: str = "static"
+                    ) -> dict[tuple[str, bool, str], Paired]:
+    """Pair camera ``a``'s and ``b``'s episode records on the same scene (same method, occlusion, task,
+    episode and seed: a paired grid) and count per (method, occlusion, task) the ``Paired`` outcomes
+    (``av_only`` = ``a`` alone succeeded).  Episodes without their partner (unpaired grids, missing
+    episodes) are left out."""
+    by: dict[tuple, dict[str, bool]] = {}
+    for r in records:
+        if r["camera"] not in (a, b):
+            continue
+        k = (r["method"], bool(r["occlusion"]), r["task"], int(r["episode"]), r["seed"])
+        by.setdefault(k, {})[r["camera"]] = bool(r["success"])
+    acc: dict[tuple[str, bool, str], list[int]] = {}
+    for (m, o, t, _, _), v in by.items():
+        if a not in v or b not in v:
+            continue
+        x = acc.setdefault((m, o, t), [0, 0, 0, 0])
+        x[(0 if v[a] and not v[b] else 1 if v[b] and not v[a] else 2 if v[a] else 3)] += 1
+    return {k: Paired(*v) for k, v in acc.items()}
+
+
+def sum_paired(pairs: Iterable[Paired]) -> Paired:
+    """Element-wise sum of paired counts (a Sum column's pairs)."""
+    tot = [0, 0, 0, 0]
+    for p in pairs:
+        for i, v in enumerate(p):
+            tot[i] += v
+    return Paired(*tot)

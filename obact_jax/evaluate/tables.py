@@ -1,5 +1,6 @@
 """Table I-shaped Markdown of evaluation results: rows = method x camera, columns = task x {no occ, occ} + Sum,
-cells "k/n [lo-hi %]" with Wilson 95 % intervals, the paper's values in a row under each of ours."""
+cells "k/n [lo-hi %]" with Wilson 95 % intervals, the paper's values in a row under each of ours; below it the
+paired comparison of AV and static on the same scenes (AV-only / static-only successes, exact McNemar p)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,9 @@ from typing import Mapping, Sequence
 
 from obact_jax.evaluate import paper as _paper
 from obact_jax.evaluate.results import atomic_write_bytes
-from obact_jax.evaluate.stats import Z95, Tally, relative_gain, sum_tallies, tally, wilson_interval
+from obact_jax.evaluate.stats import (
+    Z95, Paired, Tally, paired_outcomes, relative_gain, sum_paired, sum_tallies, tally, wilson_interval,
+)
 
 ROW_LABELS: dict[tuple[str, str], str] = {
     ("tt", "static"): "TT static (3-view)",
@@ -19,6 +22,8 @@ ROW_LABELS: dict[tuple[str, str], str] = {
 }
 ABSENT_MARK = "†"  # our cell has no counterpart in the paper's table
 EMPTY = "—"        # no episodes
+# The occluded sum is also given without this task: most of the occluded gain of the v6 grid was its (issue 21)
+SUM_EXCLUDED = "retrieve_pack"
 
 
 def row_label(method: str, camera: str) -> str:
@@ -60,8 +65,10 @@ def table_markdown(records: Sequence[Mapping], *, methods: Sequence[str] | None 
     each followed, when ``paper`` is given, by a "↳ paper" row with the paper's k/n and its Wilson interval.
     Columns: each task of ``tasks`` x {no occ, occ}, then Sum no occ / Sum occ.  Where ``paper`` is given,
     Sum adds only the columns the paper has (so ours and the paper's add the same cells) and columns the paper
-    lacks (Retrieve Pack no occ) carry the ABSENT_MARK in the header and "N/A" in paper rows.  Below the table,
-    the relative gain of AV over static on each Sum, ours next to the paper's.
+    lacks (Retrieve Pack no occ) carry the ABSENT_MARK in the header and "N/A" in paper rows.  With
+    ``SUM_EXCLUDED`` (Retrieve Pack) among several tasks, a third Sum column adds the occluded cells without it.
+    Below the table, the relative gain of AV over static on each Sum, ours next to the paper's, and
+    (``paired_markdown``) the paired AV-only / static-only counts and McNemar p-values.
     """
     tl = tally(records)
     methods = list(methods) if methods is not None else _ordered({k[0] for k in tl}, _paper.METHODS)
@@ -75,7 +82,9 @@ def table_markdown(records: Sequence[Mapping], *, methods: Sequence[str] | None 
     header = ["Method"]
     for t, o in cols:
         header.append(column_label(t, o) + ("" if has(o, t) else f" {ABSENT_MARK}"))
-    header += ["Sum no occ", "Sum occ"]
+    excl = SUM_EXCLUDED in tasks and len(tasks) > 1
+    label_x = f"Sum occ w/o {_paper.TASK_LABELS.get(SUM_EXCLUDED, SUM_EXCLUDED)}"
+    header += ["Sum no occ", "Sum occ"] + ([label_x] if excl else [])
     lines = [] if title is None else [f"### {title}", ""]
     lines += ["| " + " | ".join(header) + " |", "|" + "|".join([":---"] + [":---:"] * (len(header) - 1)) + "|"]
 
@@ -90,6 +99,9 @@ def table_markdown(records: Sequence[Mapping], *, methods: Sequence[str] | None 
                 s = sum_tallies(tl[(m, c, o, t)] for t in tasks if (m, c, o, t) in tl and has(o, t))
                 sums[(m, c, o)] = s
                 row.append(format_cell(s, z))
+            if excl:
+                row.append(format_cell(sum_tallies(tl[(m, c, True, t)] for t in tasks
+                                                   if (m, c, True, t) in tl and has(True, t) and t != SUM_EXCLUDED), z))
             lines.append("| " + " | ".join(row) + " |")
             if paper is None:
                 continue
@@ -101,6 +113,10 @@ def table_markdown(records: Sequence[Mapping], *, methods: Sequence[str] | None 
                 vals = [paper.get((m, c, o, t)) for t in tasks]
                 s = sum_tallies(Tally(*v) for v in vals if v is not None)
                 paper_sums[(m, c, o)] = s
+                prow.append(format_cell(s, z) if s.episodes else "N/A")
+            if excl:
+                s = sum_tallies(Tally(*paper[(m, c, True, t)]) for t in tasks
+                                if paper.get((m, c, True, t)) is not None and t != SUM_EXCLUDED)
                 prow.append(format_cell(s, z) if s.episodes else "N/A")
             lines.append("| " + " | ".join(prow) + " |")
 
@@ -120,6 +136,43 @@ def table_markdown(records: Sequence[Mapping], *, methods: Sequence[str] | None 
                 pg = [_gain_text(relative_gain(paper_sums[(m, "static", o)], paper_sums[(m, "av", o)]))
                       for o in (False, True)]
                 lines.append(f"| ↳ paper | {pg[0]} | {pg[1]} |")
+        lines += ["", paired_markdown(records, methods=methods, tasks=tasks,
+                                      has=has).rstrip("\n")]
+    return "\n".join(lines) + "\n"
+
+
+def format_paired(p: Paired | None) -> str:
+    """ "a / b, p = x" (AV-only / static-only successes, exact McNemar p to 3 significant digits), or EMPTY."""
+    if p is None or p.pairs == 0:
+        return EMPTY
+    return f"{p.av_only} / {p.static_only}, p = {p.p_value:.3g}"
+
+
+def paired_markdown(records: Sequence[Mapping], *, methods: Sequence[str] | None = None,
+                    tasks: Sequence[str] | None = None, has=None) -> str:
+    """Markdown of the paired comparison of AV and static on the same scenes (``stats.paired_outcomes``):
+    one row per method, the columns of ``table_markdown`` (task x {no occ, occ}, Sum no occ, Sum occ and,
+    with ``SUM_EXCLUDED`` among several tasks, the occluded sum without it); cells "AV-only / static-only,
+    p = exact two-sided McNemar p".  ``has(occlusion, task)``: which cells the sums add (default all)."""
+    pr = paired_outcomes(records)
+    methods = list(methods) if methods is not None else _ordered({k[0] for k in pr}, _paper.METHODS)
+    tasks = list(tasks) if tasks is not None else _ordered({k[2] for k in pr}, _paper.TASKS)
+    has = (lambda o, t: True) if has is None else has  # noqa: E731
+    cols = [(t, o) for t in tasks for o in (False, True)]
+    excl = SUM_EXCLUDED in tasks and len(tasks) > 1
+    header = (["Paired AV vs static"] + [column_label(t, o) for t, o in cols] + ["Sum no occ", "Sum occ"]
+              + ([f"Sum occ w/o {_paper.TASK_LABELS.get(SUM_EXCLUDED, SUM_EXCLUDED)}"] if excl else []))
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join([":---"] + [":---:"] * (len(header) - 1)) + "|"]
+    for m in methods:
+        row = [m.upper()] + [format_paired(pr.get((m, o, t))) for t, o in cols]
+        for o in (False, True):
+            row.append(format_paired(sum_paired(pr[(m, o, t)] for t in tasks if (m, o, t) in pr and has(o, t))))
+        if excl:
+            row.append(format_paired(sum_paired(pr[(m, True, t)] for t in tasks
+                                                if (m, True, t) in pr and has(True, t) and t != SUM_EXCLUDED)))
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Paired: successes of AV alone / of static alone on the same scenes (same episode and seed), "
+              "p = exact two-sided McNemar test on those discordant pairs."]
     return "\n".join(lines) + "\n"
 
 
