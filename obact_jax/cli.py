@@ -11,7 +11,7 @@ from typing import Sequence
 
 import obact_jax
 from obact_jax.evaluate import paper as _paper
-from obact_jax.evaluate.config import OCCLUSION_NAMES, ROLE_METHODS, SENSOR_NOISE, EvalConfig
+from obact_jax.evaluate.config import DISTRACTOR_MODES, OCCLUSION_NAMES, ROLE_METHODS, SENSOR_NOISE, EvalConfig
 
 EVAL_METHODS = ("tt",)  # what ``obact eval`` can run today ("bc" once issue 8/9's BC evaluation exists)
 
@@ -45,7 +45,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
     --method tt  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
     --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
-    --reassign-actor  --roles location|match  --sensor-noise off|d405  --first-episode F  --shard I/N  --report.
+    --reassign-actor  --roles location|match|reach  --sensor-noise d405|off  --robots 5  --distractors half|off|all
+    --first-episode F  --shard I/N  --report.
     ``eval_config`` turns the parsed options into an ``EvalConfig``."""
     parser.add_argument("--method", type=_csv(EVAL_METHODS), default=["tt"], help="comma list of tt")
     parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
@@ -65,16 +66,22 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--no-paper", action="store_true", help="leave the paper's numbers out of the table")
     parser.add_argument("--perfect-calibration", action="store_true",
-                        help="no calibration error (default: one sampled error per run, the same robot throughout)")
+                        help="no calibration error on any robot (default: each robot of --robots its own sampled error)")
     parser.add_argument("--reassign-actor", action="store_true",
                         help="let the observer execute when only it can reach the transferred trajectory "
                              "(not in the paper)")
     parser.add_argument("--roles", choices=ROLE_METHODS, default="location",
                         help="observer choice: 'location' (default; the arm nearer to where registration puts the "
-                             "demo view, beyond the paper) or 'match' (the paper's aggregated match score)")
-    parser.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="off",
-                        help="wrist-camera noise: 'off' (default; exact renders) or 'd405' (stereo depth noise "
-                             "growing with distance squared, holes at depth edges, colour noise; sim.sensor)")
+                             "demo view, beyond the paper), 'match' (the paper's aggregated match score) or 'reach' "
+                             "(location, then swap when only the observer reaches the transferred keyframes)")
+    parser.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="d405",
+                        help="wrist-camera noise: 'd405' (default; stereo depth noise growing with distance squared, "
+                             "holes at depth edges, colour noise; sim.sensor) or 'off' (exact renders)")
+    parser.add_argument("--robots", type=int, default=5,
+                        help="robot population K: episode i runs on robot i mod K, each with its own calibration "
+                             "error and its own demo (default 5; 1: one robot for the whole grid)")
+    parser.add_argument("--distractors", choices=DISTRACTOR_MODES, default="half",
+                        help="distractors in the test scenes: 'half' (default; the odd episodes), 'off' or 'all'")
     parser.add_argument("--first-episode", type=int, default=0,
                         help="run episodes FIRST..EPISODES-1 of every cell only (seeds unchanged; for splitting a "
                              "grid between machines)")
@@ -96,7 +103,8 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
         episodes=args.episodes, seed=args.seed, paired=not args.unpaired, batch_size=args.batch_size,
         first_episode=args.first_episode, shard=tuple(args.shard), progress=not args.no_progress,
         paper=not args.no_paper, report=args.report, perfect_calibration=args.perfect_calibration,
-        reassign_actor=args.reassign_actor, roles=args.roles, sensor_noise=args.sensor_noise)
+        reassign_actor=args.reassign_actor, roles=args.roles, sensor_noise=args.sensor_noise, robots=args.robots,
+        distractors=args.distractors)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,8 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, help="scene and calibration seed (default: 0)")
     d.add_argument("--no-occluder", action="store_true", help="leave the occluders out")
     d.add_argument("--fast", action="store_true", help="a cheaper pipeline preset (fewer Gaussians and steps)")
-    d.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="off",
-                   help="wrist-camera noise: 'off' (default; exact renders) or 'd405' (sim.sensor)")
+    d.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="d405",
+                   help="wrist-camera noise: 'd405' (default; sim.sensor) or 'off' (exact renders)")
     add_eval_arguments(sub.add_parser("eval", help="run the Table I evaluation grid (trajectory transfer)"))
     return p
 

@@ -106,3 +106,34 @@ def test_pipeline_roles_option_is_checked():
     from obact_jax.active.roles import exploration_roles
     with pytest.raises(ValueError, match="method"):
         exploration_roles(jax.random.PRNGKey(0), None, None, method="nearest")
+
+
+def test_reassign_by_reach_swaps_only_when_the_observer_alone_reaches():
+    from obact_jax.active.roles import DemoLocation, exploration_roles, reassign_by_reach
+    from obact_jax.geometry import host
+
+    roles = RoleAssignment("left", "right", {"left": np.ones(3), "right": np.zeros(3)}, {"left": 3.0, "right": 0.0},
+                           True, "", method="location")
+    T_cam = host.pose(None, (0.0, 0.3, 0.4))
+    loc = DemoLocation(T_cam, 1, 20, True)
+    T_cam_ee = np.stack([host.pose(None, (0.0, 0.0, z)) for z in (0.2, 0.3)])
+    asked = []
+
+    def reach_if(arms_ok):
+        def reach(arm, T_world_ee):
+            asked.append(arm)
+            # the keyframes arrive in the world through the located demo camera
+            np.testing.assert_allclose(T_world_ee[:, :3, 3], [[0.0, 0.3, 0.6], [0.0, 0.3, 0.7]], atol=1e-12)
+            return np.array([arm in arms_ok, True])
+        return reach
+
+    swapped = reassign_by_reach(roles, loc, T_cam_ee, reach_if({"left"}))
+    assert (swapped.observer, swapped.actor, swapped.method) == ("right", "left", "reach")
+    assert swapped.view_scores is roles.view_scores
+    assert reassign_by_reach(roles, loc, T_cam_ee, reach_if({"left", "right"})) is roles  # the actor reaches
+    assert reassign_by_reach(roles, loc, T_cam_ee, reach_if(set())) is roles  # neither: no help in swapping
+    asked.clear()
+    assert reassign_by_reach(roles, DemoLocation(np.eye(4), -1, 0, False), T_cam_ee, reach_if(set())) is roles
+    assert asked == []  # no location: nothing known about where the keyframes are
+    with pytest.raises(ValueError, match="reach"):
+        exploration_roles(jax.random.PRNGKey(0), None, None, method="reach")

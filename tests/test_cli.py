@@ -44,6 +44,18 @@ def test_eval_options_become_one_eval_config():
                                    "--episodes", "2", "--seed", "3", "--perfect-calibration", "--roles", "match"])
     assert eval_config(a) == EvalConfig(cameras=("av",), occlusions=(True,), tasks=("pick_mug",), episodes=2,
                                         seed=3, perfect_calibration=True, roles="match")
-    assert eval_config(a).run_settings() == {"seed": 3, "paired": True, "perfect_calibration": True,
-                                             "reassign_actor": False, "roles": "match", "sensor_noise": "off",
+    assert eval_config(a).run_settings() == {"protocol": "fair-v1", "seed": 3, "paired": True,
+                                             "perfect_calibration": True, "reassign_actor": False, "roles": "match",
+                                             "sensor_noise": "d405", "robots": 5, "distractors": "half",
                                              "pipeline_config": "None"}
+    # the fair protocol's population, sensor noise and distractors are the defaults; each has its off switch
+    b = build_parser().parse_args(["eval", "--robots", "1", "--sensor-noise", "off", "--distractors", "off"])
+    cb = eval_config(b)
+    assert (cb.robots, cb.sensor_noise, cb.distractors) == (1, "off", "off")
+    assert eval_config(build_parser().parse_args(["eval", "--distractors", "all"])).distractors == "all"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["eval", "--distractors", "some"])
+    with pytest.raises(ValueError, match="robots"):
+        eval_config(build_parser().parse_args(["eval", "--robots", "0"]))
+    assert build_parser().parse_args(["demo"]).sensor_noise == "d405"
+    assert eval_config(build_parser().parse_args(["eval", "--roles", "reach"])).roles == "reach"

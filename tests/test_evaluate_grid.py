@@ -194,8 +194,9 @@ def test_eval_arguments():
     assert _parse(["--out", "DIR"]) == EvalConfig(out="DIR")
     with pytest.raises(dataclasses.FrozenInstanceError):
         c.seed = 1
-    assert _parse(["--unpaired", "--no-progress", "--shard", "1/4", "--sensor-noise", "d405"]) == EvalConfig(
-        paired=False, progress=False, shard=(1, 4), sensor_noise="d405")
+    assert _parse(["--unpaired", "--no-progress", "--shard", "1/4", "--sensor-noise", "off"]) == EvalConfig(
+        paired=False, progress=False, shard=(1, 4), sensor_noise="off")
+    assert _parse(["--robots", "1", "--distractors", "all"]) == EvalConfig(robots=1, distractors="all")
 
 
 def test_eval_config_refuses_bad_values():
@@ -203,7 +204,8 @@ def test_eval_config_refuses_bad_values():
                       ({"cameras": ()}, "cameras"), ({"occlusions": ("off",)}, "occlusions"),
                       ({"shard": (2, 2)}, "shard"), ({"first_episode": 100}, "first_episode"),
                       ({"roles": "nearest"}, "roles"), ({"batch_size": 0}, "batch_size"),
-                      ({"sensor_noise": "d435"}, "sensor_noise"), ({"paired": 1}, "paired")):
+                      ({"sensor_noise": "d435"}, "sensor_noise"), ({"paired": 1}, "paired"),
+                      ({"robots": 0}, "robots"), ({"robots": True}, "robots"), ({"distractors": "some"}, "distractors")):
         with pytest.raises(ValueError, match=name):
             EvalConfig(**bad)
     with pytest.raises(ValueError, match="EvalConfig"):
@@ -228,9 +230,11 @@ def test_rerun_with_other_settings_is_refused_and_the_same_settings_resume(tmp_p
     base = ["--tasks", "pick_mug", "--episodes", "2", "--out", str(out), "--no-progress", "--camera", "av"]
     eval_main(_parse(base), fake_episode)
     lines = open(out / "episodes.jsonl").read().splitlines()
-    assert json.load(open(out / "run.json"))["sensor_noise"] == "off"
-    for extra, name in ((["--sensor-noise", "d405"], "sensor_noise"), (["--roles", "match"], "roles"),
-                        (["--unpaired"], "paired"), (["--reassign-actor"], "reassign_actor")):
+    run = json.load(open(out / "run.json"))
+    assert (run["sensor_noise"], run["robots"], run["distractors"], run["protocol"]) == ("d405", 5, "half", "fair-v1")
+    for extra, name in ((["--sensor-noise", "off"], "sensor_noise"), (["--roles", "match"], "roles"),
+                        (["--unpaired"], "paired"), (["--reassign-actor"], "reassign_actor"),
+                        (["--robots", "1"], "robots"), (["--distractors", "off"], "distractors")):
         with pytest.raises(ValueError, match=name):
             eval_main(_parse(base + extra), lambda s: pytest.fail("ran an episode under other settings"))
     assert open(out / "episodes.jsonl").read().splitlines() == lines, "nothing appended"
@@ -245,6 +249,16 @@ def test_rerun_with_other_settings_is_refused_and_the_same_settings_resume(tmp_p
         eval_main(_parse(["--tasks", "pick_mug", "--episodes", "3", "--out", str(legacy), "--no-progress",
                           "--camera", "av"]), lambda s: pytest.fail("resumed episodes rerun"))
     assert (legacy / "run.json").exists()
+    # a run.json from before the fair protocol (no protocol, robots or distractors keys) is not resumed under it
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "episodes.jsonl").write_text(open(out / "episodes.jsonl").read())
+    settings = {k: v for k, v in json.load(open(out / "run.json")).items()
+                if k not in ("protocol", "robots", "distractors")}
+    (old / "run.json").write_text(json.dumps({**settings, "sensor_noise": "off"}))
+    with pytest.raises(ValueError, match="protocol"):
+        eval_main(_parse(["--tasks", "pick_mug", "--episodes", "2", "--out", str(old), "--no-progress", "--camera",
+                          "av"]), lambda s: pytest.fail("ran an episode under other settings"))
 
 
 def test_report_writes_tables_from_a_partial_store_without_running(tmp_path):

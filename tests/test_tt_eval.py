@@ -138,11 +138,25 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
     issue 7's 1 cm / 2 deg, which 8 of the 10 unoccluded Pick Mug episodes of the 2026-12-14 grid met (sampled
     calibration; worst 2.1 cm / 7.5 deg).  The rotation error times the ~0.3 m camera distance dominates the
     Delta^C translation; the key-part centre, what the grasp needs, moved by at most 7 mm there (0.3-3.4 mm
-    for static).  The bounds below are those measurements with margin."""
-    ctx, demo = perfect
-    cell = Cell("tt", "static", False, TASK)
-    spec = EpisodeSpec(cell, 1, episode_seed(0, cell, 1))
-    record = tt.tt_episode(spec, ctx, demo=demo)
+    for static).  The bounds below are those measurements with margin.
+
+    The record was written under the old tool-arm rule (the least joint travel), which decided this demo's
+    arms; the fair protocol draws the arm at random (``TaskConfig.actor_rule``), so the comparison runs the
+    demo and the scene under the old rule: everything else must be as main had it."""
+    from obact_jax.sim.tasks.base import Task
+
+    split = Task._split_roles
+    mp = pytest.MonkeyPatch()
+    mp.setattr(Task, "_split_roles", lambda self, T, actor, rng, rule="random": split(self, T, actor, rng, "travel"))
+    ctx = TTContext(perfect[0].calib)
+    try:
+        demo = ctx.demo(TASK)
+        cell = Cell("tt", "static", False, TASK)
+        spec = EpisodeSpec(cell, 1, episode_seed(0, cell, 1))
+        record = tt.tt_episode(spec, ctx, demo=demo)
+    finally:
+        mp.undo()
+        ctx.close()
     assert isinstance(record, TTRecord) and record.success == record.execution.success
     rec = record.to_json()
     json.dumps(rec, allow_nan=False)  # JSON-able
@@ -150,7 +164,12 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
     with open(MAIN_RECORD) as f:
         want = json.load(f)
     assert set(rec["times"]) == set(want.pop("time_keys"))
-    assert set(rec) == set(want) | {"times", "total_s"}
+    # the fair protocol's fields (issue 21) came after it
+    fair = {"protocol", "robot_seed", "distractors", "demo_view_occluded", "demo_view_visibility", "planner_world"}
+    assert set(rec) == set(want) | {"times", "total_s"} | fair
+    assert (rec["protocol"], rec["robot_seed"], rec["distractors"], rec["planner_world"]) == ("fair-v1", 0, False,
+                                                                                              "truth")
+    assert rec["demo_view_occluded"] is False and 0.0 < rec["demo_view_visibility"] <= 1.0
     # key-part visibility is truth measured through the wrist camera's frustum, which the one-wrist-camera
     # fix (sim.aloha.wrist_camera, after this record was saved) widened to the captures' own: it moves,
     # nothing the method sees or does does
@@ -197,11 +216,12 @@ def test_static_episode_with_d405_sensor_noise(perfect):
     assert rec.success, rec.failure
 
 
-def _args(tmp_path, *extra) -> EvalConfig:
+def _args(tmp_path, *extra, population=("--robots", "1", "--sensor-noise", "off", "--distractors", "off")
+          ) -> EvalConfig:
     p = add_eval_arguments(argparse.ArgumentParser())
     return eval_config(p.parse_args(["--method", "tt", "--camera", "static", "--occlusion", "off", "--tasks", TASK,
                                      "--episodes", "3", "--seed", "0", "--out", str(tmp_path), "--no-progress",
-                                     *extra]))
+                                     *population, *extra]))
 
 
 def test_tiny_grid_end_to_end_writes_all_outputs_and_resumes(tmp_path, perfect):
@@ -303,3 +323,85 @@ def test_pose_error_is_precise_near_identity_and_symmetric():
         dt, dr = pose_error(a, b)
         assert dt == pytest.approx(0.1) and dr == pytest.approx(np.degrees(ang), rel=1e-6, abs=1e-9)
         assert pose_error(b, a) == pytest.approx((dt, dr))
+
+
+def test_robot_population_runs_episode_i_on_robot_i_mod_k_with_distractors_in_half(tmp_path, monkeypatch):
+    # run_eval's wiring, with the episodes faked: which robot (context) and scene each episode gets
+    seen = {}
+
+    def fake(spec, context, *, distractors, **kw):
+        seen[(spec.cell.camera, spec.episode)] = (context.robot, context, distractors)
+        return {"success": spec.episode % 3 == 0, "robot_seed": context.robot, "distractors": distractors}
+
+    class Rec(dict):
+        def to_json(self):
+            return dict(self)
+
+    monkeypatch.setattr(tt, "tt_episode", lambda spec, context, **kw: Rec(fake(spec, context, **kw)))
+    monkeypatch.setattr(tt, "tt_episodes", lambda specs, contexts, *, distractors, **kw: [
+        Rec(fake(s, c, distractors=d, **kw)) for s, c, d in zip(specs, contexts, distractors)])
+    for batch in ("1", "4"):
+        seen.clear()
+        config = _args(tmp_path / batch, "--episodes", "10", "--camera", "static,av", "--batch-size", batch,
+                       population=())
+        assert (config.robots, config.sensor_noise, config.distractors) == (5, "d405", "half")
+        assert tt.run_eval(config) == 0
+        assert len(seen) == 20
+        for (cam, i), (r, ctx, d) in seen.items():
+            assert r == i % 5 and ctx.robot == r
+            assert d == (i % 2 == 1)
+            assert seen[("static", i)][1] is seen[("av", i)][1]  # paired cells: the same robot
+        assert sum(d for _, _, d in seen.values()) == 10  # half of the scenes
+        ctxs = {r: c for r, c, _ in seen.values()}
+        assert sorted(ctxs) == [0, 1, 2, 3, 4]
+        for a in range(5):  # each robot its own calibration error and sensor seed
+            for b in range(a + 1, 5):
+                assert not _same(ctxs[a].calib, ctxs[b].calib)
+                assert ctxs[a].sensor != ctxs[b].sensor
+        assert _same(ctxs[0].calib, tt.run_calibration(0))  # robot 0: the draw of the single-robot runs
+        recs = [json.loads(x) for x in (tmp_path / batch / "episodes.jsonl").read_text().splitlines()]
+        assert {(r["episode"], r["robot_seed"]) for r in recs} == {(i, i % 5) for i in range(10)}
+        run = json.loads((tmp_path / batch / "run.json").read_text())
+        assert (run["robots"], run["distractors"], run["sensor_noise"], run["protocol"]) == (5, "half", "d405",
+                                                                                           "fair-v1")
+    # the switches: one robot, no distractors, no sensor noise
+    seen.clear()
+    assert tt.run_eval(_args(tmp_path / "off", "--episodes", "4")) == 0
+    assert {r for r, _, _ in seen.values()} == {0} and not any(d for _, _, d in seen.values())
+    assert all(c.sensor is None for _, c, _ in seen.values())
+    with pytest.raises(ValueError, match="robot"):
+        tt.robot_context(config, 5)
+
+
+def test_tt_episodes_takes_one_context_per_spec_and_checks_the_lengths(perfect):
+    ctx, _ = perfect
+    cell = Cell("tt", "static", False, TASK)
+    specs = [EpisodeSpec(cell, i, i) for i in range(2)]
+    with pytest.raises(ValueError, match="one TTContext per spec"):
+        tt.tt_episodes(specs, [ctx])
+    with pytest.raises(ValueError, match="one per spec"):
+        tt.tt_episodes(specs, ctx, distractors=[True])
+
+
+def test_new_record_fields_round_trip_through_json():
+    from obact_jax.evaluate.results import EpisodeStore
+    from obact_jax.evaluate.tt_record import RolesStage
+
+    roles = RolesStage(observer="left", actor="right", task_actor="right", swapped=False, valid=False, method="match",
+                       decided_by="match", view_scores={"left": (0.0, 1.0, 2.0)}, exploration_reached=(True,) * 6,
+                       exploration_visibility=(1.0,) * 6, static_view=0, yaw_rel_deg=3.0)
+    rec = TTRecord(camera_mode="av", demo_seed=3, demo_observer="left", demo_actor="right", roles=roles,
+                   protocol="fair-v1", robot_seed=4, distractors=True, demo_view_occluded=True,
+                   demo_view_visibility=0.25, planner_world="perceived")
+    out = json.loads(json.dumps(rec.to_json(), allow_nan=False))
+    want = {"protocol": "fair-v1", "robot_seed": 4, "distractors": True, "demo_view_occluded": True,
+            "demo_view_visibility": 0.25, "planner_world": "perceived"}
+    assert {k: out[k] for k in want} == want
+    assert out["failure"] == "roles"
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:
+        store = EpisodeStore(os.path.join(d, "e.jsonl"))
+        store.append({**rec.to_json(), "method": "tt", "camera": "av", "occlusion": True, "task": TASK,
+                      "episode": 0, "seed": 1})
+        back = store.records()[0]
+    assert {k: back[k] for k in want} == want

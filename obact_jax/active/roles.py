@@ -8,12 +8,16 @@ the RGB-D demonstration (matches lifted by depth, Procrustes-RANSAC) to estimate
 test scene, and make the observer the arm whose exploration cameras are nearer to it.  Under occlusion the
 match score favours the arm whose views are *not* hidden, which is often the arm far from v*_demo; the
 located view does not depend on how many matches survive, only on one view registering well.
+
+Further beyond the paper, ``reassign_by_reach`` (method "reach"): the located demo camera also says where the
+transferred keyframes will be (the demo's camera-frame keyframes carried by it), before the observer moves;
+when the location rule's actor cannot reach them all and the other arm can, the two swap.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import jax
 import numpy as np
@@ -35,7 +39,7 @@ class RoleAssignment:
     aggregate: dict
     valid: bool
     reason: str
-    method: str = "match"  # "match" (the paper) or "location" (see reassign_by_location)
+    method: str = "match"  # "match" (the paper), "location" (reassign_by_location), "reach" (reassign_by_reach)
     location: "DemoLocation | None" = None
 
 
@@ -140,20 +144,45 @@ def reassign_by_location(roles: RoleAssignment, location: DemoLocation, arm_eyes
     return dataclasses.replace(roles, observer=observer, actor=actor, method="location")
 
 
-ROLE_METHODS = ("match", "location")
+def reassign_by_reach(roles: RoleAssignment, location: DemoLocation, T_cam_ee: np.ndarray,
+                      reach: Callable[[str, np.ndarray], np.ndarray]) -> RoleAssignment:
+    """Swap observer and actor when the actor cannot reach the transferred keyframes and the observer can.
+
+    T_cam_ee: (K, 4, 4) the demo's end-effector keyframes in the demo camera's frame; carried by the located
+    demo camera they are ``location.T_world_cam @ T_cam_ee`` in the robot's world (all from the exploration
+    views' registration with reported poses: known before the observer moves).  reach(arm, T_world_ee
+    (K, 4, 4)) -> (K,) bool: ``arm`` reaches each (believed kinematics).  ``roles`` unchanged when the
+    location is not valid or the swap does not help; else method "reach"."""
+    if not location.valid:
+        return roles
+    T_world_ee = np.asarray(location.T_world_cam, np.float64)[None] @ np.asarray(T_cam_ee, np.float64)
+    if np.asarray(reach(roles.actor, T_world_ee), bool).all():
+        return roles
+    if not np.asarray(reach(roles.observer, T_world_ee), bool).all():
+        return roles
+    return dataclasses.replace(roles, observer=roles.actor, actor=roles.observer, method="reach")
 
 
-def exploration_roles(key, demo, exploration, *, method: str = "location",
-                      matcher: Matcher | None = None) -> RoleAssignment:
+ROLE_METHODS = ("match", "location")  # need the exploration and the demo capture only (the pipeline's options)
+TRAJECTORY_ROLE_METHODS = ROLE_METHODS + ("reach",)  # "reach" also needs the demo's keyframes (trajectory transfer)
+
+
+def exploration_roles(key, demo, exploration, *, method: str = "location", matcher: Matcher | None = None,
+                      T_cam_ee: np.ndarray | None = None,
+                      reach: Callable[[str, np.ndarray], np.ndarray] | None = None) -> RoleAssignment:
     """Stage 2 on a whole exploration: ``assign_roles`` (the paper's match score) and, for
-    ``method="location"``, ``locate_demo_view`` + ``reassign_by_location`` on top of it.
+    ``method="location"``, ``locate_demo_view`` + ``reassign_by_location`` on top of it; ``method="reach"``
+    adds ``reassign_by_reach`` on top of that (needs ``T_cam_ee`` (K, 4, 4), the demo's keyframes in its
+    camera frame, and ``reach``, see there).
 
     demo: an observation with rgb (H, W, 3), depth (H, W), obj_mask (H, W) and camera (the v*_demo capture);
     exploration: an ``active.explore.Exploration`` (views with rgb, depth, obj_mask, camera,
     T_world_cam_reported; ``reached`` per view; ``of_arm(arm)`` indices); key: jax PRNG key for RANSAC.
     """
-    if method not in ROLE_METHODS:
-        raise ValueError(f"method must be one of {ROLE_METHODS}, got {method!r}")
+    if method not in TRAJECTORY_ROLE_METHODS:
+        raise ValueError(f"method must be one of {TRAJECTORY_ROLE_METHODS}, got {method!r}")
+    if method == "reach" and (T_cam_ee is None or reach is None):
+        raise ValueError("method 'reach' needs T_cam_ee (the demo's camera-frame keyframes) and reach")
     arms = tuple(dict.fromkeys(exploration.arms))
     roles = assign_roles(demo.rgb, demo.obj_mask, {a: exploration.images(a) for a in arms},
                          {a: exploration.masks(a) for a in arms}, matcher=matcher)
@@ -165,5 +194,6 @@ def exploration_roles(key, demo, exploration, *, method: str = "location",
     loc = locate_demo_view(key, demo.rgb, demo.depth, demo.obj_mask, demo.camera, views, matcher=matcher)
     eyes = {a: np.stack([exploration.views[i].T_world_cam_reported[:3, 3] for i in exploration.of_arm(a)])
             for a in arms}
-    return dataclasses.replace(reassign_by_location(roles, loc, eyes), location=loc)
+    roles = dataclasses.replace(reassign_by_location(roles, loc, eyes), location=loc)
+    return roles if method == "location" else reassign_by_reach(roles, loc, T_cam_ee, reach)
 

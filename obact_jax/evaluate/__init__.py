@@ -31,8 +31,10 @@ from obact_jax.evaluate.grid import (
 from obact_jax.evaluate.paper import PAPER_SUMS, PAPER_TABLE_I, TASK_LABELS, TASKS, paper_has
 from obact_jax.evaluate.plots import chart_data, write_bar_chart
 from obact_jax.evaluate.results import EpisodeStore, record_key
-from obact_jax.evaluate.stats import Z95, Tally, relative_gain, sum_tallies, tally, wilson_interval
-from obact_jax.evaluate.tables import format_cell, row_label, table_markdown, write_table
+from obact_jax.evaluate.stats import (
+    Z95, Paired, Tally, mcnemar_exact, paired_outcomes, relative_gain, sum_paired, sum_tallies, tally, wilson_interval,
+)
+from obact_jax.evaluate.tables import format_cell, paired_markdown, row_label, table_markdown, write_table
 from obact_jax.evaluate.tt_record import (
     ExecutionStage, PoseStage, RolesStage, TransferStage, TTRecord, ViewStage, failure_label,
 )
@@ -59,4 +61,5 @@ __all__ = [
     "eval_main", "expand_grid", "failure_label", "format_cell", "paper_has", "record_key", "record_tt_demo",
     "relative_gain", "row_label", "run_calibration", "run_eval", "run_grid", "sum_tallies", "table_markdown",
     "tally", "tt_episode", "tt_episodes", "wilson_interval", "write_bar_chart", "write_outputs", "write_table",
+    "Paired", "mcnemar_exact", "paired_markdown", "paired_outcomes", "sum_paired",
 ]

@@ -9,8 +9,13 @@ from typing import Any
 from obact_jax.evaluate import paper as _paper
 
 OCCLUSION_NAMES: dict[str, bool] = {"off": False, "on": True}
-ROLE_METHODS = ("location", "match")  # as active.roles.ROLE_METHODS (not imported: that pulls in JAX)
+ROLE_METHODS = ("location", "match", "reach")  # as active.roles.TRAJECTORY_ROLE_METHODS (not imported: JAX)
 SENSOR_NOISE = ("off", "d405")  # sim.sensor.sensor_preset names
+DISTRACTOR_MODES = ("off", "half", "all")  # which episodes' scenes get the two distractors
+# The evaluation protocol the episodes run under, named on every record and in run.json.  "fair-v1" (issue 21):
+# occluders placed without the demonstration, the tool arm drawn at random among the feasible ones, a
+# population of robots (calibration per episode), d405 sensor noise and distractors in half of the scenes.
+PROTOCOL = "fair-v1"
 
 
 def _names(name: str, value, choices) -> tuple:
@@ -37,7 +42,10 @@ class EvalConfig:
     episode) share the scene); first_episode / shard (i, n): the part of the grid this process runs.
     How they run (``run_settings()``, stored in run.json): seed, paired, perfect_calibration (no calibration
     error; default one sampled error per run), reassign_actor (the observer may execute, not in the paper),
-    roles ("location" or the paper's "match"), sensor_noise ("off" or "d405"), pipeline_config (an
+    roles ("location", the paper's "match", or "reach": location, then the actor must reach the transferred
+    keyframes), sensor_noise ("d405", the default, or "off"), robots (K: the
+    population; episode i is robot i mod K, each with its own calibration error and demo; 1: one robot),
+    distractors ("half", the default: the odd episodes of every cell; "off"; "all"), pipeline_config (an
     ``active.pipeline.PipelineConfig`` for the AV cells; None: its defaults).
     Where: out (folder of episodes.jsonl, table.md, success.png, summary.json, run.json); batch_size
     (episodes of one cell whose physics runs as one rollout; 1: one at a time); progress (a tqdm bar);
@@ -61,7 +69,9 @@ class EvalConfig:
     perfect_calibration: bool = False
     reassign_actor: bool = False
     roles: str = "location"
-    sensor_noise: str = "off"
+    sensor_noise: str = "d405"
+    robots: int = 5
+    distractors: str = "half"
     pipeline_config: Any = None  # active.pipeline.PipelineConfig | None
 
     def __post_init__(self):
@@ -93,16 +103,33 @@ class EvalConfig:
             raise ValueError(f"roles must be one of {ROLE_METHODS}, got {self.roles!r}")
         if self.sensor_noise not in SENSOR_NOISE:
             raise ValueError(f"sensor_noise must be one of {SENSOR_NOISE}, got {self.sensor_noise!r}")
+        _int("robots", self.robots, 1)
+        if self.distractors not in DISTRACTOR_MODES:
+            raise ValueError(f"distractors must be one of {DISTRACTOR_MODES}, got {self.distractors!r}")
+
+    def robot_of(self, episode: int) -> int:
+        """The robot (0..robots-1) of episode ``episode`` of every cell: episode mod robots (paired cells
+        and both occlusions of one episode share the robot as they share the scene)."""
+        return int(episode) % self.robots
+
+    def distractors_in(self, episode: int) -> bool:
+        """Whether episode ``episode``'s scene has distractors: never ("off"), always ("all"), or in the odd
+        episodes ("half": exactly half of an even count, shared by the paired cells of one episode)."""
+        return self.distractors == "all" or (self.distractors == "half" and int(episode) % 2 == 1)
 
     def run_settings(self) -> dict:
         """What changes what an episode does (not which episodes run), as run.json stores it (JSON values;
         ``pipeline_config`` as its repr): a store's episodes are only resumed under the same values."""
-        return {"seed": self.seed, "paired": self.paired, "perfect_calibration": self.perfect_calibration,
-                "reassign_actor": self.reassign_actor, "roles": self.roles, "sensor_noise": self.sensor_noise,
-                "pipeline_config": repr(self.pipeline_config)}
+        return {"protocol": PROTOCOL, "seed": self.seed, "paired": self.paired,
+                "perfect_calibration": self.perfect_calibration, "reassign_actor": self.reassign_actor,
+                "roles": self.roles, "sensor_noise": self.sensor_noise, "robots": self.robots,
+                "distractors": self.distractors, "pipeline_config": repr(self.pipeline_config)}
 
 
-# run.json's keys with their defaults (a run.json from before a key existed ran with its default)
-RUN_SETTINGS: dict = EvalConfig().run_settings()
+# run.json's keys with the value a run.json from before the key existed ran with: the keys the fair protocol
+# added read as the protocol before it (one robot, no distractors; sensor noise was off by default then), so
+# such a store is never resumed under it
+RUN_SETTINGS: dict = {**EvalConfig().run_settings(), "protocol": "pre-fair", "robots": 1, "distractors": "off",
+                      "sensor_noise": "off"}
 
-__all__ = ["EvalConfig", "OCCLUSION_NAMES", "RUN_SETTINGS"]
+__all__ = ["DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PROTOCOL", "RUN_SETTINGS"]

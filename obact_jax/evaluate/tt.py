@@ -36,7 +36,7 @@ import numpy as np
 from obact_jax import robot
 from obact_jax.active.explore import Exploration, explore
 from obact_jax.active.roles import RoleAssignment, exploration_roles
-from obact_jax.evaluate.config import EvalConfig
+from obact_jax.evaluate.config import PROTOCOL, EvalConfig
 from obact_jax.evaluate.tt_context import TTContext, run_calibration
 from obact_jax.evaluate.tt_demo import DEFAULT_CAMERA, TTDemo
 from obact_jax.evaluate.tt_record import (
@@ -46,7 +46,7 @@ from obact_jax.geometry import Camera, host
 from obact_jax.geometry.host import pose_error
 from obact_jax.imitation.transfer import transfer_trajectory_ambidextrous
 from obact_jax.sim import aloha, noise
-from obact_jax.sim.sensor import SensorNoiseConfig, active, sensor_preset
+from obact_jax.sim.sensor import SensorNoiseConfig, sensor_preset
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, TaskState, Trajectory, get_task
 from obact_jax.sim.tasks.base import keyframes_feasible
 from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many
@@ -82,6 +82,13 @@ def transferred_in_world(calib: noise.Calibration, demo: TTDemo, delta_C: np.nda
     return T_A, host.to_matrix(calib.true[actor].T_world_base)[None] @ T_A
 
 
+def believed_reach(calib: noise.Calibration, arm: str, T_world_ee: np.ndarray) -> np.ndarray:
+    """(K,) bool: ``arm`` reaches each end-effector pose T_world_ee (K, 4, 4) of the robot's world, as the
+    robot believes it (its believed base; ``keyframes_feasible``'s IK)."""
+    T_base = host.inv(host.to_matrix(calib.believed[arm].T_world_base))[None] @ np.asarray(T_world_ee, np.float64)
+    return keyframes_feasible(T_base)[1]
+
+
 # ------------------------------------------------------------------------------------------ the stages
 @dataclasses.dataclass(frozen=True, eq=False)
 class EpisodeScene:
@@ -110,7 +117,8 @@ def roles_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, *, roles_
     times["explore"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     roles = exploration_roles(jax.random.fold_in(jax.random.PRNGKey(scene.seed), 2), demo.obs, expl,
-                              method=roles_method, matcher=matcher)
+                              method=roles_method, matcher=matcher, T_cam_ee=demo.T_C_EA,
+                              reach=lambda arm, T_world_ee: believed_reach(context.calib, arm, T_world_ee))
     if task.welded and roles.actor != state.actor:  # the tool is already in this arm's gripper
         roles = dataclasses.replace(roles, actor=state.actor, observer=_other(state.actor))
     times["roles"] = time.perf_counter() - t0
@@ -279,7 +287,7 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
                camera: Camera | None = None, sensor: SensorNoiseConfig | None = None,
                camera_mode: str | None = None, occlusion: bool | None = None, demo: TTDemo | None = None,
                pipeline_config=None, num_hypotheses: int = 256, matcher=None, reassign_actor: bool = False,
-               roles_method: str = "location") -> TTRecord:
+               roles_method: str = "location", distractors: bool = False) -> TTRecord:
     """One trajectory-transfer rollout for ``spec`` (a ``grid.EpisodeSpec``); ``.to_json()`` is its
     episodes.jsonl record.
 
@@ -292,13 +300,14 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
     roles_method: ``active.roles.exploration_roles``'s method ("location", the default, or the paper's
     "match"); matcher: the demo-test matcher of the roles and the relative object pose (default
     ``SiftMatcher()``).  The AV plan's candidate scoring and registration use ``pipeline_config.matcher``
-    (window-sized renders, a different job): to plug one model in everywhere, set both.
+    (window-sized renders, a different job): to plug one model in everywhere, set both.  distractors: the
+    test scene has the two distractors (``TaskConfig.distractors``).
     """
     ctx, own = _context(context, calib, camera, sensor)
     try:
         rec, job = _prepare(spec, ctx, camera_mode=camera_mode, occlusion=occlusion, demo=demo,
                             pipeline_config=pipeline_config, num_hypotheses=num_hypotheses, matcher=matcher,
-                            reassign_actor=reassign_actor, roles_method=roles_method)
+                            reassign_actor=reassign_actor, roles_method=roles_method, distractors=distractors)
         if job is None:
             return rec
         t0 = time.perf_counter()
@@ -309,15 +318,30 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
             ctx.close()
 
 
-def tt_episodes(specs, context: TTContext | None = None, *, nthread: int | None = None, calib=None, camera=None,
-                sensor=None, **kwargs) -> list[TTRecord]:
+def tt_episodes(specs, context=None, *, nthread: int | None = None, calib=None, camera=None, sensor=None,
+                distractors=False, **kwargs) -> list[TTRecord]:
     """``tt_episode`` for each of ``specs`` (same keyword arguments), the open-loop executions of all of them
     run as one batch (``sim.tasks.rollout.execute_many``, ``nthread`` threads; default the cores this process
     may use), with the same records as one by one.  times["execute"] is each episode's share of the batch's
-    execution time."""
-    ctx, own = _context(context, calib, camera, sensor)
+    execution time.  context: one ``TTContext`` for all, or a sequence of one per spec (a batch may mix the
+    robots of a population: each job carries its robot's encoder error); distractors: a bool for all, or
+    one per spec."""
+    specs = list(specs)
+    many = context is not None and not isinstance(context, TTContext)
+    if many:
+        ctxs = list(context)
+        if len(ctxs) != len(specs) or calib is not None or camera is not None or sensor is not None:
+            raise ValueError("context: a sequence needs one TTContext per spec (and no calib, camera or sensor)")
+        ctxs = [_context(c, None, None, None)[0] for c in ctxs]
+        ctx, own = None, False
+    else:
+        ctx, own = _context(context, calib, camera, sensor)
+        ctxs = [ctx] * len(specs)
+    dis = [bool(distractors)] * len(specs) if isinstance(distractors, (bool, np.bool_)) else [bool(d) for d in distractors]
+    if len(dis) != len(specs):
+        raise ValueError(f"distractors: one per spec ({len(specs)}), got {len(dis)}")
     try:
-        prepared = [_prepare(spec, ctx, **kwargs) for spec in specs]
+        prepared = [_prepare(spec, c, distractors=d, **kwargs) for spec, c, d in zip(specs, ctxs, dis)]
         todo = [i for i, (_, job) in enumerate(prepared) if job is not None]
         t0 = time.perf_counter()
         results = execute_many([prepared[i][1] for i in todo], nthread=nthread)
@@ -333,7 +357,8 @@ def tt_episodes(specs, context: TTContext | None = None, *, nthread: int | None 
 
 def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion: bool | None = None,
              demo: TTDemo | None = None, pipeline_config=None, num_hypotheses: int = 256, matcher=None,
-             reassign_actor: bool = False, roles_method: str = "location") -> tuple[TTRecord, ExecutionJob | None]:
+             reassign_actor: bool = False, roles_method: str = "location",
+             distractors: bool = False) -> tuple[TTRecord, ExecutionJob | None]:
     """``tt_episode`` up to the execution: (the record so far, the execution job), or (the finished record,
     None) when the episode ended before it (no roles, no pose)."""
     t_all = time.perf_counter()
@@ -354,12 +379,17 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
     if demo.task != task.name:
         raise ValueError(f"demo is of task {demo.task!r}, the episode's task is {task.name!r}")
     matcher = SiftMatcher() if matcher is None else matcher
-    ts = task.build(TaskConfig(occluders=occ))
+    ts = task.build(TaskConfig(occluders=occ, distractors=bool(distractors)))
     t0 = time.perf_counter()
     state = task.randomise(spec.seed, ts.config)
     scene = EpisodeScene(task, ts, ctx.tools(ts), state, task.reset(ts, state), int(spec.seed))
+    # truth diagnostic: how much of the key part v*_demo (relative to the test object) would see at the reset
+    demo_vis = task.key_visibility(ts, scene.data, state.T_world_obj @ task.demo_view(state.demo_mirror))
     clock("reset", t0)
-    head = dict(camera_mode=mode, demo_seed=demo.seed, demo_observer=demo.observer, demo_actor=demo.actor)
+    head = dict(camera_mode=mode, demo_seed=demo.seed, demo_observer=demo.observer, demo_actor=demo.actor,
+                protocol=PROTOCOL, robot_seed=ctx.robot, distractors=bool(distractors),
+                demo_view_occluded=bool(state.demo_view_occluded), demo_view_visibility=float(demo_vis),
+                planner_world=planner_world(pipeline_config))
 
     def ended(**stages) -> TTRecord:
         return TTRecord(**head, **stages, times=times, total_s=time.perf_counter() - t_all)
@@ -394,15 +424,27 @@ def _finish(rec: TTRecord, res, execute_s: float) -> TTRecord:
                                total_s=rec.total_s + execute_s)
 
 
+def planner_world(pipeline_config=None) -> str:
+    """What the episode's collision checks plan against: "truth" (the simulator's state) or, once the
+    pipeline config carries it, its ``planner_world`` (e.g. "perceived")."""
+    if pipeline_config is None:
+        from obact_jax.active.pipeline import PipelineConfig
+        pipeline_config = PipelineConfig()
+    return str(getattr(pipeline_config, "planner_world", "truth"))
+
+
 # ------------------------------------------------------------------------------------------ obact eval
 def run_eval(config: EvalConfig, context: TTContext | None = None) -> int:
     """``obact eval --method tt ...``: the grid of ``config`` through ``tt_episode``; returns the exit status.
 
-    One calibration per run (``run_calibration(config.seed, config.perfect_calibration)``), shared by every
-    demo and test episode (one robot), with ``config.sensor_noise``'s camera noise seeded by ``config.seed``:
-    the ``TTContext`` built here (or ``context``, which must hold that same robot: a caller reusing its
-    demos).  ``config.batch_size`` > 1 runs batches of one cell through ``tt_episodes`` (the same records;
-    the physics of a batch in one rollout), 1 one episode at a time.
+    A population of ``config.robots`` robots: episode i runs on robot r = i mod K (``config.robot_of``),
+    whose ``TTContext`` (built here on first use, ``robot_context``) holds its calibration
+    (``run_calibration(config.seed, config.perfect_calibration, r)``), its sensor noise
+    (``config.sensor_noise`` seeded by config.seed + r) and its demonstrations, recorded by that robot.
+    ``context`` (a caller reusing its demos) stands for robot 0 and must hold that robot.  Distractors in
+    the scenes ``config.distractors_in`` says.  ``config.batch_size`` > 1 runs batches of one cell through
+    ``tt_episodes`` (the same records; the physics of a batch, robots mixed, in one rollout), 1 one
+    episode at a time.
     """
     from obact_jax.evaluate.grid import eval_main
 
@@ -410,27 +452,44 @@ def run_eval(config: EvalConfig, context: TTContext | None = None) -> int:
         raise ValueError(f"config must be an EvalConfig, got {type(config).__name__}")
     if "bc" in config.methods:
         raise ValueError("methods: 'bc' is not implemented: issue 8/9's BC evaluation (use 'tt')")
-    calib = run_calibration(config.seed, config.perfect_calibration)
-    sensor = sensor_preset(config.sensor_noise, seed=config.seed)
-    own = context is None
-    if own:
-        context = TTContext(calib, DEFAULT_CAMERA, sensor)
-    elif not (_same_calibration(context.calib, calib) and context.sensor == active(sensor)):
-        raise ValueError("context holds another robot than config asks for (calibration or sensor noise)")
+    robots: dict[int, TTContext] = {}
+    if context is not None:
+        want = robot_context(config, 0)
+        if not (_same_calibration(context.calib, want.calib) and context.sensor == want.sensor and context.robot == 0):
+            raise ValueError("context holds another robot than config's robot 0 (calibration or sensor noise)")
+        robots[0] = context
     kw = dict(pipeline_config=config.pipeline_config, reassign_actor=config.reassign_actor, roles_method=config.roles)
 
+    def robot_of(spec) -> TTContext:
+        r = config.robot_of(spec.episode)
+        if r not in robots:
+            robots[r] = robot_context(config, r)
+        return robots[r]
+
     def episode_fn(spec):
-        return tt_episode(spec, context, **kw).to_json()
+        return tt_episode(spec, robot_of(spec), distractors=config.distractors_in(spec.episode), **kw).to_json()
 
     def batch_fn(specs):
-        return [r.to_json() for r in tt_episodes(specs, context, **kw)]
+        return [r.to_json() for r in tt_episodes(specs, [robot_of(s) for s in specs],
+                                                 distractors=[config.distractors_in(s.episode) for s in specs], **kw)]
 
     try:
         # batch_size 1: one episode at a time; else each batch's open-loop executions run as one rollout
         return eval_main(config, episode_fn, batch_episode_fn=batch_fn if config.batch_size > 1 else None)
     finally:
-        if own:
-            context.close()
+        for r, c in robots.items():
+            if c is not context:
+                c.close()
+
+
+def robot_context(config: EvalConfig, robot: int) -> TTContext:
+    """Robot ``robot`` of ``config``'s population: its calibration (``run_calibration(config.seed,
+    config.perfect_calibration, robot)``) and sensor noise (``config.sensor_noise``, seeded by config.seed +
+    robot), the default wrist camera."""
+    if isinstance(robot, bool) or not isinstance(robot, int) or not 0 <= robot < config.robots:
+        raise ValueError(f"robot must be an int in [0, {config.robots}), got {robot!r}")
+    return TTContext(run_calibration(config.seed, config.perfect_calibration, robot), DEFAULT_CAMERA,
+                     sensor_preset(config.sensor_noise, seed=config.seed + robot), robot=robot)
 
 
 def _same_calibration(a: noise.Calibration, b: noise.Calibration) -> bool:
@@ -438,6 +497,6 @@ def _same_calibration(a: noise.Calibration, b: noise.Calibration) -> bool:
     return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
 
 
-__all__ = ["CAMERA_MODES", "INLIER_THRESHOLD", "EpisodeScene", "execution_job", "execution_stage", "pose_stage",
-           "roles_stage", "run_eval", "view_stage", "transfer_stage", "transferred_in_world", "true_delta_cam",
+__all__ = ["CAMERA_MODES", "INLIER_THRESHOLD", "EpisodeScene", "execution_job", "execution_stage", "planner_world",
+           "pose_stage", "robot_context", "roles_stage", "run_eval", "view_stage", "transfer_stage", "transferred_in_world", "true_delta_cam",
            "tt_episode", "tt_episodes"]

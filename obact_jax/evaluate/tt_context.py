@@ -1,8 +1,8 @@
 """What the trajectory-transfer episodes of one robot share: its calibration, its wrist cameras, the
-handles on every scene it works in, and the one demonstration of each task.
+handles on every scene it works in, and the one demonstration of each task (recorded by that robot).
 
-``run_eval`` builds one per ``obact eval`` run and passes it down; a one-off ``tt_episode(spec,
-calib=...)`` builds its own.  Nothing is cached at module level: dropping the context (or ``close()``)
+``run_eval`` builds one per robot of the run's population (``EvalConfig.robots``; episode i is robot
+i mod K) and passes each episode its robot's; a one-off ``tt_episode(spec, calib=...)`` builds its own.  Nothing is cached at module level: dropping the context (or ``close()``)
 frees its renderers.
 """
 
@@ -20,11 +20,16 @@ from obact_jax.sim.sensor import SensorNoiseConfig, active
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, get_task
 
 
-def run_calibration(seed: int, perfect: bool = False) -> noise.Calibration:
-    """The robot of one ``obact eval`` run: a calibration error sampled from ``seed`` (or none)."""
+def run_calibration(seed: int, perfect: bool = False, robot: int = 0) -> noise.Calibration:
+    """Robot ``robot`` (0..K-1) of the population of one ``obact eval`` run with grid seed ``seed``: its
+    calibration error, sampled from (seed, robot), or none with ``perfect``.  Robot 0 is the one robot of
+    the runs before the population (the same draw)."""
+    if isinstance(robot, bool) or not isinstance(robot, int) or robot < 0:
+        raise ValueError(f"robot must be an int >= 0, got {robot!r}")
     if perfect:
         return noise.perfect_calibration()
-    return noise.sample_calibration(jax.random.fold_in(jax.random.PRNGKey(int(seed)), 7))
+    key = jax.random.fold_in(jax.random.PRNGKey(int(seed)), 7)
+    return noise.sample_calibration(key if robot == 0 else jax.random.fold_in(key, robot))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -32,7 +37,8 @@ class TTContext:
     """One robot's shared state across trajectory-transfer episodes.
 
     calib: its calibration (the demo and every test episode: the same robot); camera: the wrist intrinsics
-    of every capture; sensor: the wrist cameras' noise (``sim.sensor``; None or ``off()``: exact renders).
+    of every capture; sensor: the wrist cameras' noise (``sim.sensor``; None or ``off()``: exact renders);
+    robot: its index in the run's population (``run_calibration``'s ``robot``; recorded as ``robot_seed``).
     ``tools(ts)`` gives each compiled scene's renderer and collision checker (opened on first use), and
     ``demo(task)`` each task's demonstration (recorded on first use); both are kept until ``close()``.
     Not thread-safe.
@@ -41,6 +47,7 @@ class TTContext:
     calib: noise.Calibration
     camera: Camera = DEFAULT_CAMERA
     sensor: SensorNoiseConfig | None = None
+    robot: int = 0
     _tools: dict = dataclasses.field(default_factory=dict, init=False, repr=False)
     _demos: dict = dataclasses.field(default_factory=dict, init=False, repr=False)
 
@@ -51,6 +58,8 @@ class TTContext:
             raise ValueError(f"camera must be a geometry.Camera, got {type(self.camera).__name__}")
         if self.sensor is not None and not isinstance(self.sensor, SensorNoiseConfig):
             raise ValueError(f"sensor must be a SensorNoiseConfig or None, got {type(self.sensor).__name__}")
+        if isinstance(self.robot, bool) or not isinstance(self.robot, int) or self.robot < 0:
+            raise ValueError(f"robot must be an int >= 0, got {self.robot!r}")
         object.__setattr__(self, "sensor", active(self.sensor))
 
     def tools(self, ts: TaskScene) -> robot.SceneTools:

@@ -157,6 +157,12 @@ class TTRecord:
     demo_observer: str  # the demo's observer arm
     demo_actor: str  # the demo's actor arm
     roles: RolesStage
+    protocol: str  # the evaluation protocol (``evaluate.config.PROTOCOL``, e.g. "fair-v1")
+    robot_seed: int  # the robot of the run's population (0..K-1): its calibration error and its demo
+    distractors: bool  # the test scene has the two distractors
+    demo_view_occluded: bool  # truth: an occluder crosses v*_demo's sight lines to the key part (this scene)
+    demo_view_visibility: float  # truth: key-part visibility 0..1 from v*_demo at the reset (renderer)
+    planner_world: str  # what the motion planning checked collisions against ("truth" or "perceived")
     view: ViewStage | None = None
     pose: PoseStage | None = None
     transfer: TransferStage | None = None
@@ -186,7 +192,10 @@ class TTRecord:
         ex = self.execution
         out = {"success": self.success, "progress": 0.0 if ex is None else ex.progress,
                "stable": True if ex is None else ex.stable, "demo_seed": self.demo_seed,
-               "demo_observer": self.demo_observer, "demo_actor": self.demo_actor, "camera_mode": self.camera_mode}
+               "demo_observer": self.demo_observer, "demo_actor": self.demo_actor, "camera_mode": self.camera_mode,
+               "protocol": self.protocol, "robot_seed": self.robot_seed, "distractors": self.distractors,
+               "demo_view_occluded": self.demo_view_occluded, "demo_view_visibility": self.demo_view_visibility,
+               "planner_world": self.planner_world}
         for stage in (self.roles, self.view, self.pose, self.transfer):
             if stage is not None:
                 out.update(stage.to_json())
