@@ -74,7 +74,7 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
         rec["feasible_candidates"] = plan.candidates.num_feasible
     init = plan.initialisation
     if init is not None:
-        n = plan.candidates.count
+        n = init.scores.renders.num_rendered  # the feasible candidates (the rest are not rendered)
         rec["candidate_renders_per_s"] = n / max(init.scores.render_seconds, 1e-9)
     if plan.fit is not None and plan.heldout is not None:
         rec.update(heldout_psnrs(plan, config))

@@ -54,6 +54,10 @@ def test_infeasible_candidates_are_never_chosen(setup):
     assert sc2.valid
     assert np.all(sc2.scores[~keep] == INFEASIBLE_SCORE)
     assert keep[sc2.best_index]
+    # only the feasible candidates are rendered; the others' rows stay empty
+    np.testing.assert_array_equal(sc2.renders.rendered, keep)
+    assert not sc2.renders.rgb[~keep].any() and sc2.renders.num_rendered == int(keep.sum())
+    np.testing.assert_allclose(sc2.renders.rgb[keep], sc.renders.rgb[keep], atol=1e-6)
     np.testing.assert_allclose(sc2.scores[keep], sc.scores[keep], rtol=1e-5)  # deterministic matcher
     assert all(keep[i] for i in sc2.top_k(10))
     none = filter_feasible(cands, lambda T: np.zeros((cands.count,), bool))

@@ -422,7 +422,9 @@ def object_centre(fit: FitResult, min_opacity: float = 0.3):
     sel = lab & (op > min_opacity)
     if not sel.any():
         return np.zeros(3), False
-    pts = np.asarray(fit.T_robot_recon.apply(jnp.asarray(g.means[sel])), np.float64)
+    # every mean is moved, then selected: one shape (N, 3), where moving the selection compiled ~10 eager
+    # primitives for every new count
+    pts = np.asarray(fit.T_robot_recon.apply(jnp.asarray(g.means)), np.float64)[sel]
     return 0.5 * (pts.min(0) + pts.max(0)), True
 
 

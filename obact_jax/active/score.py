@@ -30,13 +30,28 @@ INFEASIBLE_SCORE = -1.0  # below every real score (>= 0); never NaN or inf
 class CandidateRenders:
     """Host arrays. rgb: (B, H, W, 3) float32 in [0, 1]; obj_mask: (B, H, W) bool; alpha: (B, H, W);
     num_overflow: (B,) int (tile-capacity overflow per view; > 0 means dropped Gaussians);
-    seconds: wall time of the rendering."""
+    seconds: wall time of the rendering; rendered: (B,) bool, the views actually rendered (``score_candidates``
+    renders only the feasible candidates; the others' rows are zero)."""
 
     rgb: np.ndarray
     obj_mask: np.ndarray
     alpha: np.ndarray
     num_overflow: np.ndarray
     seconds: float
+    rendered: np.ndarray
+
+    @property
+    def num_rendered(self) -> int:
+        return int(np.count_nonzero(self.rendered))
+
+    def scattered(self, index: np.ndarray, count: int) -> "CandidateRenders":
+        """These renders placed at rows ``index`` (B,) of ``count`` rows, the other rows zero and not rendered."""
+        def put(a):
+            out = np.zeros((count,) + a.shape[1:], a.dtype)
+            out[index] = a
+            return out
+        return CandidateRenders(put(self.rgb), put(self.obj_mask), put(self.alpha), put(self.num_overflow),
+                                self.seconds, put(self.rendered))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,7 +125,7 @@ def render_candidates(
     secs = time.perf_counter() - t0
     rgb = np.clip(np.concatenate(rgb), 0.0, 1.0).astype(np.float32)
     return CandidateRenders(rgb=rgb, obj_mask=np.concatenate(lab) > 0.5, alpha=np.concatenate(alpha),
-                            num_overflow=np.concatenate(ovf), seconds=secs)
+                            num_overflow=np.concatenate(ovf), seconds=secs, rendered=np.ones((b,), bool))
 
 
 def score_candidates(
@@ -126,7 +141,7 @@ def score_candidates(
     min_mask_pixels: int = 4,
     render: RenderConfig = RenderConfig(),
 ) -> CandidateScores:
-    """Render all candidates and score each by ``match_score`` against the demonstration image.
+    """Render the feasible candidates and score each by ``match_score`` against the demonstration image.
 
     demo_image: (H', W', 3) float in [0, 1] or uint8; demo_mask: (H', W') object mask of the demo;
     matcher: default ``SiftMatcher()``; a candidate whose rendered object mask has fewer than
@@ -140,12 +155,20 @@ def score_candidates(
     if demo_mask.shape != demo_image.shape[:2]:
         raise ValueError(f"demo_mask must have shape {demo_image.shape[:2]}, got {demo_mask.shape}")
     matcher = SiftMatcher() if matcher is None else matcher
-    renders = render_candidates(gaussians, camera, candidates.T_world_cam, obj_channel=obj_channel,
-                                batch_size=batch_size, render=render)
     feasible = np.asarray(candidates.feasible, bool)
+    todo = np.nonzero(feasible)[0]
+    # only the feasible candidates are rendered (about half of the hemisphere): the others cannot be chosen
+    if todo.size:
+        T = SE3(jnp.asarray(np.asarray(candidates.T_world_cam.wxyz_xyz)[todo]))
+        renders = render_candidates(gaussians, camera, T, obj_channel=obj_channel, batch_size=batch_size,
+                                    render=render).scattered(todo, candidates.count)
+    else:
+        h, w = camera.height, camera.width
+        renders = CandidateRenders(np.zeros((0, h, w, 3), np.float32), np.zeros((0, h, w), bool),
+                                   np.zeros((0, h, w), np.float32), np.zeros((0,), np.int32), 0.0,
+                                   np.zeros((0,), bool)).scattered(todo, candidates.count)
     scores = np.full((candidates.count,), INFEASIBLE_SCORE, np.float32)
     t0 = time.perf_counter()
-    todo = np.nonzero(feasible)[0]
     has_obj = renders.obj_mask[todo].sum(axis=(1, 2)) >= min_mask_pixels
     scores[todo[~has_obj]] = 0.0
     idx = todo[has_obj]

@@ -474,5 +474,14 @@ def match_scores(matcher: Matcher, ref_image, ref_mask, images, masks=None) -> n
             m = matcher.match_features(cached, matcher.detect(images[i], mask_i, name=f"images[{i}]"))
         else:
             m = matcher(ref_image, images[i], ref_mask, mask_i)
-        out[i] = float(match_score(m, ref_mask, mask_i))
+        # padded to a bucket of rows and jitted: run eagerly, every new match count compiled ~20 primitives
+        # (about 3 s a scene's candidate scoring spent compiling, 2026-12-17 profile)
+        out[i] = float(_match_score_jit(m.pad(_bucket(m.size)), _mask_or_none(ref_mask), _mask_or_none(mask_i)))
     return out
+
+
+def _mask_or_none(mask):
+    return None if mask is None else np.asarray(mask, np.float32)
+
+
+_match_score_jit = jax.jit(match_score)

@@ -1,0 +1,37 @@
+"""A persistent XLA compilation cache in the user's cache directory.
+
+Most of a cold ``obact demo`` (and of every first run of a script) is XLA compiling the same programs
+again; JAX can keep them on disk.  The ``obact`` command turns this on; a library user calls
+``obact_jax.compile_cache.enable()`` once at the start of a script.  ``OBACT_JAX_CACHE`` names another
+directory, or ``off`` to leave JAX's setting alone.
+"""
+
+from __future__ import annotations
+
+import os
+
+ENV = "OBACT_JAX_CACHE"
+
+
+def default_dir() -> str:
+    """``$XDG_CACHE_HOME/obact_jax/xla`` (``~/.cache/obact_jax/xla`` when XDG_CACHE_HOME is unset)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "obact_jax", "xla")
+
+
+def enable(path: str | None = None, *, min_compile_seconds: float = 0.2) -> str | None:
+    """Point JAX's persistent compilation cache at ``path`` (default: ``$OBACT_JAX_CACHE``, else
+    ``default_dir()``) and cache every program that took at least ``min_compile_seconds`` to compile.
+    Returns the directory, or None when ``OBACT_JAX_CACHE=off`` (nothing changed)."""
+    import jax
+
+    path = path if path is not None else os.environ.get(ENV) or default_dir()
+    if path.lower() == "off":
+        return None
+    if not min_compile_seconds >= 0:
+        raise ValueError(f"min_compile_seconds must be >= 0, got {min_compile_seconds!r}")
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
