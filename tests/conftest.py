@@ -10,6 +10,8 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
+from obact_jax import compilation  # noqa: E402
+
 _CACHE_CREATED: str | None = None
 
 
@@ -22,9 +24,9 @@ def pytest_configure(config):
     if "OBACT_TEST_JAX_CACHE" not in os.environ:
         _CACHE_CREATED = tempfile.mkdtemp(prefix="obact-jax-cache-")
         os.environ["OBACT_TEST_JAX_CACHE"] = _CACHE_CREATED
-    jax.config.update("jax_compilation_cache_dir", os.environ["OBACT_TEST_JAX_CACHE"])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    compilation.enable_cache(os.environ["OBACT_TEST_JAX_CACHE"], min_compile_seconds=0.2)
+    # the CPU code at LLVM level 1, as the obact command compiles it: most of the suite is compilation
+    compilation.prefer_fast_compile()
 
 
 def pytest_unconfigure(config):
