@@ -5,6 +5,11 @@ together to the pairs (0, 3), (1, 4), (2, 5) along collision-checked joint paths
 and capture RGB-D + segmentation at each.  Every pose comes from IK with the *believed* calibration,
 and every reported camera pose from the believed forward kinematics, so the reconstruction and the
 frame alignment see the same calibration errors a real robot would.
+
+The moves are planned in the perceived world (``robot.world``): the first pair against the robot and the
+table only, each later pair against the occupancy map of the views captured so far; the map of all six
+views is ``Exploration.occupancy``, which every later plan uses.  ``planner_world="truth"`` plans on the
+simulator's state instead (diagnostics); the map is built either way.
 """
 
 from __future__ import annotations
@@ -29,7 +34,9 @@ class Exploration:
     """The six exploration captures.  views: 6 Observations (index = exploration pose; a view whose
     pose was unreachable or whose path collided holds an empty image and ``reached[v] = False``);
     arms: (6,) arm of each view; reached: (6,) bool; T_world_cam_target: (6, 4, 4) requested poses;
-    sim_seconds: simulated motion time; wall_seconds: wall time (IK, physics, rendering)."""
+    sim_seconds: simulated motion time; wall_seconds: wall time (IK, physics, rendering);
+    occupancy: the occupancy map of the reached views (``robot.world``; None only for hand-made records);
+    planner_world: which world planned the moves ('perceived' or 'truth')."""
 
     views: tuple
     arms: tuple
@@ -37,6 +44,8 @@ class Exploration:
     T_world_cam_target: np.ndarray
     sim_seconds: float
     wall_seconds: float
+    occupancy: robot.OccupancyMap | None = None
+    planner_world: str = "perceived"
 
     def of_arm(self, arm: str) -> list[int]:
         """Indices of the arm's views (3)."""
@@ -58,16 +67,23 @@ def _empty(arm: str, camera: Camera, T_target: np.ndarray) -> robot.Observation:
 
 def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibration, camera: Camera, *,
             renderer: SceneRenderer | None = None, checker: motion.CollisionChecker | None = None,
-            seed: int = 0) -> Exploration:
+            seed: int = 0, planner_world: str = "perceived",
+            map_config: robot.MapConfig = robot.MapConfig()) -> Exploration:
     """Visit the six exploration poses (``data`` is advanced in place; the arms end at views 2 and 5).
 
-    camera: wrist intrinsics of the captures (``sim.aloha.wrist_camera()``); seed: IK seeds.
+    camera: wrist intrinsics of the captures (``sim.aloha.wrist_camera()``); seed: IK seeds;
+    planner_world: 'perceived' (default: the robot's model, the table and the map of the views so far) or
+    'truth' (``checker``, the simulator's state); checker: the truth checker, and the motion settings of both
+    (default: this scene's own); map_config: the occupancy map's settings.
     """
     t0 = time.perf_counter()
+    if planner_world not in robot.PLANNER_WORLDS:
+        raise ValueError(f"planner_world must be one of {robot.PLANNER_WORLDS}, got {planner_world!r}")
     if renderer is None or checker is None:  # a one-off call: this scene's own handles
         tools = robot.SceneTools.open(ts)
         renderer = tools.renderer if renderer is None else renderer
         checker = tools.checker if checker is None else checker
+    perceived = robot.PerceivedChecker(ts.scene, calib, robot.OccupancyMap.empty(map_config), checker.config)
     poses, arms = exploration_poses()
     # start IK at the nominal solutions: the believed calibration is close to it, and a far IK branch
     # (forearm rolled by pi) would sweep the arm through the scene
@@ -85,7 +101,8 @@ def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibra
     sim_s = 0.0
     for pair in PAIRS:
         goals = {arms[v]: q_true[v] for v in pair if ok[v]}
-        plans = robot.plan_moves(checker, data, goals) if goals else {}
+        planner = perceived if planner_world == "perceived" else checker
+        plans = robot.plan_moves(planner, data, goals) if goals else {}
         go = {a: p.path for a, p in plans.items() if p.valid}
         if go:
             sim_s += robot.drive(task, ts, data, go)
@@ -95,4 +112,8 @@ def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibra
                 reached[v] = True
             else:
                 views[v] = _empty(arms[v], camera, poses[v])
-    return Exploration(tuple(views), tuple(arms), reached, poses, sim_s, time.perf_counter() - t0)
+        # the map grows with the pair's captures, each self-filtered at the believed joints it was taken at
+        got = [views[v] for v in pair if reached[v]]
+        perceived = perceived.add_captures(got, [perceived.planning_qpos(data)] * len(got))
+    return Exploration(tuple(views), tuple(arms), reached, poses, sim_s, time.perf_counter() - t0,
+                       perceived.occupancy, planner_world)

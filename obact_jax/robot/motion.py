@@ -9,20 +9,42 @@ import math
 import mujoco
 import numpy as np
 
+from obact_jax.robot import world
 from obact_jax.sim import aloha, motion
 # control_step (hold position targets for one 50 Hz step) is not public in sim yet
 from obact_jax.sim import control
 from obact_jax.sim.tasks.base import Task, TaskScene
 
 
-def plan_moves(checker: motion.CollisionChecker, data: mujoco.MjData, goals: dict) -> dict:
+def planning_qpos(checker, data: mujoco.MjData) -> np.ndarray:
+    """The configuration (nq,) ``checker`` plans from in the physics state ``data``: the believed one
+    (encoder readings; ``world.PerceivedChecker.planning_qpos``) or, for the truth checker, ``data.qpos``."""
+    return checker.planning_qpos(data) if world.is_perceived(checker) else data.qpos.copy()
+
+
+def planning_joints(checker, arm: str, q_true: np.ndarray) -> np.ndarray:
+    """Physics joints (..., 6) in ``checker``'s joint space (the perceived world's: encoder readings)."""
+    return checker.to_planning(arm, q_true) if world.is_perceived(checker) else np.asarray(q_true, np.float64)
+
+
+def servo_targets(checker, arm: str, path: np.ndarray) -> np.ndarray:
+    """A path (T, 6) in ``checker``'s joint space as the physics' joint targets (``drive``'s input)."""
+    return checker.to_targets(arm, path) if world.is_perceived(checker) else np.asarray(path, np.float64)
+
+
+def plan_moves(checker, data: mujoco.MjData, goals: dict) -> dict:
     """Collision-checked joint paths for several arms moving together: {arm: MotionPlan}.
 
-    goals: {arm: (6,) true joint goal}.  Each arm's path is checked with the others at their *goals* (the
-    order of arrival is not controlled) and at their starts; a plan is valid only if the same path passes
-    both (one planned with the others at their starts, else one planned with them at their goals).
+    checker: ``world.PerceivedChecker`` (the robot's model, table and occupancy map, at the believed joints:
+    the start is the encoder readings of the joints in ``data``, nothing else of ``data`` is read) or
+    ``sim.motion.CollisionChecker`` (simulator truth: ``data.qpos``, for diagnostics).
+    goals: {arm: (6,) true joint goal}.  The returned paths are the physics' joint targets (``drive``'s input).
+    Each arm's path is checked with the others at their *goals* (the order of arrival is not controlled) and
+    at their starts; a plan is valid only if the same path passes both (one planned with the others at their
+    starts, else one planned with them at their goals).
     """
-    qpos0 = data.qpos.copy()
+    qpos0 = planning_qpos(checker, data)
+    goals = {arm: planning_joints(checker, arm, g) for arm, g in goals.items()}
     sc = checker.scene
     plans = {}
     for arm, goal in goals.items():
@@ -37,7 +59,7 @@ def plan_moves(checker: motion.CollisionChecker, data: mujoco.MjData, goals: dic
         p_end = motion.plan_path(checker, q_end, arm, goal)
         ok = p_end.valid and motion.path_is_free(checker, qpos0, arm, p_end.path)
         plans[arm] = p_end if ok else dataclasses.replace(p_start, valid=False)
-    return plans
+    return {arm: dataclasses.replace(p, path=servo_targets(checker, arm, p.path)) for arm, p in plans.items()}
 
 
 def drive(task: Task, ts: TaskScene, data: mujoco.MjData, paths: dict, *, max_joint_speed: float = 1.0,
