@@ -120,6 +120,11 @@ class PipelineConfig:
     # evaluation, e.g. InstantSplat's: the actor's reported pose carries its own calibration error relative
     # to the observer's); 0 = at the reported pose only
     heldout_align_steps: int = 60
+    # the world every collision check of the plan (candidate feasibility, the observer's move) and of the
+    # exploration's moves runs in: "perceived" (``robot.world``: the robot's model at believed joints, the
+    # table and the occupancy map of the exploration depth) or "truth" (the simulator's live state, for
+    # diagnostics only: it reads the true object, occluder and distractor poses and the true joints)
+    planner_world: str = "perceived"
 
     def __post_init__(self):
         w, h = self.window
@@ -138,6 +143,8 @@ class PipelineConfig:
                                  f"setting") from None
         if not isinstance(self.heldout_align_steps, int) or self.heldout_align_steps < 0:
             raise ValueError(f"heldout_align_steps must be an int >= 0, got {self.heldout_align_steps!r}")
+        if self.planner_world not in robot.PLANNER_WORLDS:
+            raise ValueError(f"planner_world must be one of {robot.PLANNER_WORLDS}, got {self.planner_world!r}")
         if self.roles not in ROLE_METHODS:
             raise ValueError(f"roles must be one of {ROLE_METHODS}, got {self.roles!r}")
         if not isinstance(self.render, RenderConfig):
@@ -243,6 +250,8 @@ class ViewPlan:
     # "heldout", "initialisation" (scoring and registration), "refinement" (with the pictures); a stage that
     # rendered nothing is absent; non-zero means truncated renders (``plan_view`` warns, RenderOverflowWarning)
     render_overflow: dict = dataclasses.field(default_factory=dict)
+    # which world the plan's collision checks ran in ('perceived' or 'truth', ``PipelineConfig.planner_world``)
+    planner_world: str = "perceived"
 
     # the most read values, for short reads (each is one record's field)
     @property
@@ -338,21 +347,38 @@ def _record_overflow(render_overflow: dict, stage: str, value: int, config: Pipe
 
 
 def _feasible_fn(calib, arm, checker, data, config: PipelineConfig):
-    """T_world_cam SE3 (B,) -> (B,) bool: believed-IK reachable and collision-free for ``arm``."""
+    """T_world_cam SE3 (B,) -> (B,) bool: believed-IK reachable and collision-free for ``arm`` in ``checker``'s
+    world (``robot.world.PerceivedChecker``: the commanded readings against the robot's model and the map,
+    the other arm at its encoder readings; the truth checker: the physics' joints in ``data.qpos``)."""
     adr = checker.scene.arm_qpos_adr[arm]
 
     def fn(T: SE3):
         M = host.to_matrix(T)
         q, ok, _, _ = robot.camera_ik(calib, arm, M, config=config.candidate_ik)
-        qt = robot.true_joints(calib, arm, q)
+        qj = robot.planning_joints(checker, arm, robot.true_joints(calib, arm, q))
         out = np.zeros(len(M), bool)
-        qpos = data.qpos.copy()
+        qpos = robot.planning_qpos(checker, data)
         for i in np.nonzero(ok)[0]:
-            qpos[adr] = qt[i]
+            qpos[adr] = qj[i]
             out[i] = not checker.in_collision(qpos)
         return out
 
     return fn
+
+
+def planner(ts: TaskScene, calib: noise.Calibration, exploration: Exploration, world: str,
+            checker: motion.CollisionChecker | None = None):
+    """The checker every plan after the exploration uses: in the perceived world, the robot's model with the
+    occupancy map of all six exploration views (``exploration.occupancy``); in 'truth', ``checker`` (the
+    simulator's state; default a new one).  The motion settings are ``checker``'s where given."""
+    if world not in robot.PLANNER_WORLDS:
+        raise ValueError(f"world must be one of {robot.PLANNER_WORLDS}, got {world!r}")
+    checker = motion.CollisionChecker(ts.scene) if checker is None else checker
+    if world == "truth":
+        return checker
+    if exploration.occupancy is None:
+        raise ValueError("exploration has no occupancy map (a hand-made record): the perceived world needs one")
+    return robot.PerceivedChecker(ts.scene, calib, exploration.occupancy, checker.config)
 
 
 # ---------------------------------------------------------------------------------------------- stages
@@ -519,8 +545,10 @@ def move_observer(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.C
                   goals: list, renderer: SceneRenderer, checker: motion.CollisionChecker, camera: Camera,
                   seed: int = 0) -> Reached | None:
     """Stage 8: drive ``observer`` to the first of ``goals`` ([(source, T_world_cam (4, 4))]) with a
-    collision-free path (``data`` advanced) and capture there with ``camera``; None if none is reachable."""
-    q_now = data.qpos[ts.scene.arm_qpos_adr[observer]].copy()
+    collision-free path in ``checker``'s world (``planner``; ``data`` advanced) and capture there with
+    ``camera``; None if none is reachable."""
+    # the IK starts at the encoder readings (the joints as the robot knows them)
+    q_now = np.asarray(noise.measured_joints(calib, observer, data.qpos[ts.scene.arm_qpos_adr[observer]]), np.float64)
     for source, T_goal in goals:
         # the IK branch nearest the current joints first (short, usually free path), then the best of many
         # seeds (another branch may have a free path when the near one has none)
@@ -564,17 +592,19 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     """
     say = progress or (lambda msg: None)
     renderer = SceneRenderer(ts.scene) if renderer is None else renderer
-    checker = motion.CollisionChecker(ts.scene) if checker is None else checker
+    checker = motion.CollisionChecker(ts.scene) if checker is None else checker  # truth, and the motion settings
     timings, overflow = {}, {}
     key = jax.random.PRNGKey(seed)
     with _timed(timings, "exploration"):
         if exploration is None:
             say("exploring: six views, two at a time")
-            exploration = explore(task, ts, data, calib, demo.camera, renderer=renderer, checker=checker, seed=seed)
+            exploration = explore(task, ts, data, calib, demo.camera, renderer=renderer, checker=checker, seed=seed,
+                                  planner_world=config.planner_world)
     say("assigning observer and actor")
     with _timed(timings, "roles"):
         roles = choose_roles(jax.random.fold_in(key, 2), demo, exploration, config, roles, force_actor)
-    plan = ViewPlan(False, "", exploration, roles, timings=timings, render_overflow=overflow)
+    plan = ViewPlan(False, "", exploration, roles, timings=timings, render_overflow=overflow,
+                    planner_world=config.planner_world)
     idx = observer_views(exploration, roles)
     if not idx:
         return dataclasses.replace(plan, reason="the observer saw the object in none of its exploration views")
@@ -597,7 +627,8 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
         return dataclasses.replace(plan, reason="no object Gaussians in the reconstruction (empty object mask)")
     say("sampling candidate views and checking reachability")
     with _timed(timings, "candidates"):
-        feasible = _feasible_fn(calib, roles.observer, checker, data, config)
+        world = planner(ts, calib, exploration, config.planner_world, checker)
+        feasible = _feasible_fn(calib, roles.observer, world, data, config)
         cands = feasible_candidates(centre, feasible, config)
     plan = dataclasses.replace(plan, candidates=cands)
     if cands.num_feasible == 0:
@@ -616,7 +647,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     say("moving the observer")
     with _timed(timings, "move"):
         reached = move_observer(task, ts, data, calib, roles.observer, goal_views(init, refinement, cands), renderer,
-                                checker, demo.camera, seed)
+                                world, demo.camera, seed)
     plan = dataclasses.replace(plan, move=reached)
     if reached is None:
         return dataclasses.replace(plan, reason="no refined or candidate view could be reached without collision")

@@ -18,7 +18,10 @@ The task's success predicate on the physics (truth) scores it.
 The episode is five stage functions, each returning its frozen record (``tt_record``) and what the next
 stage needs: ``roles_stage`` -> ``view_stage`` -> ``pose_stage`` -> ``transfer_stage`` ->
 ``execution_job`` (run one by one in ``tt_episode``, as one batch in ``tt_episodes``); ``TTRecord``
-composes them.  What the episodes of one robot share (calibration, scene handles, demos) is a
+composes them.  Every motion is planned in ``PipelineConfig.planner_world`` (default "perceived": the
+robot's model at its believed joints, the table and the occupancy map of the exploration depth,
+``robot.world``; exploration's own moves against the map of the views so far); "truth" plans on the
+simulator's state (diagnostics).  What the episodes of one robot share (calibration, scene handles, demos) is a
 ``TTContext``.  Diagnostics compare against simulator truth: the true Delta^C from the true camera and
 object poses, and the transferred end-effector keyframes against the demo's keyframes carried rigidly with
 the true object motion.  Host-side numpy (4, 4) float64 poses, as ``sim.tasks``.
@@ -97,16 +100,17 @@ class EpisodeScene:
 
 
 def roles_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, *, roles_method: str = "location",
-                matcher=None, times: dict | None = None) -> tuple[RolesStage, Exploration, RoleAssignment]:
-    """Stages 1-2: explore (``data`` advanced) and assign observer / actor against the demo image (the task's
-    welded arm always acts).  Returns (record, the exploration, the role assignment).  ``times`` gets the
-    wall s of "explore" and "roles"."""
+                matcher=None, times: dict | None = None, planner_world: str = "perceived"
+                ) -> tuple[RolesStage, Exploration, RoleAssignment]:
+    """Stages 1-2: explore (``data`` advanced; moves planned in ``planner_world``) and assign observer / actor
+    against the demo image (the task's welded arm always acts).  Returns (record, the exploration, the role
+    assignment).  ``times`` gets the wall s of "explore" and "roles"."""
     task, state = scene.task, scene.state
     times = {} if times is None else times
     matcher = SiftMatcher() if matcher is None else matcher
     t0 = time.perf_counter()
     expl = explore(task, scene.ts, scene.data, context.calib, context.camera, renderer=scene.tools.renderer,
-                   checker=scene.tools.checker, seed=scene.seed)
+                   checker=scene.tools.checker, seed=scene.seed, planner_world=planner_world)
     times["explore"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     roles = exploration_roles(jax.random.fold_in(jax.random.PRNGKey(scene.seed), 2), demo.obs, expl,
@@ -126,12 +130,21 @@ def roles_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, *, roles_
     return rec, expl, roles
 
 
-def _move_static(context: TTContext, scene: EpisodeScene, expl: Exploration, observer: str, actor: str, view: int):
-    """Drive the observer back to exploration view ``view`` and the actor home; capture there.
-    Returns (Observation, observer moved?, actor home?); the exploration capture when the observer's path
-    is blocked."""
+def _planner(context: TTContext, scene: EpisodeScene, expl: Exploration, world: str):
+    """The checker of the moves after the exploration (``active.pipeline.planner``)."""
+    from obact_jax.active.pipeline import planner
+    return planner(scene.ts, context.calib, expl, world, scene.tools.checker)
+
+
+def _move_static(context: TTContext, scene: EpisodeScene, expl: Exploration, observer: str, actor: str, view: int,
+                 checker=None):
+    """Drive the observer back to exploration view ``view`` and the actor home (planned on ``checker``, default
+    the perceived world of ``expl``); capture there.  Returns (Observation, observer moved?, actor home?); the
+    exploration capture when the observer's path is blocked."""
+    checker = _planner(context, scene, expl, "perceived") if checker is None else checker
+    # the view's joints as the physics took them; plan_moves plans from and to their encoder readings
     goals = {observer: expl.views[view].q_true, actor: aloha.HOME_JOINTS.copy()}
-    plans = robot.plan_moves(scene.tools.checker, scene.data, goals)
+    plans = robot.plan_moves(checker, scene.data, goals)
     go = {a: p.path for a, p in plans.items() if p.valid}
     if go:
         robot.drive(scene.task, scene.ts, scene.data, go)
@@ -149,22 +162,23 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
     pose (4, 4) at it: truth, for scoring only)."""
     if camera_mode not in CAMERA_MODES:
         raise ValueError(f"camera_mode must be 'static' or 'av', got {camera_mode!r}")
+    from obact_jax.active.pipeline import PipelineConfig, plan_view
+    pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
     task, ts, data, tools, state = scene.task, scene.ts, scene.data, scene.tools, scene.state
+    world = _planner(context, scene, expl, pipeline_config.planner_world)
     observer, actor = roles.observer, roles.actor
     test = None
     av_valid, av_reason, av_fallback, av_timings, av_goal, av_overflow = None, "", False, None, None, None
     if camera_mode == "av":
-        from obact_jax.active.pipeline import PipelineConfig, plan_view
         plan = plan_view(task, ts, data, context.calib, demo.obs, exploration=expl, roles=roles,
-                         force_actor=state.actor if task.welded else None,
-                         config=PipelineConfig() if pipeline_config is None else pipeline_config,
+                         force_actor=state.actor if task.welded else None, config=pipeline_config,
                          renderer=tools.renderer, checker=tools.checker, seed=scene.seed)
         av_valid, av_reason = bool(plan.valid), str(plan.reason)
         av_timings, av_goal = {k: float(v) for k, v in plan.timings.items()}, plan.goal_source
         av_overflow = {k: int(v) for k, v in plan.render_overflow.items()}
         if plan.valid and plan.reached is not None:
             test = plan.reached
-            moves = robot.plan_moves(tools.checker, data, {actor: aloha.HOME_JOINTS.copy()})
+            moves = robot.plan_moves(world, data, {actor: aloha.HOME_JOINTS.copy()})
             go = {a: p.path for a, p in moves.items() if p.valid}
             if go:
                 robot.drive(task, ts, data, go)
@@ -172,7 +186,7 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
         else:
             av_fallback = True
     if test is None:
-        test, moved, home = _move_static(context, scene, expl, observer, actor, static_view)
+        test, moved, home = _move_static(context, scene, expl, observer, actor, static_view, world)
         where = f"exploration{static_view}"
     T_world_obj_test = task.object_pose(ts, data)
     # how far the test camera is from the demo camera, both in their object frames (truth)
@@ -215,10 +229,13 @@ def pose_stage(scene: EpisodeScene, demo: TTDemo, test: robot.Observation, T_wor
 
 def transfer_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, test: robot.Observation,
                    T_world_obj_test: np.ndarray, roles: RoleAssignment, delta_est: np.ndarray, *,
-                   reassign_actor: bool = False) -> tuple[TransferStage, np.ndarray]:
+                   reassign_actor: bool = False, checker=None) -> tuple[TransferStage, np.ndarray]:
     """Stage 5: the demo trajectory into the executing arm's base with the believed poses, and its error
     against the truth.  With ``reassign_actor``, when the keyframes are out of the actor's reach (believed
-    IK) but within the observer's, the observer drives home and executes instead (``data`` advanced).
+    IK) but within the observer's, the observer drives home (planned on ``checker``: the episode's planning
+    world, ``active.pipeline.planner``; default the truth checker ``scene.tools.checker``) and executes
+    instead (``data`` advanced).  The chain reads the observer's joints through its encoders
+    (``robot.believed_ee_base`` of ``test.q_true``: the readings, never the true joints themselves).
     Returns (record, the executor's keyframes T_base_EE (K, 4, 4) as the robot believes them)."""
     calib, task = context.calib, scene.task
     observer, actor = roles.observer, roles.actor
@@ -236,7 +253,8 @@ def transfer_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, test: 
         T_O_EO, _ = transferred_in_world(calib, demo, delta_est, observer, observer, test.q_true)
         _, kf_obs = keyframes_feasible(T_O_EO)
         if kf_obs.all():
-            moves = robot.plan_moves(scene.tools.checker, scene.data, {observer: aloha.HOME_JOINTS.copy()})
+            checker = scene.tools.checker if checker is None else checker
+            moves = robot.plan_moves(checker, scene.data, {observer: aloha.HOME_JOINTS.copy()})
             if moves[observer].valid:
                 robot.drive(task, scene.ts, scene.data, {observer: moves[observer].path})
                 executor, T_A_EA = observer, T_O_EO
@@ -365,7 +383,11 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
         return TTRecord(**head, **stages, times=times, total_s=time.perf_counter() - t_all)
 
     # 1-2. exploration and roles
-    roles_rec, expl, roles = roles_stage(ctx, scene, demo, roles_method=roles_method, matcher=matcher, times=times)
+    from obact_jax.active.pipeline import PipelineConfig
+    pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
+    world = pipeline_config.planner_world
+    roles_rec, expl, roles = roles_stage(ctx, scene, demo, roles_method=roles_method, matcher=matcher, times=times,
+                                         planner_world=world)
     if not roles_rec.valid:
         return ended(roles=roles_rec), None
     # 3. the test view
@@ -381,7 +403,8 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
     # 5. transfer (believed poses) and its error against the truth
     t0 = time.perf_counter()
     transfer_rec, T_base_EE = transfer_stage(ctx, scene, demo, test, T_world_obj_test, roles, delta_est,
-                                             reassign_actor=reassign_actor)
+                                             reassign_actor=reassign_actor,
+                                             checker=_planner(ctx, scene, expl, world))
     clock("transfer", t0)
     # 6. open-loop execution on the executing arm, scored by the truth: the caller runs the job
     # (tt_episode one by one, tt_episodes as a batch)
