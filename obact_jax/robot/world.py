@@ -24,8 +24,11 @@ Noise: a voxel counts as a seen surface only with ``min_hits`` depth points in i
 ``pixel_stride``): a D405 speckle or an edge's flying pixel hits one voxel once, a real surface patch at
 30-50 cm puts 5-10 points in each voxel it crosses.
 
-Unseen space.  Behind each confirmed surface point, a ``shell`` of 3 cm along the viewing ray counts as
+Unseen space.  Behind each confirmed surface point, a ``shell`` of 2 cm along the viewing ray counts as
 occupied (objects have thickness: the mug's wall, a box occluder's body), and everything else is free.  The
+shell of a point at an object's silhouette runs past the object's edge by up to its length, so a longer
+one eats free space beside every object: 3 cm refused the demonstration view itself on occluded Pick Mug
+(seed 0, the fingers beside an occluder), 2 cm does not.  The
 alternative, unknown = occupied, walls off everything behind each object and below the arms' start poses
 (six wrist views leave most of the workspace unseen from some side), so that no exploration move or
 candidate view would be feasible; the price of "free" is that geometry no camera saw is not avoided.  That
@@ -81,7 +84,7 @@ class MapConfig:
     hi: tuple = (0.9, 0.95, 0.6)
     table_clearance: float = 0.008
     table_slope: float = 0.02
-    shell: float = 0.03
+    shell: float = 0.02
     min_hits: int = 3
     self_margin: float = 0.02
     max_depth: float = 1.0
