@@ -448,12 +448,12 @@ def _finish(rec: TTRecord, res, execute_s: float) -> TTRecord:
 
 
 def planner_world(pipeline_config=None) -> str:
-    """What the episode's collision checks plan against: "truth" (the simulator's state) or, once the
-    pipeline config carries it, its ``planner_world`` (e.g. "perceived")."""
+    """What the episode's collision checks plan against: the pipeline config's ``planner_world``
+    ("perceived" by default, or "truth" for diagnostics)."""
     if pipeline_config is None:
         from obact_jax.active.pipeline import PipelineConfig
         pipeline_config = PipelineConfig()
-    return str(getattr(pipeline_config, "planner_world", "truth"))
+    return pipeline_config.planner_world
 
 
 # ------------------------------------------------------------------------------------------ obact eval
