@@ -1,0 +1,109 @@
+"""XLA compile time against run time for the loop's largest CPU programs, at LLVM optimisation level 2
+(XLA's default) and 1 (``obact_jax.compilation.FAST_COMPILE_FLAG``), side by side in one process.
+
+    .venv/bin/python benchmarks/bench_compile.py [--repeats 3]
+
+Programs (shapes of the active-vision loop, ``PipelineConfig()``):
+- ``ik``: the batched camera IK (``sim.ik._solve_batch``, 16 seeds x 60 Gauss-Newton steps) at 8 and 256
+  targets, the feasibility checks of the exploration, candidates, registration and refinement;
+- ``fit``: the sparse-view fit (``splat.fit._fit``, 30 steps of forward + backward over 3 views of 112 x 84,
+  4000 Gaussians, tile capacity 1024) on a synthetic textured floor seen from three cameras.
+Each program is lowered once and compiled at each level (``Lowered.compile(compiler_options=...)``), so the
+compile times compare the same HLO; the run time is the median of ``--repeats`` calls after one warm call.
+Writes ``results/compile.json`` with compile and run seconds per level and the level-2 / level-1 ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from harness import Bench, Timing  # noqa: E402
+
+from obact_jax.active.pipeline import PipelineConfig  # noqa: E402
+from obact_jax.geometry import SE3, Camera, look_at  # noqa: E402
+from obact_jax.geometry.camera import batch_cameras  # noqa: E402
+from obact_jax.sim import ik  # noqa: E402
+from obact_jax.splat import Gaussians, render  # noqa: E402
+from obact_jax.splat import fit as F  # noqa: E402
+
+LEVELS = {"level2": {"xla_backend_optimization_level": 2}, "level1": {"xla_backend_optimization_level": 1}}
+
+
+def ik_program(n: int):
+    """The lowered IK of n camera targets and its arguments."""
+    cfg = PipelineConfig().candidate_ik
+    rng = np.random.default_rng(0)
+    xyz = np.c_[rng.uniform(0.15, 0.35, n), rng.uniform(-0.1, 0.1, n), rng.uniform(0.15, 0.3, n)]
+    T = SE3(jnp.asarray(np.c_[np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), xyz], jnp.float32))
+    args = (jax.random.PRNGKey(0), T, SE3.identity(), jnp.zeros((n, 6), jnp.float32))
+    return ik._solve_batch.lower(*args, cfg), args
+
+
+def fit_program():
+    """The lowered sparse-view fit of three synthetic 112 x 84 RGB-D views and its arguments."""
+    cfg = PipelineConfig().fit
+    rng = np.random.default_rng(0)
+    n = 6000
+    p = np.c_[rng.uniform(-0.12, 0.12, (n, 2)), np.zeros(n)].astype(np.float32)
+    c = np.stack([0.5 + 0.4 * np.sin(p[:, 0] * 40), 0.5 + 0.4 * np.cos(p[:, 1] * 30), 0.3 * np.ones(n)], -1)
+    scene = Gaussians.from_points(jnp.asarray(p), jnp.asarray(c, jnp.float32), scales=0.006, opacity=0.95)
+    cam = Camera.d405(112, 84)
+    eyes = [(0.3 * np.cos(a), 0.3 * np.sin(a), 0.3) for a in np.radians([0, 50, 100])]
+    T = SE3(jnp.stack([look_at(jnp.array(e, jnp.float32), jnp.zeros(3)).wxyz_xyz for e in eyes]))
+    out = render(scene, cam, T.inverse(), config=cfg.render)
+    imgs, deps = out.rgb, out.depth
+    masks = jnp.ones(deps.shape, bool)
+    g0 = F.init_from_rgbd(jax.random.key(0), imgs, deps, T, cam, None, num_gaussians=cfg.num_gaussians,
+                          init_opacity=cfg.init_opacity, scale_factor=cfg.scale_factor, surfels=cfg.surfels)
+    args = (g0, imgs, deps, masks, T, batch_cameras(cam, 3))
+    return F._fit.lower(*args, cfg), args
+
+
+def measure(lowered, args, options: dict, repeats: int) -> tuple[float, Timing]:
+    t0 = time.perf_counter()
+    compiled = lowered.compile(compiler_options=options)
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t)
+    run = Timing(compile_s=compile_s, median_s=statistics.median(times), min_s=min(times), max_s=max(times),
+                 repeats=repeats, times_s=times)
+    return compile_s, run
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    if args.repeats < 1:
+        ap.error("--repeats must be >= 1")
+    bench = Bench("compile", config={"repeats": args.repeats, "xla_flags": os.environ.get("XLA_FLAGS", "")})
+    programs = {"ik8": lambda: ik_program(8), "ik256": lambda: ik_program(256), "fit": fit_program}
+    summary = {}
+    for name, make in programs.items():
+        lowered, call_args = make()
+        for level, options in LEVELS.items():
+            compile_s, run = measure(lowered, call_args, options, args.repeats)
+            bench.add(f"{name}_{level}", run, program=name)
+            summary[f"{name}_{level}"] = {"compile_s": compile_s, "run_median_s": run.median_s}
+            print(f"{name:6s} {level}: compile {compile_s:6.2f} s, run {run.median_s:.4f} s", flush=True)
+        summary[f"{name}_compile_ratio_level2_over_level1"] = (summary[f"{name}_level2"]["compile_s"]
+                                                               / summary[f"{name}_level1"]["compile_s"])
+        bench.ratio(f"{name}_level2", f"{name}_level1", label="run time level2/level1", program=name)
+    bench.finish(extra={"summary": summary})
+
+
+if __name__ == "__main__":
+    main()
