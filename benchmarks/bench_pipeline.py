@@ -2,9 +2,12 @@
 paper's Table III, candidate renders per second, and the loop's acceptance rates over seeded scenes.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--task pick_mug] [--seeds 5] [--fast] [--no-occ-seeds 5]
-        [--sensor-noise d405]
+        [--sensor-noise d405] [--demo-scene other|same] [--planner-world perceived|truth]
 
-Per scene: a demonstration view is recorded (observer at v*_demo), the scene is reset and stages 1-8 run.
+Per scene: the scene's robot records its demonstration in another scene of the task (``--demo-scene other``,
+the default: ``record_tt_demo`` from seed DEMO_SEED + seed, the object elsewhere, no occluders), or at v*_demo
+of the test scene itself (``same``: the records before 2026-12-17); the scene is reset and stages 1-8 run,
+planned in ``--planner-world`` (PipelineConfig.planner_world).
 The first scene of a process includes the JIT compiles: it is reported apart (``compile_s``), the
 medians are over the rest.  Measured besides time, from the simulator's truth:
 - occluded scenes: key-part visibility (segmentation: the fraction not hidden) at the reached view vs at
@@ -46,6 +49,7 @@ from obact_jax.active.images import Window  # noqa: E402
 from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, plan_view  # noqa: E402
 from obact_jax import robot  # noqa: E402
 from obact_jax.demo import CAPTURE  # noqa: E402
+from obact_jax.evaluate.tt_demo import DEMO_SEED, record_tt_demo  # noqa: E402
 from obact_jax.sim import aloha, motion, noise  # noqa: E402
 from obact_jax.sim.render import SceneRenderer  # noqa: E402
 from obact_jax.sim.sensor import sensor_preset  # noqa: E402
@@ -55,11 +59,20 @@ from obact_jax.sim.tasks.base import TaskConfig  # noqa: E402
 from obact_jax.splat.fit import heldout_psnr, render_in_robot_frame  # noqa: E402
 
 
-def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, renderer, checker) -> dict:
+def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, renderer, checker,
+              demo_renderer=None) -> dict:
+    """One scene's plan.  ``demo_renderer`` None: the demonstration is captured at v*_demo of this very scene
+    (the records before 2026-12-17); else a renderer of the unoccluded scene, where the demonstration is
+    recorded by this robot in another scene (``record_tt_demo`` from seed DEMO_SEED + seed: the object
+    elsewhere, no occluders), as trajectory transfer and a real robot have it."""
     state = task.randomise(seed, ts.config)
     calib = noise.sample_calibration(jax.random.PRNGKey(seed))
     camera = aloha.wrist_camera(*CAPTURE)
-    demo = robot.record_demo_view(task, ts, state, calib, renderer, camera).obs
+    if demo_renderer is None:
+        demo = robot.record_demo_view(task, ts, state, calib, renderer, camera).obs
+    else:
+        demo = record_tt_demo(task, calib, seed=DEMO_SEED + seed, camera=camera, verify=False,
+                              sensor=demo_renderer.sensor, renderer=demo_renderer).obs
     data = task.reset(ts, state)
     t0 = time.perf_counter()
     plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=checker, seed=seed)
@@ -222,6 +235,11 @@ def main() -> None:
     ap.add_argument("--sensor-noise", choices=("off", "d405"), default="off", help="wrist-camera noise (sim.sensor)")
     ap.add_argument("--no-mask-arms", action="store_true", help="PipelineConfig.mask_arms=False (the arms' pixels "
                     "in the fit and in the held-out PSNR)")
+    ap.add_argument("--demo-scene", choices=("other", "same"), default="other",
+                    help="record the demonstration in another scene of the task (the object moved, no occluders; "
+                    "default) or at v*_demo of the test scene itself (the records before 2026-12-17)")
+    ap.add_argument("--planner-world", choices=("perceived", "truth"), default="perceived",
+                    help="PipelineConfig.planner_world (truth: the records before 2026-12-17)")
     ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="pipeline")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
@@ -229,11 +247,16 @@ def main() -> None:
     args = ap.parse_args()
     os.makedirs(args.out_dir, exist_ok=True)
     config = PipelineConfig.fast() if args.fast else PipelineConfig()
-    config = dataclasses.replace(config, roles=args.roles, mask_arms=not args.no_mask_arms)
+    config = dataclasses.replace(config, roles=args.roles, mask_arms=not args.no_mask_arms,
+                                 planner_world=args.planner_world)
     task = get_task(args.task)
     scenes, skipped = [], []
     meta = {"task": args.task, "fast": args.fast, "roles": args.roles, "sensor_noise": args.sensor_noise,
-            "config": repr(config)}
+            "demo_scene": args.demo_scene, "planner_world": args.planner_world, "config": repr(config)}
+    demo_renderer = None
+    if args.demo_scene == "other" and not args.merge:
+        demo_renderer = SceneRenderer(task.build(TaskConfig()).scene,
+                                      sensor=sensor_preset(args.sensor_noise, seed=args.first_seed))
     if args.merge:
         parts = [json.load(open(p)) for p in args.merge]
         meta = {**parts[0]["config"], "merged_from": [os.path.basename(p) for p in args.merge]}
@@ -247,7 +270,7 @@ def main() -> None:
         renderer = SceneRenderer(ts.scene, sensor=sensor_preset(args.sensor_noise, seed=args.first_seed))
         checker = motion.CollisionChecker(ts.scene)
         for seed in demo_reachable_seeds(task, ts.config, n, args.first_seed, skipped):
-            rec = run_scene(task, ts, seed, occ, config, renderer, checker)
+            rec = run_scene(task, ts, seed, occ, config, renderer, checker, demo_renderer)
             rec["first_in_process"] = not scenes
             scenes.append(rec)
             # the scenes so far, atomically: an interrupted run keeps them
