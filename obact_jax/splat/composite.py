@@ -97,7 +97,126 @@ def composite_chunks(px, py, nonempty, means2d, conics, opacities, payload):
     return acc, jnp.exp(log_kept)
 
 
-def composite_tiles_jax(
+def _tri(s: int, dtype, strict: bool, upper: bool) -> Array:
+    """(s, s) 0/1 matrix whose product with a (P, s) array is a cumulative sum along its rows:
+    upper: forward (inclusive, or exclusive when strict); lower: the sum of the later entries."""
+    i = jnp.arange(s)
+    m = (i[:, None] < i[None, :]) if strict else (i[:, None] <= i[None, :])
+    return (m if upper else m.T).astype(dtype)
+
+
+def _chunk_alpha(px, py, m, co, op):
+    """Per pixel x Gaussian of one chunk: offsets, exp(power), unclipped and final alpha, and where the
+    gradient reaches the raw alpha (not skipped, not clipped at MAX_ALPHA)."""
+    dx = px[:, None] - m[None, :, 0]
+    dy = py[:, None] - m[None, :, 1]
+    power = -0.5 * (co[None, :, 0] * dx * dx + co[None, :, 2] * dy * dy) - co[None, :, 1] * dx * dy
+    e = jnp.exp(jnp.minimum(power, 0.0))
+    raw = op[None, :] * e
+    alpha = jnp.minimum(MAX_ALPHA, raw)
+    drawn = (power <= 0.0) & (alpha >= ALPHA_THRESHOLD)
+    return dx, dy, e, raw, jnp.where(drawn, alpha, 0.0), drawn & (raw < MAX_ALPHA)
+
+
+def _chunk_weights(alpha, start, log_tmin):
+    """Blend weights of one chunk given log T before it (start, (P,)): (log1m, inclusive log T, keep, T before, w)."""
+    s = alpha.shape[1]
+    log1m = jnp.log1p(-alpha)
+    # the cumulative sum as a triangular matmul: one GEMM instead of XLA's log-depth scan of slices on CPU
+    excl = start[:, None] + log1m @ _tri(s, alpha.dtype, strict=True, upper=True)
+    incl = excl + log1m
+    keep = incl > log_tmin
+    t_before = jnp.exp(excl)
+    return log1m, incl, keep, t_before, jnp.where(keep, alpha * t_before, 0.0)
+
+
+def _tile_forward(px, py, nonempty, means2d, conics, opacities, payload):
+    """composite_chunks' result plus log T at the start of every chunk ((n_chunks, P), the backward's residual)."""
+    n_pix, dtype = px.shape[0], means2d.dtype
+    log_tmin = jnp.log(jnp.asarray(T_MIN, dtype))
+
+    def work(carry, xs):
+        acc, start, log_kept = carry
+        _, m, co, op, pl = xs
+        alpha = _chunk_alpha(px, py, m, co, op)[4]
+        log1m, incl, keep, _, w = _chunk_weights(alpha, start, log_tmin)
+        return acc + w @ pl, incl[:, -1], log_kept + jnp.sum(jnp.where(keep, log1m, 0.0), axis=1)
+
+    def body(carry, xs):
+        active = xs[0] & jnp.any(carry[1] > log_tmin)
+        return jax.lax.cond(active, work, lambda c, _: c, carry, xs), carry[1]
+
+    init = (jnp.zeros((n_pix, payload.shape[-1]), dtype), jnp.zeros((n_pix,), dtype), jnp.zeros((n_pix,), dtype))
+    (acc, _, log_kept), starts = jax.lax.scan(body, init, (nonempty, means2d, conics, opacities, payload))
+    return acc, jnp.exp(log_kept), starts
+
+
+@jax.custom_vjp
+def composite_tile(px, py, nonempty, means2d, conics, opacities, payload):
+    """:func:`composite_chunks` with a hand-written backward pass (same arguments and result).
+
+    The forward keeps only log T at the start of each chunk; the backward walks the chunks back to
+    front (3DGS / gsplat's order), recomputes each active chunk's alphas once, and carries the sum of
+    the later Gaussians' contributions, so no chunk is rematerialised twice and skipped chunks cost nothing
+    in either direction.  Matches ``jax.grad`` of :func:`composite_chunks` to float rounding.
+    """
+    acc, trans, _ = _tile_forward(px, py, nonempty, means2d, conics, opacities, payload)
+    return acc, trans
+
+
+def _composite_tile_fwd(px, py, nonempty, means2d, conics, opacities, payload):
+    acc, trans, starts = _tile_forward(px, py, nonempty, means2d, conics, opacities, payload)
+    return (acc, trans), (px, py, nonempty, means2d, conics, opacities, payload, starts, trans)
+
+
+def _composite_tile_bwd(res, cts):
+    px, py, nonempty, means2d, conics, opacities, payload, starts, trans = res
+    g_acc, g_trans = cts
+    dtype = means2d.dtype
+    log_tmin = jnp.log(jnp.asarray(T_MIN, dtype))
+    g_final = g_trans * trans  # d loss / d log T_final; every kept Gaussian's log(1 - alpha) adds to it
+    s = means2d.shape[1]
+    later = _tri(s, dtype, strict=True, upper=False)
+
+    def work(suffix, xs):
+        _, start, m, co, op, pl = xs
+        dx, dy, e, raw, alpha, through = _chunk_alpha(px, py, m, co, op)
+        _, _, keep, t_before, w = _chunk_weights(alpha, start, log_tmin)
+        gp = g_acc @ pl.T  # (P, S): d loss / d (w_i) per pixel
+        wgp = w * gp
+        # sum over Gaussians behind i (later in this chunk, then the later chunks' carried sum)
+        behind = suffix[:, None] + wgp @ later
+        g_alpha = jnp.where(keep, t_before * gp - (behind + g_final[:, None]) / (1.0 - alpha), 0.0)
+        g_raw = jnp.where(through, g_alpha, 0.0)
+        g_pow = g_raw * raw
+        g_op = jnp.sum(g_raw * e, axis=0)
+        g_co = jnp.stack([-0.5 * jnp.sum(g_pow * dx * dx, 0), -jnp.sum(g_pow * dx * dy, 0),
+                          -0.5 * jnp.sum(g_pow * dy * dy, 0)], -1)
+        u = g_pow * dx
+        v = g_pow * dy
+        # d power / d mean = (a dx + b dy, b dx + c dy)
+        g_m = jnp.stack([co[:, 0] * jnp.sum(u, 0) + co[:, 1] * jnp.sum(v, 0),
+                         co[:, 1] * jnp.sum(u, 0) + co[:, 2] * jnp.sum(v, 0)], -1)
+        return suffix + jnp.sum(wgp, axis=1), (g_m, g_co, g_op, w.T @ g_acc)
+
+    def skip(suffix, xs):
+        _, _, m, co, op, pl = xs
+        return suffix, (jnp.zeros_like(m), jnp.zeros_like(co), jnp.zeros_like(op), jnp.zeros_like(pl))
+
+    def body(suffix, xs):
+        active = xs[0] & jnp.any(xs[1] > log_tmin)
+        return jax.lax.cond(active, work, skip, suffix, xs)
+
+    _, (g_m, g_co, g_op, g_pl) = jax.lax.scan(
+        body, jnp.zeros_like(px), (nonempty, starts, means2d, conics, opacities, payload), reverse=True)
+    return None, None, None, g_m, g_co, g_op, g_pl
+
+
+composite_tile.defvjp(_composite_tile_fwd, _composite_tile_bwd)
+
+
+def _composite_tiles(
+    per_tile_fn: Callable,
     tile_ids: Array,
     means2d: Array,
     conics: Array,
@@ -110,18 +229,11 @@ def composite_tiles_jax(
     tile_batch: int,
     chunk: int | None = None,
 ):
-    """Pure-JAX tile compositor (the reference backend).
+    """The tile loop shared by the pure-JAX backends; ``per_tile_fn(px, py, nonempty, means2d, conics,
+    opacities, payload)`` composites one tile (:func:`composite_tile` or a rematerialised
+    :func:`composite_chunks`).
 
-    tile_ids: (n_tiles, K) int32, per tile the Gaussians to blend in front-to-back order, indices into
-      the arrays below; the value M marks an empty slot (only after the filled ones). Tiles are
-      row-major over (ceil(H / tile_size), ceil(W / tile_size)).
-    means2d: (M, 2); conics: (M, 3); opacities: (M,); payload: (M, C).
-    tile_batch: tiles vectorised together; chunk: Gaussians per early-exit step (None: all K in one step).
-    ``render`` passes both from ``RenderConfig.resolved()``.
-    Returns (image (H, W, C), transmittance (H, W)).
-
-    Each tile is rematerialised in the backward pass (``jax.checkpoint``), so memory holds one
-    batch of ``tile_batch`` tiles x K x tile_size^2 at a time, never N x H x W.
+    Arguments and result: :func:`composite_tiles_jax`.
     """
     n_ty = -(-height // tile_size)
     n_tx = -(-width // tile_size)
@@ -151,10 +263,9 @@ def composite_tiles_jax(
     tiles = jnp.arange(n_tiles)
     origins = jnp.stack([(tiles % n_tx) * tile_size, (tiles // n_tx) * tile_size], -1).astype(dtype)
 
-    @jax.checkpoint
     def one_tile(args):
         origin, data = args
-        return composite_chunks(origin[0] + lx, origin[1] + ly, *data)
+        return per_tile_fn(origin[0] + lx, origin[1] + ly, *data)
 
     if tile_batch == 1:  # plain map: no vmap, so lax.cond inside really skips
         out, trans = jax.lax.map(one_tile, (origins, per_tile))
@@ -167,7 +278,35 @@ def composite_tiles_jax(
     return out, trans
 
 
-_BACKENDS: dict[str, Callable] = {"jax": composite_tiles_jax}
+def composite_tiles_jax(tile_ids: Array, means2d: Array, conics: Array, opacities: Array, payload: Array, *,
+                        width: int, height: int, tile_size: int, tile_batch: int, chunk: int | None = None):
+    """Pure-JAX tile compositor (the default backend, "jax").
+
+    tile_ids: (n_tiles, K) int32, per tile the Gaussians to blend in front-to-back order, indices into
+      the arrays below; the value M marks an empty slot (only after the filled ones). Tiles are
+      row-major over (ceil(H / tile_size), ceil(W / tile_size)).
+    means2d: (M, 2); conics: (M, 3); opacities: (M,); payload: (M, C).
+    tile_batch: tiles vectorised together; chunk: Gaussians per early-exit step (None: all K in one step).
+    ``render`` passes both from ``RenderConfig.resolved()``.
+    Returns (image (H, W, C), transmittance (H, W)).
+
+    Each tile goes through :func:`composite_tile` (hand-written backward): the backward pass keeps
+    log T per chunk and pixel (n_tiles x n_chunks x tile_size^2), never N x H x W.
+    """
+    return _composite_tiles(composite_tile, tile_ids, means2d, conics, opacities, payload, width=width,
+                            height=height, tile_size=tile_size, tile_batch=tile_batch, chunk=chunk)
+
+
+def composite_tiles_remat(tile_ids: Array, means2d: Array, conics: Array, opacities: Array, payload: Array, *,
+                          width: int, height: int, tile_size: int, tile_batch: int, chunk: int | None = None):
+    """The earlier pure-JAX backend ("jax_remat"): same arguments and result as :func:`composite_tiles_jax`,
+    differentiated by autodiff through :func:`composite_chunks`, each tile and chunk rematerialised
+    (``jax.checkpoint``).  Kept as the reference the hand-written backward is tested and timed against."""
+    return _composite_tiles(jax.checkpoint(composite_chunks), tile_ids, means2d, conics, opacities, payload,
+                            width=width, height=height, tile_size=tile_size, tile_batch=tile_batch, chunk=chunk)
+
+
+_BACKENDS: dict[str, Callable] = {"jax": composite_tiles_jax, "jax_remat": composite_tiles_remat}
 
 
 def register_backend(name: str, fn: Callable) -> None:
