@@ -21,6 +21,7 @@ import numpy as np
 MODES = ("classic", "antialiased")
 POSE_BATCHING = ("auto", "map", "vmap")
 PLATFORMS = ("auto", "cpu", "accelerator")
+TILE_TESTS = ("ellipse", "square")
 
 # Pairs held live at once by one batch on an accelerator: Gaussian-pixel pairs when compositing
 # (tile_batch x tile_capacity x tile_size^2), Gaussian-tile overlap tests when binning (tiles x N).
@@ -67,7 +68,9 @@ class RenderConfig:
     pose_batching: how a batch of poses runs: "map" (one after another, ``lax.map``), "vmap", or
       "auto" (map on CPU, vmap on accelerators); also used for the fit's views and refinement's starts;
     platform: which policy the automatic choices follow: "cpu", "accelerator", or "auto"
-      (from ``jax.default_backend()``).
+      (from ``jax.default_backend()``);
+    tile_test: which tiles a Gaussian is binned to: "ellipse" (its drawn ellipse reaches the tile's
+      pixel centres; fewer pairs, the same image) or "square" (the square of its largest radius).
     """
 
     tile_capacity: int = 512
@@ -82,6 +85,7 @@ class RenderConfig:
     chunk: int | None = None
     pose_batching: Literal["auto", "map", "vmap"] = "auto"
     platform: Literal["auto", "cpu", "accelerator"] = "auto"
+    tile_test: Literal["ellipse", "square"] = "ellipse"
 
     def __post_init__(self):
         # normalise numpy scalars and sequences, so equal settings hash equal
@@ -112,6 +116,8 @@ class RenderConfig:
             raise ValueError(f"RenderConfig.pose_batching must be one of {POSE_BATCHING}, got {self.pose_batching!r}")
         if self.platform not in PLATFORMS:
             raise ValueError(f"RenderConfig.platform must be one of {PLATFORMS}, got {self.platform!r}")
+        if self.tile_test not in TILE_TESTS:
+            raise ValueError(f"RenderConfig.tile_test must be one of {TILE_TESTS}, got {self.tile_test!r}")
 
     @property
     def antialiased(self) -> bool:
@@ -148,4 +154,4 @@ class RenderConfig:
         return int(max(1, min(n_tiles, per_batch)))
 
 
-__all__ = ["RenderConfig", "RenderOverflowWarning", "MODES", "PAIR_BUDGET"]
+__all__ = ["RenderConfig", "RenderOverflowWarning", "MODES", "PAIR_BUDGET", "TILE_TESTS"]
