@@ -11,7 +11,7 @@ from obact_jax.splat import (
     Gaussians, Render, RenderConfig, available_backends, composite_tiles_jax, project_gaussians, quat_to_rotmat,
     register_backend, render, render_dense,
 )
-from obact_jax.splat.config import PAIR_BUDGET
+from obact_jax.splat.config import CPU_CHUNK, PAIR_BUDGET
 
 
 def random_scene(n, seed=0, sh_degree=1, n_feat=2, scale_range=(0.01, 0.08)):
@@ -73,10 +73,11 @@ def test_overflow_is_reported_and_counted():
     g = random_scene(1000, seed=1)
     cam = Camera.from_fovy(55.0, 64, 64)
     T = view()
-    small = render(g, cam, T, tile_capacity=32)
+    small = render(g, cam, T, tile_capacity=32, tile_test="square")  # the square test: the reference's count
     expected = _overflow_reference(g, cam, T, 32)
     assert expected > 0
     assert int(small.num_overflow) == expected
+    assert 0 < int(render(g, cam, T, tile_capacity=32).num_overflow) < expected  # the ellipse test bins fewer
     big = render(g, cam, T, tile_capacity=1024)
     assert int(big.num_overflow) == _overflow_reference(g, cam, T, 1024) == 0
     # Dropping Gaussians changes the image: overflow is never silent.
@@ -287,11 +288,12 @@ def test_render_config_validates_and_resolves_the_platform_policy():
                       (dict(near=1.0, far=0.5), "far"), (dict(eps2d=-1.0), "eps2d"),
                       (dict(background=(1.0, 0.0)), "background"), (dict(background=(0, 0, np.nan)), "background"),
                       (dict(backend=3), "backend"), (dict(tile_batch=0), "tile_batch"), (dict(chunk=-2), "chunk"),
-                      (dict(pose_batching="pmap"), "pose_batching"), (dict(platform="tpu"), "platform")]:
+                      (dict(pose_batching="pmap"), "pose_batching"), (dict(platform="tpu"), "platform"),
+                      (dict(tile_test="circle"), "tile_test")]:
         with pytest.raises(ValueError, match=f"RenderConfig.{field}"):
             RenderConfig(**kw)
     cpu = RenderConfig(platform="cpu").resolved()
-    assert (cpu.tile_batch, cpu.chunk, cpu.pose_batching) == (1, 128, "map")
+    assert (cpu.tile_batch, cpu.chunk, cpu.pose_batching) == (1, CPU_CHUNK, "map")
     acc = RenderConfig(tile_capacity=1024, platform="accelerator").resolved()
     assert (acc.tile_batch, acc.chunk, acc.pose_batching) == (PAIR_BUDGET // (1024 * 256), 512, "vmap")
     kept = RenderConfig(tile_batch=3, chunk=7, pose_batching="vmap", platform="cpu").resolved()

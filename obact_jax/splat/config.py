@@ -28,7 +28,7 @@ TILE_TESTS = ("ellipse", "square")
 PAIR_BUDGET = 1 << 23
 # On a CPU: tiles binned together (cache-friendly), Gaussians per early-exit step of the compositor.
 CPU_BIN_BATCH = 8
-CPU_CHUNK = 128
+CPU_CHUNK = 32
 ACCELERATOR_CHUNK = 512
 
 
@@ -127,7 +127,7 @@ class RenderConfig:
         """This config with every automatic choice made (``platform``, ``tile_batch``, ``chunk``,
         ``pose_batching``): the only place the render policy reads ``jax.default_backend()``.
 
-        cpu: one tile composited at a time, chunks of 128, poses mapped (each keeps its early exit);
+        cpu: one tile composited at a time, chunks of CPU_CHUNK (32), poses mapped (each keeps its early exit);
         accelerator: as many tiles as fit ``PAIR_BUDGET`` live Gaussian-pixel pairs, chunks of 512,
         poses vmapped.  Explicit values are kept.  ``tile_batch`` is clipped to the tile count at render time.
         """
