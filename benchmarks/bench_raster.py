@@ -10,6 +10,16 @@ both renderers compute the same image (checked: max |rgb difference| is recorded
 forward+backward = gradient of a weighted rgb sum w.r.t. every Gaussian parameter and the pose tangent.
 Dense configurations whose Gaussian-pixel pair count exceeds a budget are skipped with the reason
 recorded (they take minutes and several GB on the 2-core CPU).
+
+Suite "pick_mug" (``--suites pick_mug``): the active-vision loop's three render workloads on a real
+Pick Mug scene (``benchmarks/data/pick_mug_scene.npz``: 4000 fitted Gaussians, 112x84, tile capacity
+1024), the earlier CPU path ("old": backend "jax_remat", tile_test "square", chunk 128) beside the
+current default ("new"), with old/new ratios:
+  fit_step: forward+backward over the fit's 3 views (lax.map), gradient w.r.t. every Gaussian parameter
+    of an rgb + depth loss (the fit's loss terms apart, the render work of one ``splat.fit`` step);
+  cand24: forward renders of 24 candidate poses (one batched call, poses mapped);
+  pose_grad: forward+backward of one view w.r.t. an SE(3) tangent (one refinement step's render).
+Checks: max |rgb - dense| for old and new, and the relative gradient difference new vs old.
 """
 
 from __future__ import annotations
@@ -29,6 +39,7 @@ from harness import Bench, machine_info, time_fn, write_json  # noqa: E402
 
 from obact_jax.geometry import SE3, Camera, look_at  # noqa: E402
 from obact_jax.splat import Gaussians, RenderConfig, project_gaussians, render, render_dense  # noqa: E402
+from obact_jax.splat.rasterize import bin_tiles  # noqa: E402
 
 
 def make_scene(n: int, seed: int = 0) -> Gaussians:
@@ -97,8 +108,66 @@ def build_fns(g, cam, poses, capacity, dense_chunk):
     return make(tile_img), make(dense_img), delta0
 
 
+PICK_MUG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "pick_mug_scene.npz")
+OLD_CPU_PATH = dict(backend="jax_remat", tile_test="square", chunk=128)
+
+
+def load_pick_mug(path: str = PICK_MUG):
+    """The committed Pick Mug scene: (Gaussians, candidate Camera, (24,) candidate T_cam_world,
+    fit-view Cameras as (3, 4) intrinsics, (3,) fit-view T_cam_world)."""
+    z = np.load(path)
+    g = Gaussians(*(jnp.asarray(z[k]) for k in ("means", "log_scales", "quats", "opacity_logits", "sh", "features")))
+    w, h = (int(v) for v in z["image_size"])
+    fx, fy, cx, cy = (jnp.float32(v) for v in z["intrinsics"])
+    return (g, Camera(fx, fy, cx, cy, w, h), SE3(jnp.asarray(z["T_cam_world_candidates"])),
+            jnp.asarray(z["fit_view_intrinsics"]), SE3(jnp.asarray(z["T_cam_world_fit_views"])))
+
+
+def pick_mug_suite(bench: Bench, repeats: int) -> dict:
+    g, cam, cands, fit_intr, fit_poses = load_pick_mug()
+    h, w = cam.height, cam.width
+    rng = np.random.default_rng(1)
+    wr = jnp.asarray(rng.normal(size=(3, h, w, 3)), jnp.float32)
+    wd = jnp.asarray(rng.normal(size=(3, h, w)), jnp.float32)
+    configs = {"old": RenderConfig(tile_capacity=1024, **OLD_CPU_PATH), "new": RenderConfig(tile_capacity=1024)}
+    fns = {}
+    for name, rc in configs.items():
+        def fit_loss(g, rc=rc):
+            def view(args):
+                intr, T, a, b = args
+                out = render(g, Camera(intr[0], intr[1], intr[2], intr[3], w, h), T, config=rc)
+                return jnp.sum(out.rgb * a) + 0.5 * jnp.sum(out.depth * b)
+            return jnp.sum(jax.lax.map(view, (fit_intr, fit_poses, wr, wd)))
+
+        def pose_loss(d, rc=rc):
+            out = render(g, cam, cands[0] @ SE3.exp(d), config=rc)
+            return jnp.sum(out.rgb * wr[0]) + 0.5 * jnp.sum(out.depth * wd[0])
+
+        fns[name] = dict(fit_step=jax.jit(jax.grad(fit_loss)),
+                         cand24=jax.jit(lambda T, rc=rc: render(g, cam, T, config=rc).rgb),
+                         pose_grad=jax.jit(jax.grad(pose_loss)))
+    args = dict(fit_step=(g,), cand24=(cands,), pose_grad=(jnp.zeros(6, jnp.float32),))
+    # old and new alternate, so a shared machine's load falls on both alike
+    for work in ("fit_step", "cand24", "pose_grad"):
+        for name in ("old", "new"):
+            bench.add(f"{work}_{name}", time_fn(fns[name][work], args[work], repeats=repeats), suite="pick_mug",
+                      n=int(g.means.shape[0]), size=f"{w}x{h}")
+        bench.ratio(f"{work}_old", f"{work}_new", label=f"{work} old/new", suite="pick_mug")
+    dense = render_dense(g, cam, cands[:4]).rgb
+    checks = {f"max_abs_rgb_vs_dense_{k}": float(jnp.abs(fns[k]["cand24"](cands)[:4] - dense).max()) for k in fns}
+    for work in ("fit_step", "pose_grad"):
+        new, old = (jax.tree_util.tree_leaves(fns[k][work](*args[work])) for k in ("new", "old"))
+        checks[f"{work}_grad_rel_diff"] = max(float(jnp.abs(a - b).max() / jnp.abs(b).max()) for a, b in zip(new, old))
+    proj = [project_gaussians(g, cam, cands[i], sh_degree=g.sh_degree) for i in range(4)]
+    for test in ("square", "ellipse"):
+        checks[f"pairs_per_view_{test}"] = float(np.mean([int(jnp.sum(bin_tiles(
+            p, w, h, 16, 4000, 8, tile_test=test)[0] < g.means.shape[0])) for p in proj]))
+    return checks
+
+
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("--suites", nargs="+", choices=["scaling", "pick_mug"], default=["scaling", "pick_mug"])
     ap.add_argument("--ns", type=int, nargs="+", default=[1000, 10000, 50000])
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16])
@@ -117,7 +186,10 @@ def main():
         platform=policy.platform, tile_batch_at_k512=policy.tile_batch, chunk=policy.chunk,
         pose_batching=policy.pose_batching)}, out_dir=args.out_dir)
     checks = []
-    for n in args.ns:
+    if "pick_mug" in args.suites:
+        checks.append({"suite": "pick_mug", **pick_mug_suite(bench, args.repeats)})
+        print(bench.table(), flush=True)
+    for n in (args.ns if "scaling" in args.suites else []):
         g = make_scene(n)
         for size in args.sizes:
             cam = Camera.from_fovy(50.0, size, size)

@@ -11,6 +11,8 @@ The per-pixel rule is gsplat's (and 3DGS's), written with masks so shapes stay f
 
 ``T`` is accumulated as ``exp(cumsum(log1p(-alpha)))`` (alpha <= 0.99 keeps the log finite).
 
+Backends here: "jax" (default; :func:`composite_tile` per tile, a hand-written backward) and
+"jax_remat" (autodiff through :func:`composite_chunks`, rematerialised; the reference it is tested against).
 A tile backend has the signature of :func:`composite_tiles_jax`; register others (e.g. a Pallas
 kernel from ``kernels/``) with :func:`register_backend` and select them with ``RenderConfig(backend=...)``.
 """

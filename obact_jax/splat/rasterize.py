@@ -5,7 +5,8 @@
     out.rgb (H, W, 3), out.depth (H, W), out.alpha (H, W), out.features (H, W, C), out.num_overflow ()
 
 Stage 2, tile binning: the image is cut into ``tile_size`` x ``tile_size`` tiles (16 px).  Each tile
-keeps the front-most ``tile_capacity`` (static K) Gaussians whose screen extent overlaps it, in depth
+keeps the front-most ``tile_capacity`` (static K) Gaussians whose drawn ellipse reaches its pixel
+centres (``RenderConfig.tile_test``; "square": whose square screen extent overlaps it), in depth
 order.  Pairs beyond the capacity are dropped *and counted* in ``num_overflow``; when it is non-zero,
 raise the capacity (the result is then exact again; callers that report it warn with
 ``RenderOverflowWarning``).  Binning has no gradient (it only chooses indices).
