@@ -21,13 +21,14 @@ import numpy as np
 MODES = ("classic", "antialiased")
 POSE_BATCHING = ("auto", "map", "vmap")
 PLATFORMS = ("auto", "cpu", "accelerator")
+TILE_TESTS = ("ellipse", "square")
 
 # Pairs held live at once by one batch on an accelerator: Gaussian-pixel pairs when compositing
 # (tile_batch x tile_capacity x tile_size^2), Gaussian-tile overlap tests when binning (tiles x N).
 PAIR_BUDGET = 1 << 23
 # On a CPU: tiles binned together (cache-friendly), Gaussians per early-exit step of the compositor.
 CPU_BIN_BATCH = 8
-CPU_CHUNK = 128
+CPU_CHUNK = 32
 ACCELERATOR_CHUNK = 512
 
 
@@ -67,7 +68,9 @@ class RenderConfig:
     pose_batching: how a batch of poses runs: "map" (one after another, ``lax.map``), "vmap", or
       "auto" (map on CPU, vmap on accelerators); also used for the fit's views and refinement's starts;
     platform: which policy the automatic choices follow: "cpu", "accelerator", or "auto"
-      (from ``jax.default_backend()``).
+      (from ``jax.default_backend()``);
+    tile_test: which tiles a Gaussian is binned to: "ellipse" (its drawn ellipse reaches the tile's
+      pixel centres; fewer pairs, the same image) or "square" (the square of its largest radius).
     """
 
     tile_capacity: int = 512
@@ -82,6 +85,7 @@ class RenderConfig:
     chunk: int | None = None
     pose_batching: Literal["auto", "map", "vmap"] = "auto"
     platform: Literal["auto", "cpu", "accelerator"] = "auto"
+    tile_test: Literal["ellipse", "square"] = "ellipse"
 
     def __post_init__(self):
         # normalise numpy scalars and sequences, so equal settings hash equal
@@ -112,6 +116,8 @@ class RenderConfig:
             raise ValueError(f"RenderConfig.pose_batching must be one of {POSE_BATCHING}, got {self.pose_batching!r}")
         if self.platform not in PLATFORMS:
             raise ValueError(f"RenderConfig.platform must be one of {PLATFORMS}, got {self.platform!r}")
+        if self.tile_test not in TILE_TESTS:
+            raise ValueError(f"RenderConfig.tile_test must be one of {TILE_TESTS}, got {self.tile_test!r}")
 
     @property
     def antialiased(self) -> bool:
@@ -121,7 +127,7 @@ class RenderConfig:
         """This config with every automatic choice made (``platform``, ``tile_batch``, ``chunk``,
         ``pose_batching``): the only place the render policy reads ``jax.default_backend()``.
 
-        cpu: one tile composited at a time, chunks of 128, poses mapped (each keeps its early exit);
+        cpu: one tile composited at a time, chunks of CPU_CHUNK (32), poses mapped (each keeps its early exit);
         accelerator: as many tiles as fit ``PAIR_BUDGET`` live Gaussian-pixel pairs, chunks of 512,
         poses vmapped.  Explicit values are kept.  ``tile_batch`` is clipped to the tile count at render time.
         """
@@ -148,4 +154,4 @@ class RenderConfig:
         return int(max(1, min(n_tiles, per_batch)))
 
 
-__all__ = ["RenderConfig", "RenderOverflowWarning", "MODES", "PAIR_BUDGET"]
+__all__ = ["RenderConfig", "RenderOverflowWarning", "MODES", "PAIR_BUDGET", "TILE_TESTS"]
