@@ -2,7 +2,7 @@
 paper's Table III, candidate renders per second, and the loop's acceptance rates over seeded scenes.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--task pick_mug] [--seeds 5] [--fast] [--no-occ-seeds 5]
-        [--sensor-noise d405] [--demo-scene other|same] [--planner-world perceived|truth]
+        [--sensor-noise d405] [--demo-scene other|same] [--planner-world perceived|truth] [--actor-rule random|travel]
 
 Per scene: the scene's robot records its demonstration in another scene of the task (``--demo-scene other``,
 the default: ``record_tt_demo`` from seed DEMO_SEED + seed, the object elsewhere, no occluders), or at v*_demo
@@ -240,6 +240,8 @@ def main() -> None:
                     "default) or at v*_demo of the test scene itself (the records before 2026-12-17)")
     ap.add_argument("--planner-world", choices=("perceived", "truth"), default="perceived",
                     help="PipelineConfig.planner_world (truth: the records before 2026-12-17)")
+    ap.add_argument("--actor-rule", choices=("random", "travel"), default="random",
+                    help="TaskConfig.actor_rule (travel: the records before 2026-12-17)")
     ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="pipeline")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
@@ -252,7 +254,8 @@ def main() -> None:
     task = get_task(args.task)
     scenes, skipped = [], []
     meta = {"task": args.task, "fast": args.fast, "roles": args.roles, "sensor_noise": args.sensor_noise,
-            "demo_scene": args.demo_scene, "planner_world": args.planner_world, "config": repr(config)}
+            "demo_scene": args.demo_scene, "planner_world": args.planner_world, "actor_rule": args.actor_rule,
+            "config": repr(config)}
     demo_renderer = None
     if args.demo_scene == "other" and not args.merge:
         demo_renderer = SceneRenderer(task.build(TaskConfig()).scene,
@@ -266,7 +269,7 @@ def main() -> None:
     for occ, n in ((True, args.seeds), (False, args.no_occ_seeds)) if not args.merge else ():
         if n <= 0:
             continue
-        ts = task.build(TaskConfig(occluders=occ))
+        ts = task.build(TaskConfig(occluders=occ, actor_rule=args.actor_rule))
         renderer = SceneRenderer(ts.scene, sensor=sensor_preset(args.sensor_noise, seed=args.first_seed))
         checker = motion.CollisionChecker(ts.scene)
         for seed in demo_reachable_seeds(task, ts.config, n, args.first_seed, skipped):

@@ -126,13 +126,21 @@ def test_plan_without_any_object_view_is_invalid_with_a_reason(mug):
 
 
 @pytest.fixture(scope="module")
-def mug_plan(mug):
-    from obact_jax.robot import record_demo_view
+def mug_demo(mug):
+    """The robot's demonstration, recorded in another scene of the task (the object elsewhere, no
+    occluders), as trajectory transfer records it: the test scene's own v*_demo may stand in an occluder."""
+    from obact_jax.evaluate.tt_demo import record_tt_demo
+    task, _, _, calib = mug
+    return record_tt_demo(task, calib, camera=CAM, verify=False)
+
+
+@pytest.fixture(scope="module")
+def mug_plan(mug, mug_demo):
     from obact_jax.sim.render import SceneRenderer
     task, ts, cfg, calib = mug
     state = task.randomise(0, cfg)
     renderer = SceneRenderer(ts.scene)
-    demo = record_demo_view(task, ts, state, calib, renderer, CAM).obs
+    demo = mug_demo.obs
     data = task.reset(ts, state)
     plan = plan_view(task, ts, data, calib, demo, config=PipelineConfig.fast(), renderer=renderer)
     return demo, state, renderer, plan
@@ -224,15 +232,17 @@ def test_the_matchers_of_the_config_are_the_ones_plan_view_calls(mug, mug_plan):
         PipelineConfig(matcher="sift")
 
 
-def test_start_from_location_refines_from_the_located_demo_camera(mug, mug_plan):
-    """With start_from_location the refinement starts at the demo camera the roles located (the demo was
-    recorded in this very scene, so that is v*_demo itself, up to the registration), not at a candidate."""
-    from obact_jax.geometry import pose_error
+def test_start_from_location_refines_from_the_located_demo_camera(mug, mug_demo, mug_plan):
+    """With start_from_location the refinement starts at the demo camera the roles located (the demo camera
+    carried to the test object: v*_demo relative to it, up to the registration), not at a candidate."""
+    from obact_jax.geometry import host, pose_error
     task, ts, cfg, calib = mug
     demo, state, renderer, plan0 = mug_plan
     loc = plan0.roles.location
-    assert loc is not None and loc.valid, "the demo view registers to some exploration view of its own scene"
-    err = pose_error(loc.T_world_cam, demo.T_world_cam_true)
+    assert loc is not None and loc.valid, "the demo view registers to some exploration view of the test scene"
+    # the demo camera in the test object's frame (truth, to score the location)
+    want = state.T_world_obj @ host.inv(mug_demo.T_world_obj) @ demo.T_world_cam_true
+    err = pose_error(loc.T_world_cam, want)
     assert err[0] < 0.02 and err[1] < 3.0, err
     data = task.reset(ts, state)
     plan = plan_view(task, ts, data, calib, demo, exploration=plan0.exploration, roles=plan0.roles,

@@ -5,7 +5,6 @@ import subprocess
 import sys
 
 import jax
-import jax.numpy as jnp
 import pytest
 
 from obact_jax import compilation
@@ -23,12 +22,19 @@ def restore_cache_config():
         jax.config.update(k, v)
 
 
-def test_enable_cache_points_jax_at_the_directory_and_fills_it(tmp_path, restore_cache_config):
-    path = compilation.enable_cache(str(tmp_path / "xla"), min_compile_seconds=0.0)
-    assert path == str(tmp_path / "xla") and os.path.isdir(path)
-    assert jax.config.jax_compilation_cache_dir == path
-    jax.block_until_ready(jax.jit(lambda x: jnp.sin(x) * 3.25 + 0.125)(jnp.arange(7.0)))
-    assert os.listdir(path), "a compiled program was not written to the cache"
+def test_enable_cache_points_jax_at_the_directory_and_fills_it(tmp_path):
+    # in a fresh process: JAX opens its cache once, so this process (the suite's cache) cannot show it
+    code = ("import os, sys, jax, jax.numpy as jnp; from obact_jax import compilation; "
+            "path = compilation.enable_cache(sys.argv[1], min_compile_seconds=0.0); "
+            "assert path == sys.argv[1] and jax.config.jax_compilation_cache_dir == path; "
+            "jax.block_until_ready(jax.jit(lambda x: jnp.sin(x) * 3.25 + 0.125)(jnp.arange(7.0))); "
+            "print(len(os.listdir(path)))")
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    env.pop(compilation.CACHE_ENV, None)
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "xla")], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert int(out.stdout.split()[-1]) > 0, "a compiled program was not written to the cache"
 
 
 def test_environment_chooses_the_cache_or_switches_it_off(tmp_path, monkeypatch, restore_cache_config):
@@ -60,7 +66,7 @@ def test_prefer_fast_compile_adds_the_flag_once_and_respects_the_user(monkeypatc
 def test_the_command_sets_both_before_jax_starts(tmp_path):
     # obact's entry imports nothing that starts JAX's backend, so the flag it adds still takes effect
     code = ("import os, obact_jax.cli; from jax._src import xla_bridge as xb; "
-            "assert not xb.backends_are_initialized(); obact_jax.cli.main(['--help']) if False else None; "
+            "assert not xb.backends_are_initialized(); "
             "from obact_jax import compilation; compilation.prefer_fast_compile(); compilation.enable_cache(); "
             "import jax; print(os.environ['XLA_FLAGS'], jax.config.jax_compilation_cache_dir)")
     env = dict(os.environ, PYTHONPATH=ROOT, XDG_CACHE_HOME=str(tmp_path), XLA_FLAGS="")

@@ -168,7 +168,7 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
     fair = {"protocol", "robot_seed", "distractors", "demo_view_occluded", "demo_view_visibility", "planner_world"}
     assert set(rec) == set(want) | {"times", "total_s"} | fair
     assert (rec["protocol"], rec["robot_seed"], rec["distractors"], rec["planner_world"]) == ("fair-v1", 0, False,
-                                                                                              "truth")
+                                                                                              "perceived")
     assert rec["demo_view_occluded"] is False and 0.0 < rec["demo_view_visibility"] <= 1.0
     # key-part visibility is truth measured through the wrist camera's frustum, which the one-wrist-camera
     # fix (sim.aloha.wrist_camera, after this record was saved) widened to the captures' own: it moves,
