@@ -255,7 +255,7 @@ def test_start_from_location_refines_from_the_located_demo_camera(mug, mug_demo,
 
 def _run_scenes(occluders: bool, n: int):
     import jax
-    from obact_jax.robot import record_demo_view
+    from obact_jax.evaluate.tt_demo import DEMO_SEED, record_tt_demo
     from obact_jax.evaluate.views import demo_view_error, nearer_arm
     from obact_jax.sim import motion, noise
     from obact_jax.sim.render import SceneRenderer
@@ -266,10 +266,13 @@ def _run_scenes(occluders: bool, n: int):
     out = []
     seeds = [s for s in range(3 * n) if task.randomise(s, ts.config).demo_reachable][:n]  # a real demo capture
     assert len(seeds) == n
+    demo_renderer = SceneRenderer(task.build(TaskConfig()).scene)
     for seed in seeds:
         state = task.randomise(seed, ts.config)
         calib = noise.sample_calibration(jax.random.PRNGKey(seed))
-        demo = record_demo_view(task, ts, state, calib, renderer, CAM).obs
+        # the robot's demonstration, recorded in another scene (bench_pipeline's --demo-scene other)
+        demo = record_tt_demo(task, calib, seed=DEMO_SEED + seed, camera=CAM, verify=False,
+                              renderer=demo_renderer).obs
         data = task.reset(ts, state)
         plan = plan_view(task, ts, data, calib, demo, renderer=renderer, checker=checker, seed=seed)
         err = (demo_view_error(task, task.object_pose(ts, data), plan.reached.T_world_cam_true)

@@ -81,3 +81,19 @@ def test_bad_inputs_raise(setup):
         score_candidates(g, cam, cands, rgb, mask[:10])
     with pytest.raises(ValueError, match="obj_channel"):
         score_candidates(g, cam, cands, rgb, mask, obj_channel=3)
+
+
+def test_threaded_batches_render_the_same_images(setup):
+    import jax
+
+    from obact_jax.active.score import render_candidates
+    g, cam, _, _, _, cands, _ = setup
+    few = jax.tree_util.tree_map(lambda x: x[:7], cands)  # 7 poses in batches of 2: three threads, a padded last
+    one = render_candidates(g, cam, few.T_world_cam, batch_size=2, render=RENDER, threads=1)
+    many = render_candidates(g, cam, few.T_world_cam, batch_size=2, render=RENDER, threads=3)
+    for a, b in ((one.rgb, many.rgb), (one.obj_mask, many.obj_mask), (one.alpha, many.alpha),
+                 (one.num_overflow, many.num_overflow)):
+        assert a.shape[0] == 7
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="threads"):
+        render_candidates(g, cam, few.T_world_cam, render=RENDER, threads=0)
