@@ -1,6 +1,7 @@
 """``obact demo``: the whole active-vision loop on an embedded scene (Pick Mug with an occluder).
 
-Records the demonstration view, runs ``active.pipeline.plan_view`` (stages 1-8) with a progress line
+Records the demonstration (the robot at v*_demo in another scene of the task: the object elsewhere, no
+occluders), runs ``active.pipeline.plan_view`` (stages 1-8) on the occluded test scene with a progress line
 per stage, writes PNGs of every stage and a ``summary.json`` into the output folder, and prints the
 stage timing table next to the paper's Table III and the key-part visibility at the best exploration
 view versus at the reached view.
@@ -22,6 +23,7 @@ import numpy as np
 from obact_jax._io import atomic_write_bytes
 from obact_jax import robot
 from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, ViewPlan, plan_view
+from obact_jax.evaluate.tt_demo import DEMO_SEED, record_tt_demo
 from obact_jax.sim import aloha, noise
 from obact_jax.sim.sensor import SensorNoiseConfig
 from obact_jax.sim.tasks import get_task
@@ -104,8 +106,10 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
     tools = robot.SceneTools.open(ts, sensor)
     renderer = tools.renderer
     camera = aloha.wrist_camera(*CAPTURE)
-    say("recording the demonstration view v*_demo")
-    demo = robot.record_demo_view(task, ts, state, calib, renderer, camera).obs
+    # the demonstration is recorded in another scene of the task (the object elsewhere, no occluders), as a
+    # robot records it before the test: the test scene's own v*_demo may stand behind or inside an occluder
+    say("recording the demonstration at v*_demo in another scene of the task")
+    demo = record_tt_demo(task, calib, seed=DEMO_SEED + seed, camera=camera, verify=False, sensor=sensor).obs
     data = task.reset(ts, state)
     plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=tools.checker, seed=seed,
                      progress=say)
