@@ -1,5 +1,5 @@
 """XLA compile time against run time for the loop's largest CPU programs, at LLVM optimisation level 2
-(XLA's default) and 1 (``obact_jax.compilation.FAST_COMPILE_FLAG``), side by side in one process.
+(XLA's default) and 1, side by side in one process.
 
     .venv/bin/python benchmarks/bench_compile.py [--repeats 3]
 
@@ -11,6 +11,9 @@ Programs (shapes of the active-vision loop, ``PipelineConfig()``):
 Each program is lowered once and compiled at each level (``Lowered.compile(compiler_options=...)``), so the
 compile times compare the same HLO; the run time is the median of ``--repeats`` calls after one warm call.
 Writes ``results/compile.json`` with compile and run seconds per level and the level-2 / level-1 ratios.
+Measured idle on 2026-12-17 (``measured/2026-12-17/compile_levels_cpu.json``): level 1 compiled no faster (IK
+2.9 vs 2.7 s, fit 8.4 vs 9.4 s) at the same run time, so obact_jax keeps XLA's level; the earlier 30-40 %
+gains came from a loaded machine and from timing the default level's compile first in a process.
 """
 
 from __future__ import annotations

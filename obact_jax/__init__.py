@@ -24,7 +24,7 @@ Table I                the evaluation grid                    ``obact eval`` (co
 Subpackages:
     geometry   SO3/SE3/Sim3, pinhole cameras, Umeyama/Kabsch/RANSAC, ICP, host-side NumPy pose maths
     optim      pure-JAX optimisers (init/update pairs) and an SE(3) manifold step
-    compilation  XLA settings: a persistent compilation cache, the CPU's faster-compiling level
+    compilation  a persistent XLA compilation cache in the user's cache directory (``obact`` turns it on)
     splat      3D Gaussian Splatting: tiled rasteriser, sparse-view RGB-D fit, .ply files
     vision     matchers, feature pyramids, masks, relative object pose from matches
     sim        MuJoCo ALOHA scene, tasks, kinematics, IK, motion planning, sensor and calibration noise

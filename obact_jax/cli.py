@@ -134,7 +134,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering unless the user chose otherwise
     from obact_jax import compilation
-    compilation.prefer_fast_compile()  # before the first computation starts JAX's backend
     compilation.enable_cache()  # a second run reuses the first one's XLA programs (OBACT_JAX_CACHE=off: not)
     if args.command == "demo":
         from obact_jax.active.pipeline import PipelineConfig

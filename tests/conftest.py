@@ -25,8 +25,6 @@ def pytest_configure(config):
         _CACHE_CREATED = tempfile.mkdtemp(prefix="obact-jax-cache-")
         os.environ["OBACT_TEST_JAX_CACHE"] = _CACHE_CREATED
     compilation.enable_cache(os.environ["OBACT_TEST_JAX_CACHE"], min_compile_seconds=0.2)
-    # the CPU code at LLVM level 1, as the obact command compiles it: most of the suite is compilation
-    compilation.prefer_fast_compile()
 
 
 def pytest_unconfigure(config):

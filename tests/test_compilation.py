@@ -1,4 +1,4 @@
-"""The XLA settings the ``obact`` command and the suite use: the persistent cache and the CPU's level."""
+"""The persistent XLA compilation cache the ``obact`` command and the suite use."""
 
 import os
 import subprocess
@@ -50,29 +50,11 @@ def test_environment_chooses_the_cache_or_switches_it_off(tmp_path, monkeypatch,
         compilation.enable_cache(str(tmp_path / "d"), min_compile_seconds=-1)
 
 
-def test_prefer_fast_compile_adds_the_flag_once_and_respects_the_user(monkeypatch):
-    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
-    monkeypatch.delenv(compilation.OPT_ENV, raising=False)
-    assert compilation.prefer_fast_compile() and compilation.prefer_fast_compile()
-    assert os.environ["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=2",
-                                               compilation.FAST_COMPILE_FLAG]
-    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=3")
-    assert not compilation.prefer_fast_compile() and os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=3"
-    monkeypatch.setenv("XLA_FLAGS", "")
-    monkeypatch.setenv(compilation.OPT_ENV, "default")
-    assert not compilation.prefer_fast_compile() and os.environ["XLA_FLAGS"] == ""
+def test_the_command_turns_the_cache_on_before_its_work(monkeypatch):
+    import obact_jax.cli as cli
 
-
-def test_the_command_sets_both_before_jax_starts(tmp_path):
-    # obact's entry imports nothing that starts JAX's backend, so the flag it adds still takes effect
-    code = ("import os, obact_jax.cli; from jax._src import xla_bridge as xb; "
-            "assert not xb.backends_are_initialized(); "
-            "from obact_jax import compilation; compilation.prefer_fast_compile(); compilation.enable_cache(); "
-            "import jax; print(os.environ['XLA_FLAGS'], jax.config.jax_compilation_cache_dir)")
-    env = dict(os.environ, PYTHONPATH=ROOT, XDG_CACHE_HOME=str(tmp_path), XLA_FLAGS="")
-    env.pop(compilation.CACHE_ENV, None)
-    env.pop(compilation.OPT_ENV, None)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
-    flags, cache = out.stdout.split()
-    assert flags == compilation.FAST_COMPILE_FLAG and cache == os.path.join(str(tmp_path), "obact_jax", "xla")
+    calls = []
+    monkeypatch.setattr(compilation, "enable_cache", lambda *a, **k: calls.append((a, k)))
+    with pytest.raises(SystemExit):  # a bad option: main stops after the cache is on, before any work
+        cli.main(["eval", "--method", "tt", "--episodes", "0"])
+    assert calls == [((), {})]

@@ -183,10 +183,7 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
         if isinstance(v, float):
             assert got == pytest.approx(v, rel=1e-6, abs=1e-9), k
         elif isinstance(v, dict) and any(isinstance(x, list) for x in v.values()):
-            # the view match scores count SIFT matches: the CPU code compiled at LLVM level 1
-            # (compilation.prefer_fast_compile, as the suite runs) moves the IK's last bits and the arm by ~1e-7
-            # rad, which flips one match on one view (0.9701 -> 0.9663); everything downstream stays within 1e-6
-            assert set(got) == set(v) and all(np.allclose(got[a], v[a], rtol=1e-2) for a in v), k
+            assert set(got) == set(v) and all(np.allclose(got[a], v[a], rtol=1e-6) for a in v), k
         elif isinstance(v, list) and v and isinstance(v[0], float):
             np.testing.assert_allclose(got, v, rtol=1e-6, atol=1e-12, err_msg=k)
         else:
