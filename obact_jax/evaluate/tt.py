@@ -138,20 +138,13 @@ def roles_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, *, roles_
     return rec, expl, roles
 
 
-def _planner(context: TTContext, scene: EpisodeScene, expl: Exploration, world: str):
-    """The checker of the moves after the exploration (``active.pipeline.planner``)."""
-    from obact_jax.active.pipeline import planner
-    return planner(scene.ts, context.calib, expl, world, scene.tools.checker)
-
-
-def _move_static(context: TTContext, scene: EpisodeScene, expl: Exploration, observer: str, actor: str, view: int,
-                 checker=None):
-    """Drive the observer back to exploration view ``view`` and the actor home (planned on ``checker``, default
-    the perceived world of ``expl``); capture there.  Returns (Observation, observer moved?, actor home?); the
-    exploration capture when the observer's path is blocked."""
-    checker = _planner(context, scene, expl, "perceived") if checker is None else checker
+def _move_static(context: TTContext, scene: EpisodeScene, observer: str, actor: str, view: robot.Observation,
+                 checker):
+    """Drive the observer back to the exploration capture ``view``'s pose and the actor home (planned on
+    ``checker``); capture there.  Returns (Observation, observer moved?, actor home?); ``view`` itself when
+    the observer's path is blocked."""
     # the view's joints as the physics took them; plan_moves plans from and to their encoder readings
-    goals = {observer: expl.views[view].q_true, actor: aloha.HOME_JOINTS.copy()}
+    goals = {observer: view.q_true, actor: aloha.HOME_JOINTS.copy()}
     plans = robot.plan_moves(checker, scene.data, goals)
     go = {a: p.path for a, p in plans.items() if p.valid}
     if go:
@@ -159,21 +152,21 @@ def _move_static(context: TTContext, scene: EpisodeScene, expl: Exploration, obs
     if observer in go:
         return (robot.capture(scene.tools.renderer, scene.task, scene.ts, scene.data, context.calib, observer,
                               context.camera), True, actor in go)
-    return expl.views[view], False, actor in go
+    return view, False, actor in go
 
 
 def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Exploration, roles: RoleAssignment,
-                    static_view: int, *, camera_mode: str = "static", pipeline_config=None
+                    static_view: int, *, checker, camera_mode: str = "static", pipeline_config=None
                     ) -> tuple[ViewStage, robot.Observation, np.ndarray]:
     """Stage 3: the test image (``data`` advanced): the AV view (``plan_view``; the static view when its plan
-    is invalid) or exploration view ``static_view``.  Returns (record, the test Observation, the true object
-    pose (4, 4) at it: truth, for scoring only)."""
+    is invalid) or exploration view ``static_view``.  checker: the episode's planning world after the
+    exploration (``active.pipeline.planner``), for the static and home moves.  Returns (record, the test
+    Observation, the true object pose (4, 4) at it: truth, for scoring only)."""
     if camera_mode not in CAMERA_MODES:
         raise ValueError(f"camera_mode must be 'static' or 'av', got {camera_mode!r}")
     from obact_jax.active.pipeline import PipelineConfig, plan_view
     pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
     task, ts, data, tools, state = scene.task, scene.ts, scene.data, scene.tools, scene.state
-    world = _planner(context, scene, expl, pipeline_config.planner_world)
     observer, actor = roles.observer, roles.actor
     test = None
     av_valid, av_reason, av_fallback, av_timings, av_goal, av_overflow = None, "", False, None, None, None
@@ -186,7 +179,7 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
         av_overflow = {k: int(v) for k, v in plan.render_overflow.items()}
         if plan.valid and plan.reached is not None:
             test = plan.reached
-            moves = robot.plan_moves(world, data, {actor: aloha.HOME_JOINTS.copy()})
+            moves = robot.plan_moves(checker, data, {actor: aloha.HOME_JOINTS.copy()})
             go = {a: p.path for a, p in moves.items() if p.valid}
             if go:
                 robot.drive(task, ts, data, go)
@@ -194,7 +187,7 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
         else:
             av_fallback = True
     if test is None:
-        test, moved, home = _move_static(context, scene, expl, observer, actor, static_view, world)
+        test, moved, home = _move_static(context, scene, observer, actor, expl.views[static_view], checker)
         where = f"exploration{static_view}"
     T_world_obj_test = task.object_pose(ts, data)
     # how far the test camera is from the demo camera, both in their object frames (truth)
@@ -237,11 +230,11 @@ def pose_stage(scene: EpisodeScene, demo: TTDemo, test: robot.Observation, T_wor
 
 def transfer_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, test: robot.Observation,
                    T_world_obj_test: np.ndarray, roles: RoleAssignment, delta_est: np.ndarray, *,
-                   reassign_actor: bool = False, checker=None) -> tuple[TransferStage, np.ndarray]:
+                   checker, reassign_actor: bool = False) -> tuple[TransferStage, np.ndarray]:
     """Stage 5: the demo trajectory into the executing arm's base with the believed poses, and its error
     against the truth.  With ``reassign_actor``, when the keyframes are out of the actor's reach (believed
     IK) but within the observer's, the observer drives home (planned on ``checker``: the episode's planning
-    world, ``active.pipeline.planner``; default the truth checker ``scene.tools.checker``) and executes
+    world, ``active.pipeline.planner``) and executes
     instead (``data`` advanced).  The chain reads the observer's joints through its encoders
     (``robot.believed_ee_base`` of ``test.q_true``: the readings, never the true joints themselves).
     Returns (record, the executor's keyframes T_base_EE (K, 4, 4) as the robot believes them)."""
@@ -261,7 +254,6 @@ def transfer_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, test: 
         T_O_EO, _ = transferred_in_world(calib, demo, delta_est, observer, observer, test.q_true)
         _, kf_obs = keyframes_feasible(T_O_EO)
         if kf_obs.all():
-            checker = scene.tools.checker if checker is None else checker
             moves = robot.plan_moves(checker, scene.data, {observer: aloha.HOME_JOINTS.copy()})
             if moves[observer].valid:
                 robot.drive(task, scene.ts, scene.data, {observer: moves[observer].path})
@@ -397,6 +389,8 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
     if demo.task != task.name:
         raise ValueError(f"demo is of task {demo.task!r}, the episode's task is {task.name!r}")
     matcher = SiftMatcher() if matcher is None else matcher
+    from obact_jax.active.pipeline import PipelineConfig, planner
+    pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
     ts = task.build(TaskConfig(occluders=occ, distractors=bool(distractors)))
     t0 = time.perf_counter()
     state = task.randomise(spec.seed, ts.config)
@@ -407,23 +401,23 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
     head = dict(camera_mode=mode, demo_seed=demo.seed, demo_observer=demo.observer, demo_actor=demo.actor,
                 protocol=PROTOCOL, robot_seed=ctx.robot, distractors=bool(distractors),
                 demo_view_occluded=bool(state.demo_view_occluded), demo_view_visibility=float(demo_vis),
-                planner_world=planner_world(pipeline_config))
+                planner_world=pipeline_config.planner_world)
 
     def ended(**stages) -> TTRecord:
         return TTRecord(**head, **stages, times=times, total_s=time.perf_counter() - t_all)
 
     # 1-2. exploration and roles
-    from obact_jax.active.pipeline import PipelineConfig
-    pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
-    world = pipeline_config.planner_world
     roles_rec, expl, roles = roles_stage(ctx, scene, demo, roles_method=roles_method, matcher=matcher, times=times,
-                                         planner_world=world)
+                                         planner_world=pipeline_config.planner_world)
     if not roles_rec.valid:
         return ended(roles=roles_rec), None
+    # every move after the exploration plans in one world (the perceived one: the six views' map)
+    checker = planner(scene.ts, ctx.calib, expl, pipeline_config.planner_world, scene.tools.checker)
     # 3. the test view
     t0 = time.perf_counter()
     view_rec, test, T_world_obj_test = view_stage(ctx, scene, demo, expl, roles, roles_rec.static_view,
-                                                       camera_mode=mode, pipeline_config=pipeline_config)
+                                                       checker=checker, camera_mode=mode,
+                                                       pipeline_config=pipeline_config)
     clock("view", t0)
     # 4. relative object pose
     pose_rec, delta_est = pose_stage(scene, demo, test, T_world_obj_test, matcher=matcher,
@@ -433,8 +427,7 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
     # 5. transfer (believed poses) and its error against the truth
     t0 = time.perf_counter()
     transfer_rec, T_base_EE = transfer_stage(ctx, scene, demo, test, T_world_obj_test, roles, delta_est,
-                                             reassign_actor=reassign_actor,
-                                             checker=_planner(ctx, scene, expl, world))
+                                             checker=checker, reassign_actor=reassign_actor)
     clock("transfer", t0)
     # 6. open-loop execution on the executing arm, scored by the truth: the caller runs the job
     # (tt_episode one by one, tt_episodes as a batch)
@@ -445,15 +438,6 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
 def _finish(rec: TTRecord, res, execute_s: float) -> TTRecord:
     return dataclasses.replace(rec, execution=execution_stage(res), times={**rec.times, "execute": execute_s},
                                total_s=rec.total_s + execute_s)
-
-
-def planner_world(pipeline_config=None) -> str:
-    """What the episode's collision checks plan against: the pipeline config's ``planner_world``
-    ("perceived" by default, or "truth" for diagnostics)."""
-    if pipeline_config is None:
-        from obact_jax.active.pipeline import PipelineConfig
-        pipeline_config = PipelineConfig()
-    return pipeline_config.planner_world
 
 
 # ------------------------------------------------------------------------------------------ obact eval
@@ -520,6 +504,6 @@ def _same_calibration(a: noise.Calibration, b: noise.Calibration) -> bool:
     return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
 
 
-__all__ = ["CAMERA_MODES", "INLIER_THRESHOLD", "EpisodeScene", "execution_job", "execution_stage", "planner_world",
+__all__ = ["CAMERA_MODES", "INLIER_THRESHOLD", "EpisodeScene", "execution_job", "execution_stage",
            "pose_stage", "robot_context", "roles_stage", "run_eval", "view_stage", "transfer_stage", "transferred_in_world", "true_delta_cam",
            "tt_episode", "tt_episodes"]
