@@ -1,8 +1,9 @@
 """A persistent XLA compilation cache in the user's cache directory.
 
 Most of a cold ``obact demo`` (and of every first run of a script) is XLA compiling; JAX can keep the
-compiled programs on disk, so a second run reuses the first one's (measured: ``obact demo`` 115 s cold, 60 s on
-a second run, 2026-12-17).  The ``obact`` command and the test suite turn it on; a library user calls
+compiled programs on disk, so a second run reuses the first one's.  Every program is kept, however quickly it compiled: a
+second ``obact demo`` compiled 571 small eager programs below the old 0.2 s threshold, 17 s of its 58 s wall
+(48 s with all kept; 2026-12-17).  The ``obact`` command and the test suite turn it on; a library user calls
 ``enable_cache()`` once at the top of a script.  ``OBACT_JAX_CACHE`` names another directory, or ``off``.
 
 (LLVM optimisation level 1 for the CPU code was tried as a faster-compiling setting and dropped: on an idle
@@ -22,7 +23,7 @@ def default_cache_dir() -> str:
     return os.path.join(base, "obact_jax", "xla")
 
 
-def enable_cache(path: str | None = None, *, min_compile_seconds: float = 0.2) -> str | None:
+def enable_cache(path: str | None = None, *, min_compile_seconds: float = 0.0) -> str | None:
     """Point JAX's persistent compilation cache at ``path`` (default: ``$OBACT_JAX_CACHE``, else
     ``default_cache_dir()``) and cache every program that took at least ``min_compile_seconds`` to compile.
     Returns the directory, or None when ``OBACT_JAX_CACHE=off`` (nothing changed).  JAX opens its cache on
