@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from obact_jax._validate import check_finite, check_shape
+from obact_jax.geometry import host
 from obact_jax.geometry.se3 import SE3, SO3, skew
 from obact_jax.sim import aloha
 from obact_jax.sim.kinematics import ArmParams, fk_ee_base, fk_links
@@ -72,11 +73,13 @@ def _so3_left_jacobian_inv(phi):
     return jnp.eye(3, dtype=phi.dtype) - 0.5 * W + c * (W @ W)
 
 
-def _solve_one(q0, target_pos, target_rot_inv, T_ee_tool: SE3, config: IKConfig):
+def _solve_one(q0, target_pos, target_rot_inv, T_ee_tool: SE3, knobs):
+    """One seed's Gauss-Newton descent; ``knobs`` (4,) = (n_iters, damping, max_step, rot_weight), traced so
+    that every IKConfig of the same row bucket shares one compiled program."""
     lo = jnp.asarray(aloha.JOINT_LIMITS[:, 0], q0.dtype)
     hi = jnp.asarray(aloha.JOINT_LIMITS[:, 1], q0.dtype)
     axes = jnp.asarray(aloha.JOINT_AXES, q0.dtype)
-    w = config.rot_weight
+    n_iters, damping, max_step, w = knobs[0].astype(jnp.int32), knobs[1], knobs[2], knobs[3]
     eye = jnp.eye(6, dtype=q0.dtype)
 
     def residual_and_jacobian(q):
@@ -96,37 +99,69 @@ def _solve_one(q0, target_pos, target_rot_inv, T_ee_tool: SE3, config: IKConfig)
     def body(_, q):
         r, J = residual_and_jacobian(q)
         # Damping grows with the residual (Levenberg-Marquardt-like) so far targets take safe steps.
-        lam = config.damping + 0.05 * jnp.sum(r**2)
+        lam = damping + 0.05 * jnp.sum(r**2)
         dq = -jnp.linalg.solve(J.T @ J + lam * eye, J.T @ r)
-        scale = jnp.minimum(1.0, config.max_step / jnp.maximum(jnp.max(jnp.abs(dq)), 1e-12))
+        scale = jnp.minimum(1.0, max_step / jnp.maximum(jnp.max(jnp.abs(dq)), 1e-12))
         return jnp.clip(q + scale * dq, lo, hi)
 
-    q = jax.lax.fori_loop(0, config.n_iters, body, q0)
+    q = jax.lax.fori_loop(0, n_iters, body, q0)
     T = fk_ee_base(q) @ T_ee_tool
     pos_err = jnp.linalg.norm(T.translation() - target_pos)
     rot_err = jnp.linalg.norm((T.rotation() @ target_rot_inv).log())
     return q, pos_err, rot_err
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _solve_batch(key, T_base_tool: SE3, T_ee_tool: SE3, q_init: Array, config: IKConfig) -> IKResult:
-    n = T_base_tool.batch_shape[0]
-    lo = jnp.asarray(aloha.JOINT_LIMITS[:, 0], jnp.float32)
-    hi = jnp.asarray(aloha.JOINT_LIMITS[:, 1], jnp.float32)
-    rand = jax.random.uniform(key, (n, config.n_seeds - 1, 6), jnp.float32, 0.9 * lo, 0.9 * hi)
-    seeds = jnp.concatenate([jnp.clip(q_init, lo, hi)[:, None, :], rand], axis=1)  # (N, S, 6)
+# Rows (targets x seeds) are padded to one of these sizes (then to multiples of the largest), so the IK of
+# every caller and IKConfig shares a few compiled programs: a cold ``obact demo`` compiled six, ~4.7 s each.
+ROW_BUCKETS = (64, 512, 4096)
+
+
+def _row_bucket(rows: int) -> int:
+    for b in ROW_BUCKETS:
+        if rows <= b:
+            return b
+    return -(-rows // ROW_BUCKETS[-1]) * ROW_BUCKETS[-1]
+
+
+@jax.jit
+def _solve_rows(seeds: Array, T_base_tool: SE3, T_ee_tool: SE3, knobs: Array):
+    """seeds (R, 6), T_base_tool SE3 (R,) targets in the arm's base frame, T_ee_tool SE3 (), knobs (4,) ->
+    q (R, 6), pos_err (R,), rot_err (R,): every row descended independently."""
     pos = T_base_tool.translation()
     rinv = T_base_tool.rotation().inverse().wxyz
-    solve = jax.vmap(jax.vmap(lambda q0, p, r: _solve_one(q0, p, SO3(r), T_ee_tool, config), (0, None, None)),
-                     (0, 0, 0))
-    q, pe, re = solve(seeds, pos, rinv)  # (N, S, ...)
-    ok = (pe <= config.pos_tol) & (re <= math.radians(config.rot_tol_deg))
-    dist = jnp.sum((q - q_init[:, None, :]) ** 2, axis=-1)
-    score = jnp.where(ok, dist, 1e6 + pe + config.rot_weight * re)
-    best = jnp.argmin(score, axis=1)
-    take = lambda a: jnp.take_along_axis(a, best[:, None], axis=1)[:, 0]
-    qb = jnp.take_along_axis(q, best[:, None, None], axis=1)[:, 0]
-    return IKResult(qb, take(pe), take(re), take(ok))
+    solve = jax.vmap(lambda q0, p, r: _solve_one(q0, p, SO3(r), T_ee_tool, knobs))
+    return solve(seeds, pos, rinv)
+
+
+def _random_seeds(key, shape: tuple[int, ...]) -> np.ndarray:
+    """Uniform starts in 90 % of the joint limits, (..., 6) float32, drawn by NumPy from the key's bits (a
+    jax.random draw compiled a threefry program per shape, ~1.2 s each on a cold run)."""
+    bits = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    rng = np.random.default_rng(np.asarray(bits, np.uint32).ravel())
+    lo, hi = aloha.JOINT_LIMITS[:, 0].astype(np.float32), aloha.JOINT_LIMITS[:, 1].astype(np.float32)
+    return rng.uniform(0.9 * lo, 0.9 * hi, shape).astype(np.float32)
+
+
+def _solve_batch(key, T_base_tool: np.ndarray, T_ee_tool: np.ndarray, q_init: np.ndarray,
+                 config: IKConfig) -> IKResult:
+    """T_base_tool (N, 7) wxyz_xyz targets, T_ee_tool (7,), q_init (N, 6) -> the best seed per target."""
+    n, s = T_base_tool.shape[0], config.n_seeds
+    lo, hi = aloha.JOINT_LIMITS[:, 0].astype(np.float32), aloha.JOINT_LIMITS[:, 1].astype(np.float32)
+    rand = _random_seeds(key, (n, s - 1, 6))
+    seeds = np.concatenate([np.clip(q_init, lo, hi)[:, None, :], rand], axis=1).reshape(n * s, 6)
+    rows = _row_bucket(n * s)
+    targets = np.repeat(T_base_tool, s, axis=0)
+    pad = lambda x: np.concatenate([x, np.broadcast_to(x[:1], (rows - n * s, *x.shape[1:]))])  # noqa: E731
+    knobs = np.array([config.n_iters, config.damping, config.max_step, config.rot_weight], np.float32)
+    q, pe, re = _solve_rows(pad(seeds), SE3(pad(targets)), SE3(T_ee_tool), knobs)
+    q = np.asarray(q)[: n * s].reshape(n, s, 6)
+    pe, re = np.asarray(pe)[: n * s].reshape(n, s), np.asarray(re)[: n * s].reshape(n, s)
+    ok = (pe <= np.float32(config.pos_tol)) & (re <= np.float32(math.radians(config.rot_tol_deg)))
+    dist = np.sum((q - q_init[:, None, :]) ** 2, axis=-1)
+    score = np.where(ok, dist, np.float32(1e6) + pe + np.float32(config.rot_weight) * re)
+    best = np.argmin(score, axis=1)
+    take = lambda a: a[np.arange(n), best]  # noqa: E731
+    return IKResult(take(q), take(pe), take(re), take(ok))
 
 
 def solve_ik(
@@ -157,17 +192,13 @@ def solve_ik(
     n = targets.batch_shape[0]
     if q_init is None:
         q_init = np.broadcast_to(aloha.HOME_JOINTS, (n, 6))
-    q_init = jnp.asarray(q_init, jnp.float32)
+    q_init = np.asarray(q_init, np.float32)
     if q_init.shape == (6,):
-        q_init = jnp.broadcast_to(q_init, (n, 6))
+        q_init = np.broadcast_to(q_init, (n, 6))
     check_shape("q_init", q_init, (n, 6))
     check_finite("q_init", q_init)
-    T_base = params.T_world_base.inverse() @ targets
     # Residuals are measured at the target frame itself, so tolerances hold for the camera pose.
     tool = params.T_ee_cam if frame == "camera" else SE3.identity()
-    # Pad N to a power of two (>= 8) so callers with varying batch sizes share a few compilations.
-    n_pad = max(8, 1 << (n - 1).bit_length())
-    pad = lambda x: jnp.concatenate([x, jnp.broadcast_to(x[:1], (n_pad - n, *x.shape[1:]))]) if n_pad > n else x
-    x = pad(jnp.asarray(T_base.wxyz_xyz, jnp.float32))
-    res = _solve_batch(key, SE3(x), SE3(jnp.asarray(tool.wxyz_xyz, jnp.float32)), pad(q_init), config)
-    return jax.tree_util.tree_map(lambda a: a[:n], res)
+    # the targets in the base frame, host-side in float64 (eagerly in JAX it compiled a program per N)
+    T_base = host.pose_to_wxyz_xyz(host.inv(host.to_matrix(params.T_world_base)) @ host.to_matrix(targets))
+    return _solve_batch(key, T_base.astype(np.float32), np.asarray(tool.wxyz_xyz, np.float32), q_init, config)
