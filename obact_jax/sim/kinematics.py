@@ -8,6 +8,7 @@ can get wrong (base in world, hand-eye), so the same functions give true or beli
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -36,10 +37,16 @@ def _check_arm(arm: str) -> None:
 def base_pose(arm: str) -> SE3:
     """True world pose of an arm's base, SE3 ()."""
     _check_arm(arm)
+    return _base_pose(arm)
+
+
+@functools.cache  # constants: built once, not by a dozen eager ops a call
+def _base_pose(arm: str) -> SE3:
     q = aloha.BASE_QUAT[arm]
     return SE3(jnp.asarray(np.concatenate([q, aloha.BASE_POS[arm]]), jnp.float32))
 
 
+@functools.cache
 def T_ee_cam() -> SE3:
     """True hand-eye transform (pose of the OpenCV wrist camera in the ee frame), SE3 ()."""
     return SE3.from_matrix(jnp.asarray(aloha.T_ee_cam_matrix(), jnp.float32))

@@ -146,17 +146,25 @@ def init_from_rgbd(
     change on the two others, whose error is surface no training view saw.
     """
     _check_views(images, depths, T_world_cam, camera, labels)
-    imgs = _as_float_image(images)
+    if num_gaussians > depths.shape[0] * depths.shape[1] * depths.shape[2]:
+        raise ValueError(f"num_gaussians ({num_gaussians}) exceeds the pixel count of the views "
+                         f"({depths.shape[0] * depths.shape[1] * depths.shape[2]})")
+    return _init_from_rgbd(key, _as_float_image(images), jnp.asarray(depths, jnp.float32), T_world_cam,
+                           batch_cameras(camera, depths.shape[0]),
+                           None if labels is None else jnp.asarray(labels, jnp.float32),
+                           num_gaussians, init_opacity, scale_factor, surfels)
+
+
+# one program (it ran as ~80 separately compiled eager ops, ~3 s of a cold run)
+@partial(jax.jit, static_argnums=(6, 7, 8, 9))
+def _init_from_rgbd(key, imgs, depths, T_world_cam: SE3, cams: Camera, labels, num_gaussians: int,
+                    init_opacity: float, scale_factor: float, surfels: bool) -> Gaussians:
     v, h, w = depths.shape
-    cams = batch_cameras(camera, v)
     pts_cam, valid = jax.vmap(lambda d, c: depth_to_points(d, c))(jnp.asarray(depths, jnp.float32), cams)
     pts_world = T_world_cam[:, None, None] @ pts_cam  # (V, H, W, 3)
     flat_valid = valid.reshape(-1)
     num_valid = jnp.sum(flat_valid)
     # Uniform sample without replacement among valid pixels (Gumbel top-k).
-    if num_gaussians > flat_valid.shape[0]:
-        raise ValueError(f"num_gaussians ({num_gaussians}) exceeds the pixel count of the views "
-                         f"({flat_valid.shape[0]})")
     g = jax.random.gumbel(key, flat_valid.shape)
     _, idx = jax.lax.top_k(jnp.where(flat_valid, g, -jnp.inf), num_gaussians)
     chosen_valid = flat_valid[idx]
@@ -349,10 +357,15 @@ def fit_gaussians(
         sim, well_posed = Sim3.identity(), jnp.asarray(True)
     else:
         sim, well_posed = align_scene_to_robot(T_refined, reported, depths, camera)
-    finite = jnp.all(jnp.isfinite(losses)) & jnp.all(jnp.isfinite(g.means))
-    ok = finite & well_posed
-    sim = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), sim, Sim3.identity())
+    sim, ok = _checked_alignment(losses, g.means, sim, well_posed)
     return FitResult(g, T_refined, reported, sim, losses, int(overflow), ok)
+
+
+@jax.jit
+def _checked_alignment(losses, means, sim: Sim3, well_posed) -> tuple[Sim3, Array]:
+    """(sim, or identity when the fit is not valid; valid): finite losses and means and a well-posed alignment."""
+    ok = jnp.all(jnp.isfinite(losses)) & jnp.all(jnp.isfinite(means)) & well_posed
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), sim, Sim3.identity()), ok
 
 
 def render_in_robot_frame(result: FitResult, camera: Camera, T_robot_cam: SE3, *,
