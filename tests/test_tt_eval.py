@@ -29,8 +29,10 @@ from obact_jax.sim.tasks import TaskConfig, get_task
 from obact_jax.sim.tasks.base import EXPLORATION_ARMS, exploration_joints
 
 TASK = "pick_mug"
-# The record of the episode below as /work/main (898c776) wrote it, before the TTRecord split (timings dropped)
-MAIN_RECORD = os.path.join(os.path.dirname(__file__), "data", "tt_static_perfect_ep1_898c776.json")
+# The record of the episode below as main wrote it at 97bc372 (in the layout of 898c776's, before the TTRecord
+# split: timings dropped); rewritten there because the IK's random starts moved from jax.random to NumPy
+# (the exploration's camera IK picks other joints among equally good ones, so the captures differ slightly)
+MAIN_RECORD = os.path.join(os.path.dirname(__file__), "data", "tt_static_perfect_ep1_97bc372.json")
 
 
 @pytest.fixture(scope="module")
