@@ -34,7 +34,6 @@ align_scene_to_robot``) maps between the reconstruction frame and the robot fram
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import dataclasses
 import time
@@ -626,31 +625,13 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     fit = rec.fit
     if not bool(fit.valid):
         return dataclasses.replace(plan, reason="the reconstruction failed (non-finite loss or ill-posed alignment)")
-    # the held-out metrics are an evaluation (not a stage, not in compute_seconds) that no later stage reads:
-    # they run on a second thread beside stages 4-8 (XLA releases the GIL), which hides their compile and run
-    # from the loop's wall time; their own wall seconds are filed as "heldout_eval"
-    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="obact-heldout") as pool:
-        held_job = pool.submit(_timed_call, heldout_metrics, fit, exploration, idx, roles.actor, config)
-        plan = _plan_after_fit(plan, task, ts, data, calib, demo, exploration, roles, fit, renderer, checker, key,
-                               seed, config, say, timings, overflow)
-        held, timings["heldout_eval"] = held_job.result()
+    with _timed(timings, "heldout_eval"):  # an evaluation, not a stage: not in compute_seconds
+        held = heldout_metrics(fit, exploration, idx, roles.actor, config)
     if held is not None:
         _record_overflow(overflow, "heldout", held.num_overflow, config)
-    return dataclasses.replace(plan, heldout=held)
-
-
-def _timed_call(fn, *args):
-    t0 = time.perf_counter()
-    out = fn(*args)
-    return out, time.perf_counter() - t0
-
-
-def _plan_after_fit(plan: ViewPlan, task, ts, data, calib, demo, exploration, roles, fit, renderer, checker, key,
-                    seed, config: PipelineConfig, say, timings: dict, overflow: dict) -> ViewPlan:
-    """Stages 4-8 of ``plan_view`` after a valid fit."""
     with _timed(timings, "centre"):
         centre, ok = object_centre(fit)
-    plan = dataclasses.replace(plan, centre=centre)
+    plan = dataclasses.replace(plan, heldout=held, centre=centre)
     if not ok:
         return dataclasses.replace(plan, reason="no object Gaussians in the reconstruction (empty object mask)")
     say("sampling candidate views and checking reachability")
