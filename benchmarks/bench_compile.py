@@ -4,8 +4,8 @@
     .venv/bin/python benchmarks/bench_compile.py [--repeats 3]
 
 Programs (shapes of the active-vision loop, ``PipelineConfig()``):
-- ``ik``: the batched camera IK (``sim.ik._solve_batch``, 16 seeds x 60 Gauss-Newton steps) at 8 and 256
-  targets, the feasibility checks of the exploration, candidates, registration and refinement;
+- ``ik``: the batched camera IK (``sim.ik._solve_rows``, 16 seeds x 60 Gauss-Newton steps) at 8 and 256
+  targets (512 and 4096 rows), the feasibility checks of the exploration, candidates, registration and refinement;
 - ``fit``: the sparse-view fit (``splat.fit._fit``, 30 steps of forward + backward over 3 views of 112 x 84,
   4000 Gaussians, tile capacity 1024) on a synthetic textured floor seen from three cameras.
 Each program is lowered once and compiled at each level (``Lowered.compile(compiler_options=...)``), so the
@@ -42,13 +42,17 @@ LEVELS = {"level2": {"xla_backend_optimization_level": 2}, "level1": {"xla_backe
 
 
 def ik_program(n: int):
-    """The lowered IK of n camera targets and its arguments."""
+    """The lowered IK of n camera targets (``sim.ik._solve_rows``: n x 16 seeds padded to their row bucket) and
+    its arguments."""
     cfg = PipelineConfig().candidate_ik
     rng = np.random.default_rng(0)
-    xyz = np.c_[rng.uniform(0.15, 0.35, n), rng.uniform(-0.1, 0.1, n), rng.uniform(0.15, 0.3, n)]
-    T = SE3(jnp.asarray(np.c_[np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), xyz], jnp.float32))
-    args = (jax.random.PRNGKey(0), T, SE3.identity(), jnp.zeros((n, 6), jnp.float32))
-    return ik._solve_batch.lower(*args, cfg), args
+    rows = ik._row_bucket(n * cfg.n_seeds)
+    xyz = np.c_[rng.uniform(0.15, 0.35, rows), rng.uniform(-0.1, 0.1, rows), rng.uniform(0.15, 0.3, rows)]
+    T = SE3(jnp.asarray(np.c_[np.tile([1.0, 0.0, 0.0, 0.0], (rows, 1)), xyz], jnp.float32))
+    seeds = jnp.asarray(rng.uniform(-1.0, 1.0, (rows, 6)), jnp.float32)
+    knobs = jnp.asarray([cfg.n_iters, cfg.damping, cfg.max_step, cfg.rot_weight], jnp.float32)
+    args = (seeds, T, SE3.identity(), knobs)
+    return ik._solve_rows.lower(*args), args
 
 
 def fit_program():
