@@ -1,9 +1,11 @@
 """Batched damped-least-squares inverse kinematics for one ViperX-300s arm, in pure JAX.
 
 Every target is solved from several seeds at once (the caller's configuration first, the rest uniform in
-the joint limits), all vmapped in one jitted call; joint limits are enforced by clipping each step.  The
-kept solution per target is the feasible seed closest to ``q_init`` (or the smallest residual when no
-seed is feasible); ``feasible`` says whether it meets the tolerances.
+the joint limits): each (target, seed) pair is one row, and all rows descend in one jitted call, vmapped,
+with joint limits enforced by clipping each step.  The rows are padded to one of a few sizes
+(``ROW_BUCKETS``) and the ``IKConfig`` numbers are traced, so every caller shares a few compiled programs.
+The kept solution per target (chosen on the host) is the feasible seed closest to ``q_init`` (or the
+smallest residual when no seed is feasible); ``feasible`` says whether it meets the tolerances.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ Array = jax.Array
 
 @dataclasses.dataclass(frozen=True)
 class IKConfig:
-    """Static IK options.
+    """IK options (frozen; the rows are n_seeds per target, every number below is traced, not compiled in).
 
     n_seeds: starts per target (the first is ``q_init``).  n_iters: Gauss-Newton steps per seed.
     damping: lambda of (J^T J + lambda I).  max_step: largest joint step (rad, inf-norm) per iteration.
