@@ -11,7 +11,6 @@ smallest residual when no seed is feasible); ``feasible`` says whether it meets 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
