@@ -12,9 +12,11 @@ and arrays are converted to JSON).  A *batch episode function* does the same for
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
+import subprocess
 import time
 import warnings
 from typing import Callable, Iterable, Mapping, Sequence
@@ -121,7 +123,25 @@ def _make_record(spec: EpisodeSpec, result: Mapping, wall_s: float) -> dict:
         raise ValueError(f"'success' must be a bool, got {rec['success']!r}")
     rec["success"] = bool(s)
     rec.setdefault("wall_s", float(wall_s))
+    rec.setdefault("code", code_version())
     return rec
+
+
+@functools.cache
+def code_version() -> str:
+    """Which code writes a record: ``git describe --always --dirty`` of the checkout obact_jax runs from
+    (``-dirty``: with uncommitted changes), else ``obact_jax <version>`` (an installed copy).  A grid can
+    run over several sessions and machines; each episode says which code ran it."""
+    pkg = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        out = subprocess.run(["git", "-C", pkg, "describe", "--always", "--dirty", "--abbrev=7"],
+                             capture_output=True, text=True, timeout=10)
+        if out.returncode == 0 and out.stdout.strip():
+            return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    import obact_jax
+    return f"obact_jax {obact_jax.__version__}"
 
 
 def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequence[Cell], episodes: int,
@@ -141,7 +161,8 @@ def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequenc
     key is in ``store.completed_keys()`` are skipped, so calling again after an interruption (an exception,
     Ctrl-C, a crash) resumes where it stopped; exceptions from the episode function propagate after the
     records already finished are safely on disk.  A record is the episode function's mapping plus
-    method, camera, occlusion, task, episode, seed and ``wall_s`` (for a batch: its wall time / its size).
+    method, camera, occlusion, task, episode, seed, ``code`` (``code_version()``) and ``wall_s`` (for a batch:
+    its wall time / its size).
     Returns the store's records of this grid (every cell x episodes), in grid order.  Raises ValueError if
     the store already holds one of these episodes under a different seed (another grid seed or pairing).
     ``progress`` shows a tqdm bar over the whole grid (already-finished episodes counted as done).
