@@ -64,8 +64,6 @@ from obact_jax.splat import RenderConfig, RenderOverflowWarning
 from obact_jax.splat.fit import FitConfig, FitResult, fit_gaussians
 from obact_jax.vision import Matcher, SiftMatcher, match_scores
 
-# candidate-feasibility IK calls smaller than this are padded to it (one compile for the small calls)
-FEASIBLE_MIN_BATCH = 32
 STAGES = ("exploration", "roles", "reconstruction", "centre", "candidates", "initialisation", "refinement", "move")
 # The paper's Table III (RTX 4080, seconds): InstantSplat init 20 + 3DGS training 23, view init 3,
 # differentiable rendering 12.
@@ -356,12 +354,8 @@ def _feasible_fn(calib, arm, checker, data, config: PipelineConfig):
 
     def fn(T: SE3):
         M = host.to_matrix(T)
-        # at least FEASIBLE_MIN_BATCH poses an IK call: the registered views (<= register_top) and the
-        # refinement's iterates (steps + 1) then share one compiled IK instead of two (~6 s cold each)
-        n = len(M)
-        Mp = np.concatenate([M, np.repeat(M[-1:], FEASIBLE_MIN_BATCH - n, 0)]) if 0 < n < FEASIBLE_MIN_BATCH else M
-        q, ok, _, _ = robot.camera_ik(calib, arm, Mp, config=config.candidate_ik)
-        q, ok = q[:n], ok[:n]
+        # any batch size: the IK pads its rows to a few buckets itself (sim.ik.ROW_BUCKETS)
+        q, ok, _, _ = robot.camera_ik(calib, arm, M, config=config.candidate_ik)
         qj = robot.planning_joints(checker, arm, robot.true_joints(calib, arm, q))
         out = np.zeros(len(M), bool)
         qpos = robot.planning_qpos(checker, data)

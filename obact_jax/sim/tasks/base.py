@@ -288,15 +288,13 @@ def trajectory_joints(arm: str, traj: Trajectory, q_start: np.ndarray, gripper0:
     return t, q, g, weld, ok
 
 
-def keyframes_feasible(T_base_ee: np.ndarray, pad: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    """Batched reachability check of many ee poses in one call (padded to a multiple of ``pad`` so it
-    compiles once), each from HOME_JOINTS with 8 seeds.  T_base_ee: (N, 4, 4) -> q (N, 6), ok (N,)."""
+def keyframes_feasible(T_base_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched reachability check of many ee poses in one call (any count: the IK pads its rows to a few
+    compiled sizes), each from HOME_JOINTS with 8 seeds.  T_base_ee: (N, 4, 4) -> q (N, 6), ok (N,)."""
     params = kinematics.ArmParams(SE3.identity(), kinematics.T_ee_cam())
-    n = len(T_base_ee)
-    m = -(-n // pad) * pad
-    T = np.concatenate([T_base_ee, np.repeat(T_base_ee[-1:], m - n, 0)])
-    r = ik.solve_ik(jax.random.PRNGKey(0), host.to_se3(T), params, q_init=aloha.HOME_JOINTS, config=IK_KEY)
-    return np.asarray(r.q)[:n], np.asarray(r.feasible)[:n]
+    r = ik.solve_ik(jax.random.PRNGKey(0), host.to_se3(np.asarray(T_base_ee)), params, q_init=aloha.HOME_JOINTS,
+                    config=IK_KEY)
+    return np.asarray(r.q), np.asarray(r.feasible)
 
 
 def plan_travel(q: np.ndarray) -> float:

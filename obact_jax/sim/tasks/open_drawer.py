@@ -130,7 +130,7 @@ class OpenDrawer(Task):
                                                              for _, d, h, _ in self._KEYS])))
                     levels.append(level)
         k = len(self._KEYS)
-        q, ok = keyframes_feasible(np.concatenate(plans), pad=96)  # all candidates in one IK call
+        q, ok = keyframes_feasible(np.concatenate(plans))  # all candidates in one IK call
         ranked = []
         for i, Tb in enumerate(plans):
             qi, oki = q[i * k:(i + 1) * k], ok[i * k:(i + 1) * k]
