@@ -19,6 +19,7 @@ import argparse
 import os
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -46,9 +47,8 @@ def run_demo(checkout: str, cache: str, out: str) -> tuple[float, float]:
 
 
 def _timing(values: list[float]) -> Timing:
-    s = sorted(values)
-    med = s[len(s) // 2] if len(s) % 2 else 0.5 * (s[len(s) // 2 - 1] + s[len(s) // 2])
-    return Timing(compile_s=0.0, median_s=med, min_s=s[0], max_s=s[-1], repeats=len(s), times_s=list(values))
+    return Timing(compile_s=0.0, median_s=statistics.median(values), min_s=min(values), max_s=max(values),
+                  repeats=len(values), times_s=list(values))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -18,8 +18,9 @@ _CACHE_CREATED: str | None = None
 def pytest_configure(config):
     # The suite is mostly XLA compilation and many tests (in both xdist workers, which inherit this
     # process's environment) compile the same programs: one persistent cache for the run saves about 8 %
-    # of the suite's time.  Every program is kept, the small eager ones too (as the ``obact`` command does).  Set OBACT_TEST_JAX_CACHE to keep a cache across runs; otherwise a temporary one
-    # is made here and removed at the end.
+    # of the suite's time.  Every program is kept, the small eager ones too (as the ``obact`` command does).
+    # Set OBACT_TEST_JAX_CACHE to keep a cache across runs; otherwise a temporary one is made here and removed
+    # at the end.
     global _CACHE_CREATED
     if "OBACT_TEST_JAX_CACHE" not in os.environ:
         _CACHE_CREATED = tempfile.mkdtemp(prefix="obact-jax-cache-")

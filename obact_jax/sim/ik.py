@@ -115,6 +115,7 @@ def _solve_one(q0, target_pos, target_rot_inv, T_ee_tool: SE3, knobs):
 # Rows (targets x seeds) are padded to one of these sizes (then to multiples of the largest), so the IK of
 # every caller and IKConfig shares a few compiled programs: a cold ``obact demo`` compiled six, ~4.7 s each.
 ROW_BUCKETS = (64, 512, 4096)
+_LO, _HI = aloha.JOINT_LIMITS[:, 0].astype(np.float32), aloha.JOINT_LIMITS[:, 1].astype(np.float32)  # host side
 
 
 def _row_bucket(rows: int) -> int:
@@ -139,17 +140,15 @@ def _random_seeds(key, shape: tuple[int, ...]) -> np.ndarray:
     jax.random draw compiled a threefry program per shape, ~1.2 s each on a cold run)."""
     bits = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
     rng = np.random.default_rng(np.asarray(bits, np.uint32).ravel())
-    lo, hi = aloha.JOINT_LIMITS[:, 0].astype(np.float32), aloha.JOINT_LIMITS[:, 1].astype(np.float32)
-    return rng.uniform(0.9 * lo, 0.9 * hi, shape).astype(np.float32)
+    return rng.uniform(0.9 * _LO, 0.9 * _HI, shape).astype(np.float32)
 
 
 def _solve_batch(key, T_base_tool: np.ndarray, T_ee_tool: np.ndarray, q_init: np.ndarray,
                  config: IKConfig) -> IKResult:
     """T_base_tool (N, 7) wxyz_xyz targets, T_ee_tool (7,), q_init (N, 6) -> the best seed per target."""
     n, s = T_base_tool.shape[0], config.n_seeds
-    lo, hi = aloha.JOINT_LIMITS[:, 0].astype(np.float32), aloha.JOINT_LIMITS[:, 1].astype(np.float32)
     rand = _random_seeds(key, (n, s - 1, 6))
-    seeds = np.concatenate([np.clip(q_init, lo, hi)[:, None, :], rand], axis=1).reshape(n * s, 6)
+    seeds = np.concatenate([np.clip(q_init, _LO, _HI)[:, None, :], rand], axis=1).reshape(n * s, 6)
     rows = _row_bucket(n * s)
     targets = np.repeat(T_base_tool, s, axis=0)
     pad = lambda x: np.concatenate([x, np.broadcast_to(x[:1], (rows - n * s, *x.shape[1:]))])  # noqa: E731

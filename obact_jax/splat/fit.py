@@ -160,7 +160,7 @@ def init_from_rgbd(
 def _init_from_rgbd(key, imgs, depths, T_world_cam: SE3, cams: Camera, labels, num_gaussians: int,
                     init_opacity: float, scale_factor: float, surfels: bool) -> Gaussians:
     v, h, w = depths.shape
-    pts_cam, valid = jax.vmap(lambda d, c: depth_to_points(d, c))(jnp.asarray(depths, jnp.float32), cams)
+    pts_cam, valid = jax.vmap(lambda d, c: depth_to_points(d, c))(depths, cams)
     pts_world = T_world_cam[:, None, None] @ pts_cam  # (V, H, W, 3)
     flat_valid = valid.reshape(-1)
     num_valid = jnp.sum(flat_valid)
@@ -171,7 +171,7 @@ def _init_from_rgbd(key, imgs, depths, T_world_cam: SE3, cams: Camera, labels, n
     means = pts_world.reshape(-1, 3)[idx]
     means = jnp.where(chosen_valid[:, None], means, means[0])
     colors = imgs.reshape(-1, 3)[idx]
-    z = jnp.asarray(depths, jnp.float32).reshape(-1)[idx]
+    z = depths.reshape(-1)[idx]
     # Footprint: one pixel spans z / f metres; sampling 1 of every (valid / N) pixels widens it.
     stride = jnp.sqrt(jnp.maximum(num_valid / num_gaussians, 1.0))
     f = jnp.broadcast_to((0.5 * (cams.fx + cams.fy))[:, None, None], (v, h, w)).reshape(-1)[idx]
@@ -195,7 +195,7 @@ def _init_from_rgbd(key, imgs, depths, T_world_cam: SE3, cams: Camera, labels, n
     feats = (
         jnp.zeros((num_gaussians, 0), jnp.float32)
         if labels is None
-        else jnp.asarray(labels, jnp.float32).reshape(-1, labels.shape[-1])[idx]
+        else labels.reshape(-1, labels.shape[-1])[idx]
     )
     return Gaussians(
         means=means.astype(jnp.float32),
