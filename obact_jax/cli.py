@@ -46,7 +46,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     --method tt  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
     --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
     --reassign-actor  --roles location|match|reach  --sensor-noise d405|off  --robots 5  --distractors half|off|all
-    --first-episode F  --shard I/N  --report.
+    --first-episode F  --shard I/N  --view-cache DIR|none  --report.
     ``eval_config`` turns the parsed options into an ``EvalConfig``."""
     parser.add_argument("--method", type=_csv(EVAL_METHODS), default=["tt"], help="comma list of tt")
     parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
@@ -85,6 +85,10 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--first-episode", type=int, default=0,
                         help="run episodes FIRST..EPISODES-1 of every cell only (seeds unchanged; for splitting a "
                              "grid between machines)")
+    parser.add_argument("--view-cache", default="auto", metavar="DIR",
+                        help="folder of the view cache: each scene's exploration, roles and test view, stored once "
+                             "and reused by every grid over the same scenes (TT, BC, the ablations); 'none': compute every view; default 'auto': views/ beside --out, so grids written side by side "
+                             "share it")
     parser.add_argument("--report", action="store_true",
                         help="run nothing: write the table, chart and summary from the episodes already in --out")
     parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
@@ -104,7 +108,7 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
         first_episode=args.first_episode, shard=tuple(args.shard), progress=not args.no_progress,
         paper=not args.no_paper, report=args.report, perfect_calibration=args.perfect_calibration,
         reassign_actor=args.reassign_actor, roles=args.roles, sensor_noise=args.sensor_noise, robots=args.robots,
-        distractors=args.distractors)
+        distractors=args.distractors, view_cache=None if args.view_cache.lower() == "none" else args.view_cache)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -194,6 +194,7 @@ def test_eval_arguments():
     assert (c.methods, c.cameras, c.occlusions, c.tasks) == (("tt",), ("static", "av"), (False, True), paper.TASKS)
     assert (c.episodes, c.seed, c.out, c.paired, c.progress, c.report) == (100, 0, "DIR", True, True, False)
     assert _parse(["--out", "DIR"]) == EvalConfig(out="DIR")
+    assert _parse(["--view-cache", "none"]).view_cache is None and _parse(["--view-cache", "V"]).view_cache == "V"
     with pytest.raises(dataclasses.FrozenInstanceError):
         c.seed = 1
     assert _parse(["--unpaired", "--no-progress", "--shard", "1/4", "--sensor-noise", "off"]) == EvalConfig(

@@ -225,7 +225,7 @@ def _args(tmp_path, *extra, population=("--robots", "1", "--sensor-noise", "off"
     p = add_eval_arguments(argparse.ArgumentParser())
     return eval_config(p.parse_args(["--method", "tt", "--camera", "static", "--occlusion", "off", "--tasks", TASK,
                                      "--episodes", "3", "--seed", "0", "--out", str(tmp_path), "--no-progress",
-                                     *population, *extra]))
+                                     "--view-cache", "none", *population, *extra]))
 
 
 def test_tiny_grid_end_to_end_writes_all_outputs_and_resumes(tmp_path, perfect):

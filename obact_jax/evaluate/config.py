@@ -4,6 +4,7 @@ command line, or directly in Python) and passed down to ``tt.run_eval`` and ``gr
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Any
 
 from obact_jax.evaluate import paper as _paper
@@ -49,7 +50,10 @@ class EvalConfig:
     ``active.pipeline.PipelineConfig`` for the AV cells; None: its defaults).
     Where: out (folder of episodes.jsonl, table.md, success.png, summary.json, run.json); batch_size
     (episodes of one cell whose physics runs as one rollout; 1: one at a time); progress (a tqdm bar);
-    paper (the paper's numbers in the table); report (run nothing: write the outputs from ``out``'s store).
+    paper (the paper's numbers in the table); report (run nothing: write the outputs from ``out``'s store);
+    view_cache (a folder: stages 1-3 of every scene, shared by the TT and BC grids and the ablations,
+    ``evaluate.plan_cache``; "auto", the default: ``views`` beside ``out``, so grids written side by side
+    share it; None: none; not a run setting, since a hit continues exactly as a miss would).
     """
 
     out: str = "results/eval"
@@ -73,6 +77,7 @@ class EvalConfig:
     robots: int = 5
     distractors: str = "half"
     pipeline_config: Any = None  # active.pipeline.PipelineConfig | None
+    view_cache: str | None = "auto"  # the view cache's folder (evaluate.plan_cache); "auto": views/ beside out
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once here)
@@ -104,8 +109,17 @@ class EvalConfig:
         if self.sensor_noise not in SENSOR_NOISE:
             raise ValueError(f"sensor_noise must be one of {SENSOR_NOISE}, got {self.sensor_noise!r}")
         _int("robots", self.robots, 1)
+        if self.view_cache is not None and (not isinstance(self.view_cache, str) or not self.view_cache):
+            raise ValueError(f"view_cache must be None or a non-empty path string, got {self.view_cache!r}")
         if self.distractors not in DISTRACTOR_MODES:
             raise ValueError(f"distractors must be one of {DISTRACTOR_MODES}, got {self.distractors!r}")
+
+    @property
+    def view_cache_dir(self) -> str | None:
+        """The view cache's folder: ``view_cache``, with "auto" resolved to ``views`` beside ``out``."""
+        if self.view_cache == "auto":
+            return os.path.join(os.path.dirname(os.path.normpath(self.out)), "views")
+        return self.view_cache
 
     def robot_of(self, episode: int) -> int:
         """The robot (0..robots-1) of episode ``episode`` of every cell: episode mod robots (paired cells

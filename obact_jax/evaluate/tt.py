@@ -40,6 +40,9 @@ from obact_jax import robot
 from obact_jax.active.explore import Exploration, explore
 from obact_jax.active.roles import RoleAssignment, exploration_roles
 from obact_jax.evaluate.config import PROTOCOL, EvalConfig
+from obact_jax.evaluate.plan_cache import (
+    CachedView, ViewCache, ViewKey, observation_digest, physics_state, restore_physics, robot_digest,
+)
 from obact_jax.evaluate.tt_context import TTContext, run_calibration
 from obact_jax.evaluate.tt_demo import DEFAULT_CAMERA, TTDemo
 from obact_jax.evaluate.tt_record import (
@@ -279,6 +282,78 @@ def execution_stage(result) -> ExecutionStage:
                           ik_ok=float(np.mean(result.ik_ok)))
 
 
+# ------------------------------------------------------------------------------------------ stages 1-3, cached
+@dataclasses.dataclass(frozen=True, eq=False)
+class SceneView:
+    """Stages 1-3 of an episode, computed or from the view cache: roles and view records (view, test and
+    T_world_obj None when the roles were not valid), the test capture, the planning world of the later moves
+    (``checker``), the object's true pose at the test view (truth, scoring only), the stages' wall s, and
+    whether they came from the cache."""
+
+    roles: RolesStage
+    view: ViewStage | None
+    test: robot.Observation | None
+    checker: object
+    T_world_obj: np.ndarray | None
+    times: dict
+    cached: bool
+
+
+def view_key(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mode: str, roles_method: str,
+             pipeline_config) -> ViewKey:
+    """The view cache's key of an episode's stages 1-3 (``plan_cache.ViewKey``)."""
+    cfg = scene.ts.config
+    return ViewKey(task=scene.task.name, occlusion=bool(cfg.occluders), distractors=bool(cfg.distractors),
+                   seed=int(scene.seed), camera_mode=camera_mode, protocol=PROTOCOL, roles_method=roles_method,
+                   robot=robot_digest(context.calib, context.sensor), pipeline=repr(pipeline_config),
+                   demo=observation_digest(demo.obs))
+
+
+def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mode: str, *,
+               roles_method: str = "location", matcher=None, pipeline_config=None,
+               cache: ViewCache | None = None) -> SceneView:
+    """Stages 1-3 (``roles_stage``, then ``view_stage`` in ``camera_mode``) on the freshly reset ``scene``
+    (``data`` advanced).  With ``cache``: a hit restores the stored physics state into ``scene.data`` and the
+    records and test capture with it (the episode then continues exactly as the run that stored it did); a
+    miss computes and stores them.  Episodes whose roles were not valid are not stored."""
+    from obact_jax.active.pipeline import PipelineConfig, planner
+    pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
+    times: dict[str, float] = {}
+    key = None
+    if cache is not None:
+        key = view_key(context, scene, demo, camera_mode, roles_method, pipeline_config)
+        hit = cache.get(key)
+        if hit is not None:
+            restore_physics(scene.ts.scene.model, scene.data, hit.physics)
+            roles_rec = RolesStage(**hit.roles)
+            view_rec = ViewStage(**hit.view)
+            if hit.occupancy is not None:
+                checker = robot.PerceivedChecker(scene.ts.scene, context.calib, hit.occupancy,
+                                                 scene.tools.checker.config)
+            else:
+                checker = scene.tools.checker
+            return SceneView(roles_rec, view_rec, hit.test, checker, np.asarray(hit.T_world_obj),
+                             dict(hit.times), True)
+    roles_rec, expl, roles = roles_stage(context, scene, demo, roles_method=roles_method, matcher=matcher,
+                                         times=times, planner_world=pipeline_config.planner_world)
+    if not roles_rec.valid:
+        return SceneView(roles_rec, None, None, None, None, times, False)
+    # every move after the exploration plans in one world (the perceived one: the six views' map)
+    checker = planner(scene.ts, context.calib, expl, pipeline_config.planner_world, scene.tools.checker)
+    t0 = time.perf_counter()
+    view_rec, test, T_world_obj = view_stage(context, scene, demo, expl, roles, roles_rec.static_view,
+                                             checker=checker, camera_mode=camera_mode,
+                                             pipeline_config=pipeline_config)
+    times["view"] = time.perf_counter() - t0
+    if cache is not None:
+        from obact_jax.evaluate.grid import code_version
+        occ = expl.occupancy if pipeline_config.planner_world == "perceived" else None
+        cache.put(key, CachedView(dataclasses.asdict(roles_rec), dataclasses.asdict(view_rec), test, occ,
+                                  physics_state(scene.ts.scene.model, scene.data), dict(times), code_version(),
+                                  np.asarray(T_world_obj, np.float64)))
+    return SceneView(roles_rec, view_rec, test, checker, T_world_obj, times, False)
+
+
 # ------------------------------------------------------------------------------------------ one episode
 def _context(context: TTContext | None, calib, camera, sensor) -> tuple[TTContext, bool]:
     """(the context to use, whether it is a one-off made here)."""
@@ -297,7 +372,8 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
                camera: Camera | None = None, sensor: SensorNoiseConfig | None = None,
                camera_mode: str | None = None, occlusion: bool | None = None, demo: TTDemo | None = None,
                pipeline_config=None, num_hypotheses: int = 256, matcher=None, reassign_actor: bool = False,
-               roles_method: str = "location", distractors: bool = False) -> TTRecord:
+               roles_method: str = "location", distractors: bool = False,
+               view_cache: ViewCache | None = None) -> TTRecord:
     """One trajectory-transfer rollout for ``spec`` (a ``grid.EpisodeSpec``); ``.to_json()`` is its
     episodes.jsonl record.
 
@@ -311,13 +387,16 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
     "match"); matcher: the demo-test matcher of the roles and the relative object pose (default
     ``SiftMatcher()``).  The AV plan's candidate scoring and registration use ``pipeline_config.matcher``
     (window-sized renders, a different job): to plug one model in everywhere, set both.  distractors: the
-    test scene has the two distractors (``TaskConfig.distractors``).
+    test scene has the two distractors (``TaskConfig.distractors``).  view_cache: a
+    ``plan_cache.ViewCache`` holding stages 1-3 of scenes already run (by TT or BC): a hit continues from
+    the stored physics, a miss computes and stores them (``scene_view``).
     """
     ctx, own = _context(context, calib, camera, sensor)
     try:
         rec, job = _prepare(spec, ctx, camera_mode=camera_mode, occlusion=occlusion, demo=demo,
                             pipeline_config=pipeline_config, num_hypotheses=num_hypotheses, matcher=matcher,
-                            reassign_actor=reassign_actor, roles_method=roles_method, distractors=distractors)
+                            reassign_actor=reassign_actor, roles_method=roles_method, distractors=distractors,
+                            view_cache=view_cache)
         if job is None:
             return rec
         t0 = time.perf_counter()
@@ -368,9 +447,10 @@ def tt_episodes(specs, context=None, *, nthread: int | None = None, calib=None, 
 def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion: bool | None = None,
              demo: TTDemo | None = None, pipeline_config=None, num_hypotheses: int = 256, matcher=None,
              reassign_actor: bool = False, roles_method: str = "location",
-             distractors: bool = False) -> tuple[TTRecord, ExecutionJob | None]:
+             distractors: bool = False, view_cache: ViewCache | None = None) -> tuple[TTRecord, ExecutionJob | None]:
     """``tt_episode`` up to the execution: (the record so far, the execution job), or (the finished record,
-    None) when the episode ended before it (no roles, no pose)."""
+    None) when the episode ended before it (no roles, no pose).  ``view_cache``: stages 1-3 from it where
+    it holds this scene's (``scene_view``), else computed and stored."""
     t_all = time.perf_counter()
     times: dict[str, float] = {}
 
@@ -403,22 +483,17 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
                 demo_view_occluded=bool(state.demo_view_occluded), demo_view_visibility=float(demo_vis),
                 planner_world=pipeline_config.planner_world)
 
-    def ended(**stages) -> TTRecord:
-        return TTRecord(**head, **stages, times=times, total_s=time.perf_counter() - t_all)
+    # 1-3. exploration, roles and the test view (from the view cache where it holds them)
+    view = scene_view(ctx, scene, demo, mode, roles_method=roles_method, matcher=matcher,
+                      pipeline_config=pipeline_config, cache=view_cache)
+    times.update(view.times)
 
-    # 1-2. exploration and roles
-    roles_rec, expl, roles = roles_stage(ctx, scene, demo, roles_method=roles_method, matcher=matcher, times=times,
-                                         planner_world=pipeline_config.planner_world)
-    if not roles_rec.valid:
+    def ended(**stages) -> TTRecord:
+        return TTRecord(**head, **stages, times=times, total_s=time.perf_counter() - t_all, view_cached=view.cached)
+
+    roles_rec, view_rec, test, checker, T_world_obj_test = view.roles, view.view, view.test, view.checker, view.T_world_obj
+    if view_rec is None:
         return ended(roles=roles_rec), None
-    # every move after the exploration plans in one world (the perceived one: the six views' map)
-    checker = planner(scene.ts, ctx.calib, expl, pipeline_config.planner_world, scene.tools.checker)
-    # 3. the test view
-    t0 = time.perf_counter()
-    view_rec, test, T_world_obj_test = view_stage(ctx, scene, demo, expl, roles, roles_rec.static_view,
-                                                       checker=checker, camera_mode=mode,
-                                                       pipeline_config=pipeline_config)
-    clock("view", t0)
     # 4. relative object pose
     pose_rec, delta_est = pose_stage(scene, demo, test, T_world_obj_test, matcher=matcher,
                                      num_hypotheses=num_hypotheses, times=times)
@@ -426,7 +501,7 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
         return ended(roles=roles_rec, view=view_rec, pose=pose_rec), None
     # 5. transfer (believed poses) and its error against the truth
     t0 = time.perf_counter()
-    transfer_rec, T_base_EE = transfer_stage(ctx, scene, demo, test, T_world_obj_test, roles, delta_est,
+    transfer_rec, T_base_EE = transfer_stage(ctx, scene, demo, test, T_world_obj_test, roles_rec, delta_est,
                                              checker=checker, reassign_actor=reassign_actor)
     clock("transfer", t0)
     # 6. open-loop execution on the executing arm, scored by the truth: the caller runs the job
@@ -451,7 +526,8 @@ def run_eval(config: EvalConfig, context: TTContext | None = None) -> int:
     ``context`` (a caller reusing its demos) stands for robot 0 and must hold that robot.  Distractors in
     the scenes ``config.distractors_in`` says.  ``config.batch_size`` > 1 runs batches of one cell through
     ``tt_episodes`` (the same records; the physics of a batch, robots mixed, in one rollout), 1 one
-    episode at a time.
+    episode at a time.  ``config.view_cache_dir``: the folder of the view cache shared with other grids
+    (``plan_cache``; None: none).
     """
     from obact_jax.evaluate.grid import eval_main
 
@@ -465,7 +541,8 @@ def run_eval(config: EvalConfig, context: TTContext | None = None) -> int:
         if not (_same_calibration(context.calib, want.calib) and context.sensor == want.sensor and context.robot == 0):
             raise ValueError("context holds another robot than config's robot 0 (calibration or sensor noise)")
         robots[0] = context
-    kw = dict(pipeline_config=config.pipeline_config, reassign_actor=config.reassign_actor, roles_method=config.roles)
+    kw = dict(pipeline_config=config.pipeline_config, reassign_actor=config.reassign_actor, roles_method=config.roles,
+              view_cache=None if config.view_cache_dir is None else ViewCache(config.view_cache_dir))
 
     def robot_of(spec) -> TTContext:
         r = config.robot_of(spec.episode)
@@ -504,6 +581,6 @@ def _same_calibration(a: noise.Calibration, b: noise.Calibration) -> bool:
     return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
 
 
-__all__ = ["CAMERA_MODES", "INLIER_THRESHOLD", "EpisodeScene", "execution_job", "execution_stage",
+__all__ = ["CAMERA_MODES", "INLIER_THRESHOLD", "EpisodeScene", "SceneView", "execution_job", "execution_stage",
            "pose_stage", "robot_context", "roles_stage", "run_eval", "view_stage", "transfer_stage", "transferred_in_world", "true_delta_cam",
-           "tt_episode", "tt_episodes"]
+           "tt_episode", "tt_episodes", "scene_view", "view_key"]

@@ -169,6 +169,9 @@ class TTRecord:
     execution: ExecutionStage | None = None
     times: Mapping[str, float] = dataclasses.field(default_factory=dict)  # stage -> wall s
     total_s: float = 0.0  # wall s of the whole episode
+    # stages 1-3 came from the view cache (``evaluate.plan_cache``): their times are those of the run that
+    # computed them; written as ``view_cached`` only when True
+    view_cached: bool = False
 
     @property
     def success(self) -> bool:
@@ -200,6 +203,8 @@ class TTRecord:
             if stage is not None:
                 out.update(stage.to_json())
         out.update(times=dict(self.times), total_s=self.total_s)
+        if self.view_cached:
+            out["view_cached"] = True
         if ex is not None:
             out["ik_ok"] = ex.ik_ok
         out["failure"] = self.failure

@@ -1,0 +1,211 @@
+"""The view cache: what stages 1-3 of an episode left (exploration, roles, the test view), stored once per
+scene so the trajectory-transfer grid, the behaviour-cloning grid and the ablations run the active-vision
+loop once per scene instead of once per method.
+
+An entry holds the roles and view records, the test capture, the exploration's occupancy map (the planning
+world of the later moves) and the physics state after stage 3 (``mujoco.mj_getState`` with
+``mjSTATE_INTEGRATION``: positions, velocities, controls, warm start, weld activations), so a method that
+starts from a cached view continues from the very physics the loop left: the same test image, the same
+arm poses, the same object.
+
+The key (``ViewKey``) is everything the stages read: task, occlusion, distractors, episode seed, camera mode,
+protocol, roles method, the robot (a digest of its calibration and sensor noise), the pipeline config and
+the demonstration (a digest of its image, depth, mask and reported pose).  A changed key is a miss and is
+recomputed; an entry that exists but cannot be read, or whose stored key differs from the asked one, is an
+error naming the file.  ``VIEW_FORMAT`` names the stages' numerics: bump it with any change that moves them
+(the code that wrote an entry is recorded beside it, ``CachedView.code``).
+
+Files: ``DIR/<task>/<digest>.npz`` (``digest``: SHA-256 of the key's JSON), written atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import os
+
+import jax
+import mujoco
+import numpy as np
+
+from obact_jax._io import atomic_write_bytes, load_npz
+from obact_jax.geometry import Camera
+from obact_jax.robot import Observation
+from obact_jax.robot.world import MapConfig, OccupancyMap
+
+VIEW_FORMAT = "obact-view-v1"
+STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def digest(*parts) -> str:
+    """Hex SHA-256 (24 characters) of arrays, strings and numbers, in order (arrays by dtype, shape and bytes)."""
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, (np.ndarray, jax.Array)):
+            a = np.ascontiguousarray(np.asarray(p))
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
+        else:
+            h.update(repr(p).encode())
+        h.update(b"|")
+    return h.hexdigest()[:24]
+
+
+def robot_digest(calib, sensor) -> str:
+    """The robot a view was taken by: every array of its calibration (``sim.noise.Calibration``) and its
+    sensor noise config (None: exact renders)."""
+    return digest(*jax.tree_util.tree_leaves(calib), repr(sensor))
+
+
+def observation_digest(obs: Observation) -> str:
+    """A capture's identity: its image, depth, object mask, intrinsics and reported pose."""
+    cam = obs.camera
+    return digest(obs.rgb, obs.depth, obs.obj_mask, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
+                  cam.width, cam.height, np.asarray(obs.T_world_cam_reported, np.float64))
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewKey:
+    """What stages 1-3 of an episode depend on.  robot: ``robot_digest``; pipeline: the repr of the
+    ``PipelineConfig`` (AV planning, the planning world); demo: ``observation_digest`` of the demonstration
+    image the roles and the plan match against."""
+
+    task: str
+    occlusion: bool
+    distractors: bool
+    seed: int
+    camera_mode: str
+    protocol: str
+    roles_method: str
+    robot: str
+    pipeline: str
+    demo: str
+    format: str = VIEW_FORMAT
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    def file_digest(self) -> str:
+        return hashlib.sha256(self.to_json().encode()).hexdigest()[:32]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CachedView:
+    """One scene's stages 1-3.  roles / view: the ``RolesStage`` / ``ViewStage`` records as JSON-ready
+    dicts (``tt_record`` field names); test: the test capture; occupancy: the exploration's map (None when
+    the planning world was the simulator's); physics: the ``STATE_SPEC`` state vector after stage 3;
+    times: the stages' wall seconds as they ran; code: the code that computed it
+    (``evaluate.grid.code_version``); T_world_obj: (4, 4) truth, the object's pose at the test view as the run
+    read it (scoring only)."""
+
+    roles: dict
+    view: dict
+    test: Observation
+    occupancy: OccupancyMap | None
+    physics: np.ndarray
+    times: dict
+    code: str
+    T_world_obj: np.ndarray
+
+
+# ------------------------------------------------------------------------------------------ physics state
+def physics_state(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """(n,) float64 integration state of ``data`` (``STATE_SPEC``)."""
+    out = np.empty(mujoco.mj_stateSize(model, STATE_SPEC), np.float64)
+    mujoco.mj_getState(model, data, out, STATE_SPEC)
+    return out
+
+
+def restore_physics(model: mujoco.MjModel, data: mujoco.MjData, state: np.ndarray) -> None:
+    """Write a ``physics_state`` into ``data`` and recompute its kinematics (``mj_forward``)."""
+    n = mujoco.mj_stateSize(model, STATE_SPEC)
+    state = np.asarray(state, np.float64)
+    if state.shape != (n,):
+        raise ValueError(f"state must have shape ({n},) for this model, got {state.shape}")
+    mujoco.mj_setState(model, data, state, STATE_SPEC)
+    mujoco.mj_forward(model, data)
+
+
+# ------------------------------------------------------------------------------------------ the store
+def _pack(key: ViewKey, entry: CachedView) -> bytes:
+    t = entry.test
+    arrays = {"physics": np.asarray(entry.physics, np.float64), "T_world_obj": np.asarray(entry.T_world_obj, np.float64),
+              "test_rgb": t.rgb, "test_depth": t.depth,
+              "test_seg": t.seg, "test_obj_mask": t.obj_mask,
+              "test_T_world_cam_reported": np.asarray(t.T_world_cam_reported, np.float64),
+              "test_T_world_cam_true": np.asarray(t.T_world_cam_true, np.float64),
+              "test_q_true": np.asarray(t.q_true, np.float64)}
+    occ = entry.occupancy
+    if occ is not None:
+        arrays.update(occ_points=occ.points, occ_origins=occ.origins, occ_occupied=occ.occupied)
+    cam = t.camera
+    meta = {"key": json.loads(key.to_json()), "roles": entry.roles, "view": entry.view, "times": entry.times,
+            "code": entry.code,
+            "test": {"arm": t.arm, "key_visibility": float(t.key_visibility), "key_pixels": int(t.key_pixels),
+                     "camera": [float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), int(cam.width),
+                                int(cam.height)]},
+            "occupancy": None if occ is None else {"config": dataclasses.asdict(occ.config),
+                                                   "num_views": int(occ.num_views)}}
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def _unpack(path: str, data: dict) -> tuple[dict, CachedView]:
+    try:
+        meta = json.loads(data["meta"].tobytes().decode())
+        tm = meta["test"]
+        fx, fy, cx, cy, w, h = tm["camera"]
+        test = Observation(arm=tm["arm"], rgb=data["test_rgb"], depth=data["test_depth"], seg=data["test_seg"],
+                           obj_mask=data["test_obj_mask"], camera=Camera.create(fx, fy, cx, cy, int(w), int(h)),
+                           T_world_cam_reported=data["test_T_world_cam_reported"],
+                           T_world_cam_true=data["test_T_world_cam_true"], q_true=data["test_q_true"],
+                           key_visibility=float(tm["key_visibility"]), key_pixels=int(tm["key_pixels"]))
+        occ = None
+        if meta["occupancy"] is not None:
+            cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["occupancy"]["config"].items()}
+            occ = OccupancyMap(MapConfig(**cfg), data["occ_points"], data["occ_origins"], data["occ_occupied"],
+                               int(meta["occupancy"]["num_views"]))
+        entry = CachedView(meta["roles"], meta["view"], test, occ, data["physics"], dict(meta["times"]),
+                           str(meta["code"]), data["T_world_obj"])
+    except (KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"view cache entry {path!r} is unreadable ({type(e).__name__}: {e}); delete it to "
+                         f"recompute") from e
+    return meta["key"], entry
+
+
+class ViewCache:
+    """A directory of ``CachedView`` entries (``DIR/<task>/<digest>.npz``).  ``get`` returns None on a
+    miss; ``put`` writes atomically.  Counts hits and misses (``hits``, ``misses``)."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = os.fspath(root)
+        self.hits = 0
+        self.misses = 0
+
+    def path(self, key: ViewKey) -> str:
+        return os.path.join(self.root, key.task, f"{key.file_digest()}.npz")
+
+    def get(self, key: ViewKey) -> CachedView | None:
+        path = self.path(key)
+        if not os.path.exists(path):
+            self.misses += 1
+            return None
+        stored, entry = _unpack(path, load_npz(path, "view cache entry"))
+        if stored != json.loads(key.to_json()):
+            raise ValueError(f"view cache entry {path!r} holds another key than its name says ({stored} vs "
+                             f"{key.to_json()}); delete it to recompute")
+        self.hits += 1
+        return entry
+
+    def put(self, key: ViewKey, entry: CachedView) -> str:
+        path = self.path(key)
+        atomic_write_bytes(path, _pack(key, entry))
+        return path
+
+
+__all__ = ["CachedView", "STATE_SPEC", "VIEW_FORMAT", "ViewCache", "ViewKey", "digest", "observation_digest",
+           "physics_state", "restore_physics", "robot_digest"]

@@ -1,0 +1,134 @@
+"""The view cache (evaluate/plan_cache.py): stages 1-3 of an episode stored once and reused.
+
+A hit must continue exactly as the run that stored it (the physics restored bitwise, the same records), a
+changed key must miss, and an unreadable or mislabelled entry must be an error naming its file."""
+
+import dataclasses
+import os
+
+import mujoco
+import numpy as np
+import pytest
+
+from obact_jax.evaluate import TTContext, tt
+from obact_jax.evaluate.grid import Cell, EpisodeSpec, episode_seed
+from obact_jax.evaluate.plan_cache import (
+    CachedView, ViewCache, ViewKey, physics_state, restore_physics,
+)
+from obact_jax.geometry import Camera
+from obact_jax.robot import MapConfig, Observation, OccupancyMap
+from obact_jax.sim.tasks import TaskConfig, get_task
+
+TASK = "pick_mug"
+
+
+def _key(**kw) -> ViewKey:
+    base = dict(task=TASK, occlusion=True, distractors=False, seed=7, camera_mode="av", protocol="fair-v1",
+                roles_method="location", robot="r0", pipeline="PipelineConfig()", demo="d0")
+    return ViewKey(**{**base, **kw})
+
+
+def _entry(rng) -> CachedView:
+    obs = Observation(arm="left", rgb=rng.integers(0, 255, (6, 8, 3), dtype=np.uint8),
+                      depth=rng.random((6, 8), dtype=np.float32), seg=rng.integers(0, 5, (6, 8), dtype=np.int32),
+                      obj_mask=rng.random((6, 8)) > 0.5, camera=Camera.create(10.0, 11.0, 4.0, 3.0, 8, 6),
+                      T_world_cam_reported=np.eye(4), T_world_cam_true=np.eye(4) * 1.0, q_true=rng.random(6),
+                      key_visibility=0.5, key_pixels=12)
+    cfg = MapConfig()
+    occ = OccupancyMap(cfg, rng.random((5, 3), dtype=np.float32), rng.random((5, 3), dtype=np.float32),
+                       rng.random(cfg.shape) > 0.99, 6)
+    return CachedView({"observer": "left", "static_view": 2}, {"test_view": "av", "av_timings": {"fit": 1.5}}, obs,
+                      occ, rng.random(17), {"explore": 1.0, "view": 2.0}, "abc1234", np.eye(4))
+
+
+def test_round_trip_miss_and_key_mismatch(tmp_path):
+    cache = ViewCache(tmp_path)
+    key, entry = _key(), _entry(np.random.default_rng(0))
+    assert cache.get(key) is None and cache.misses == 1
+    path = cache.put(key, entry)
+    assert path.startswith(os.path.join(str(tmp_path), TASK)) and os.path.exists(path)
+    got = cache.get(key)
+    assert cache.hits == 1
+    assert got.roles == entry.roles and got.view == entry.view and got.times == entry.times and got.code == "abc1234"
+    for f in ("rgb", "depth", "seg", "obj_mask", "T_world_cam_reported", "T_world_cam_true", "q_true"):
+        np.testing.assert_array_equal(getattr(got.test, f), getattr(entry.test, f), err_msg=f)
+    assert (got.test.arm, got.test.key_visibility, got.test.key_pixels) == ("left", 0.5, 12)
+    assert (got.test.camera.width, got.test.camera.height, float(got.test.camera.fy)) == (8, 6, 11.0)
+    np.testing.assert_array_equal(got.occupancy.occupied, entry.occupancy.occupied)
+    assert got.occupancy.config == entry.occupancy.config and got.occupancy.num_views == 6
+    np.testing.assert_array_equal(got.physics, entry.physics)
+    # every field of the key is part of it
+    for field, value in (("seed", 8), ("roles_method", "match"), ("robot", "r1"), ("pipeline", "x"), ("demo", "d1"),
+                         ("occlusion", False), ("camera_mode", "static"), ("protocol", "fair-v2")):
+        assert cache.get(dataclasses.replace(key, **{field: value})) is None, field
+    # an entry under another key's name is refused, naming the file
+    other = dataclasses.replace(key, seed=9)
+    os.makedirs(os.path.dirname(cache.path(other)), exist_ok=True)
+    os.replace(path, cache.path(other))
+    with pytest.raises(ValueError, match="another key") as e:
+        cache.get(other)
+    assert cache.path(other) in str(e.value)
+
+
+def test_corrupt_entry_is_an_error_naming_the_file(tmp_path):
+    cache = ViewCache(tmp_path)
+    key = _key()
+    path = cache.put(key, _entry(np.random.default_rng(1)))
+    with open(path, "r+b") as f:
+        f.truncate(100)
+    with pytest.raises(ValueError, match="truncated or corrupt") as e:
+        cache.get(key)
+    assert path in str(e.value)
+
+
+def test_restored_physics_continues_bitwise():
+    task = get_task(TASK)
+    ts = task.build(TaskConfig(occluders=True))
+    d = task.reset(ts, task.randomise(3, ts.config))
+    model = ts.scene.model
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        mujoco.mj_step(model, d)
+    d2 = mujoco.MjData(model)
+    restore_physics(model, d2, physics_state(model, d))
+    ctrl = d.ctrl + 0.2 * rng.standard_normal(model.nu)  # the arms move: contacts and warm starts matter
+    for data in (d, d2):
+        data.ctrl[:] = ctrl
+        for _ in range(200):
+            mujoco.mj_step(model, data)
+    assert np.array_equal(d.qpos, d2.qpos) and np.array_equal(d.qvel, d2.qvel)
+    with pytest.raises(ValueError, match="shape"):
+        restore_physics(model, d2, np.zeros(3))
+
+
+def test_cached_episode_equals_the_computed_one(tmp_path):
+    """A static TT episode stored by one run and replayed by the next gives the same record (clocks aside)."""
+    ctx = TTContext(tt.run_calibration(0, perfect=True))
+    try:
+        demo = ctx.demo(TASK)
+        cell = Cell("tt", "static", False, TASK)
+        spec = EpisodeSpec(cell, 1, episode_seed(0, cell, 1))
+        cache = ViewCache(tmp_path)
+        first = tt.tt_episode(spec, ctx, demo=demo, view_cache=cache).to_json()
+        assert cache.misses == 1 and cache.hits == 0 and "view_cached" not in first
+        again = tt.tt_episode(spec, ctx, demo=demo, view_cache=cache).to_json()
+        assert cache.hits == 1 and again.pop("view_cached") is True
+        for rec in (first, again):
+            rec.pop("total_s")
+        t1, t2 = first.pop("times"), again.pop("times")
+        assert again == first
+        # the cached stages' clocks are the first run's; the others ran again
+        assert all(t2[k] == t1[k] for k in ("explore", "roles", "view"))
+    finally:
+        ctx.close()
+
+
+def test_eval_config_puts_the_cache_beside_the_output():
+    from obact_jax.evaluate import EvalConfig
+
+    assert EvalConfig(out="results/eval_tt").view_cache_dir == os.path.join("results", "views")
+    assert EvalConfig(out="results/eval_tt/").view_cache_dir == os.path.join("results", "views")
+    assert EvalConfig(out="x", view_cache=None).view_cache_dir is None
+    assert EvalConfig(out="x", view_cache="/tmp/v").view_cache_dir == "/tmp/v"
+    with pytest.raises(ValueError, match="view_cache"):
+        EvalConfig(view_cache="")
