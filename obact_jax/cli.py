@@ -13,7 +13,7 @@ import obact_jax
 from obact_jax.evaluate import paper as _paper
 from obact_jax.evaluate.config import DISTRACTOR_MODES, OCCLUSION_NAMES, ROLE_METHODS, SENSOR_NOISE, EvalConfig
 
-EVAL_METHODS = ("tt",)  # what ``obact eval`` can run today ("bc" once issue 8/9's BC evaluation exists)
+EVAL_METHODS = ("tt", "bc")  # one per run: the two grids share the view cache, not a process
 
 
 def _csv(choices: Sequence[str], all_value: Sequence[str] | None = None):
@@ -48,7 +48,10 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     --reassign-actor  --roles location|match|reach  --sensor-noise d405|off  --robots 5  --distractors half|off|all
     --first-episode F  --shard I/N  --view-cache DIR|none  --report.
     ``eval_config`` turns the parsed options into an ``EvalConfig``."""
-    parser.add_argument("--method", type=_csv(EVAL_METHODS), default=["tt"], help="comma list of tt")
+    parser.add_argument("--method", type=_csv(EVAL_METHODS), default=["tt"],
+                        help="tt (trajectory transfer) or bc (behaviour cloning: needs --policy); one per run")
+    parser.add_argument("--policy", default=None, metavar="ROOT",
+                        help="bc: the folder of trained policies, ROOT/<task>_<camera>/ each an obact train --out")
     parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
                         help="comma list of static, av")
     parser.add_argument("--occlusion", type=_csv(tuple(OCCLUSION_NAMES)), default=list(OCCLUSION_NAMES),
@@ -108,7 +111,8 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
         first_episode=args.first_episode, shard=tuple(args.shard), progress=not args.no_progress,
         paper=not args.no_paper, report=args.report, perfect_calibration=args.perfect_calibration,
         reassign_actor=args.reassign_actor, roles=args.roles, sensor_noise=args.sensor_noise, robots=args.robots,
-        distractors=args.distractors, view_cache=None if args.view_cache.lower() == "none" else args.view_cache)
+        distractors=args.distractors, view_cache=None if args.view_cache.lower() == "none" else args.view_cache,
+        policy=args.policy)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -126,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--fast", action="store_true", help="a cheaper pipeline preset (fewer Gaussians and steps)")
     d.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="d405",
                    help="wrist-camera noise: 'd405' (default; sim.sensor) or 'off' (exact renders)")
-    add_eval_arguments(sub.add_parser("eval", help="run the Table I evaluation grid (trajectory transfer)"))
+    add_eval_arguments(sub.add_parser("eval", help="run the Table I evaluation grid (trajectory transfer or behaviour "
+                                                   "cloning)"))
     return p
 
 
@@ -155,6 +160,18 @@ def main(argv: list[str] | None = None) -> int:
             config = eval_config(args)
         except ValueError as e:
             parser.error(str(e))
+        if len(config.methods) > 1:
+            parser.error("--method: one of tt, bc per run (run the other as its own grid; they share --view-cache)")
+        if config.methods == ("bc",):
+            if config.policy is None and not config.report:
+                parser.error("--method bc needs --policy ROOT (ROOT/<task>_<camera>/, each an obact train --out)")
+            from obact_jax.evaluate.bc import run_eval as run_bc
+            try:
+                return int(run_bc(config, config.policy))
+            except ValueError as e:
+                if str(e).startswith("policy"):
+                    parser.error(str(e))
+                raise
         from obact_jax.evaluate.tt import run_eval
         return int(run_eval(config))
     parser.error(f"unknown command {args.command!r}")

@@ -22,15 +22,22 @@ def test_demo_and_eval_options_parse():
     assert a.camera == ["static", "av"] and a.occlusion == ["off", "on"] and a.episodes == 3 and len(a.tasks) == 5
 
 
-def test_bad_options_fail_with_a_message(capsys):
+def test_bad_options_fail_with_a_message(capsys, tmp_path):
     with pytest.raises(SystemExit):
         main(["demo", "--task", "juggle"])
     assert "--task must be one of" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         build_parser().parse_args(["eval", "--camera", "moving"])
-    with pytest.raises(SystemExit):  # not offered until the BC evaluation exists
-        build_parser().parse_args(["eval", "--method", "bc"])
-    assert "bc" not in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # BC needs its policies
+        main(["eval", "--method", "bc", "--no-progress", "--out", str(tmp_path)])
+    assert "--method bc needs --policy" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one method per run
+        main(["eval", "--method", "tt,bc", "--no-progress", "--out", str(tmp_path)])
+    assert "one of tt, bc per run" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a policy folder without the cells' policies
+        main(["eval", "--method", "bc", "--policy", str(tmp_path), "--tasks", "pick_mug", "--no-progress",
+              "--out", str(tmp_path / "e")])
+    assert "no trained policy at" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # a value the config refuses is a usage error, not a traceback
         main(["eval", "--episodes", "0", "--no-progress"])
     assert "episodes must be an int >= 1" in capsys.readouterr().err
@@ -47,7 +54,7 @@ def test_eval_options_become_one_eval_config():
     assert eval_config(a).run_settings() == {"protocol": "fair-v1", "seed": 3, "paired": True,
                                              "perfect_calibration": True, "reassign_actor": False, "roles": "match",
                                              "sensor_noise": "d405", "robots": 5, "distractors": "half",
-                                             "pipeline_config": "None"}
+                                             "pipeline_config": "None", "policy": None}
     # the fair protocol's population, sensor noise and distractors are the defaults; each has its off switch
     b = build_parser().parse_args(["eval", "--robots", "1", "--sensor-noise", "off", "--distractors", "off"])
     cb = eval_config(b)

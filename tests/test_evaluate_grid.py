@@ -186,7 +186,7 @@ def test_eval_arguments():
     assert a.roles == "location" and a.shard == (0, 1)
     assert _args(["--shard", "3/16", "--roles", "match"]).shard == (3, 16)
     for bad in (["--camera", "static,moving"], ["--tasks", "pick_mugg"], ["--occlusion", "off,off"],
-                ["--shard", "16/16"], ["--shard", "a/2"], ["--roles", "nearest"], ["--method", "bc"]):
+                ["--shard", "16/16"], ["--shard", "a/2"], ["--roles", "nearest"], ["--method", "rl"]):
         with pytest.raises(SystemExit):
             _args(bad)
     # the parsed options become one frozen EvalConfig, the defaults the same as EvalConfig's own

@@ -261,11 +261,8 @@ def test_tiny_grid_end_to_end_writes_all_outputs_and_resumes(tmp_path, perfect):
 
 
 def test_bc_is_refused_clearly(tmp_path):
-    p = add_eval_arguments(argparse.ArgumentParser())
-    with pytest.raises(SystemExit):  # the command line does not offer it
-        p.parse_args(["--method", "tt,bc", "--out", str(tmp_path), "--no-progress"])
     config = EvalConfig(out=str(tmp_path), methods=("tt", "bc"), progress=False)  # a Python caller
-    with pytest.raises(ValueError, match="not implemented: issue 8/9"):
+    with pytest.raises(ValueError, match="runs 'tt' only"):
         tt.run_eval(config)
     assert not os.path.exists(tmp_path / "episodes.jsonl")
 

@@ -49,7 +49,7 @@ class BCPolicy:
     """A trained ACT policy and how it was trained to be used.  params / config / stats: the checkpoint
     (``imitation.checkpoint``); width, height: its images (the wrist camera at that size); stride: control
     steps per policy step; frame: "camera" (eq. 6) or "robot" (Table II's ablation); max_seconds: the time
-    limit of an episode (from the training demos' longest)."""
+    limit of an episode; task / camera: what it was trained for (its dataset's; "" when unknown)."""
 
     params: dict
     config: ACTConfig
@@ -59,6 +59,8 @@ class BCPolicy:
     stride: int
     frame: str = "camera"
     max_seconds: float = 20.0
+    task: str = ""
+    camera: str = ""
 
     def __post_init__(self):
         if self.frame not in ("camera", "robot"):

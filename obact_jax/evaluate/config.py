@@ -53,7 +53,8 @@ class EvalConfig:
     paper (the paper's numbers in the table); report (run nothing: write the outputs from ``out``'s store);
     view_cache (a folder: stages 1-3 of every scene, shared by the TT and BC grids and the ablations,
     ``evaluate.plan_cache``; "auto", the default: ``views`` beside ``out``, so grids written side by side
-    share it; None: none; not a run setting, since a hit continues exactly as a miss would).
+    share it; None: none; not a run setting, since a hit continues exactly as a miss would); policy (BC:
+    the folder holding one ``obact train`` output per cell, ``<task>_<camera>/``; a run setting).
     """
 
     out: str = "results/eval"
@@ -78,6 +79,7 @@ class EvalConfig:
     distractors: str = "half"
     pipeline_config: Any = None  # active.pipeline.PipelineConfig | None
     view_cache: str | None = "auto"  # the view cache's folder (evaluate.plan_cache); "auto": views/ beside out
+    policy: str | None = None  # BC: the folder of trained policies, <task>_<camera>/ each (evaluate.bc)
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once here)
@@ -111,6 +113,8 @@ class EvalConfig:
         _int("robots", self.robots, 1)
         if self.view_cache is not None and (not isinstance(self.view_cache, str) or not self.view_cache):
             raise ValueError(f"view_cache must be None or a non-empty path string, got {self.view_cache!r}")
+        if self.policy is not None and (not isinstance(self.policy, str) or not self.policy):
+            raise ValueError(f"policy must be None or a non-empty path string, got {self.policy!r}")
         if self.distractors not in DISTRACTOR_MODES:
             raise ValueError(f"distractors must be one of {DISTRACTOR_MODES}, got {self.distractors!r}")
 
@@ -137,13 +141,14 @@ class EvalConfig:
         return {"protocol": PROTOCOL, "seed": self.seed, "paired": self.paired,
                 "perfect_calibration": self.perfect_calibration, "reassign_actor": self.reassign_actor,
                 "roles": self.roles, "sensor_noise": self.sensor_noise, "robots": self.robots,
-                "distractors": self.distractors, "pipeline_config": repr(self.pipeline_config)}
+                "distractors": self.distractors, "pipeline_config": repr(self.pipeline_config),
+                "policy": None if self.policy is None else os.path.abspath(self.policy)}
 
 
 # run.json's keys with the value a run.json from before the key existed ran with: the keys the fair protocol
 # added read as the protocol before it (one robot, no distractors; sensor noise was off by default then), so
 # such a store is never resumed under it
 RUN_SETTINGS: dict = {**EvalConfig().run_settings(), "protocol": "pre-fair", "robots": 1, "distractors": "off",
-                      "sensor_noise": "off"}
+                      "sensor_noise": "off", "policy": None}
 
 __all__ = ["DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PROTOCOL", "RUN_SETTINGS"]

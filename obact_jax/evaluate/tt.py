@@ -534,7 +534,7 @@ def run_eval(config: EvalConfig, context: TTContext | None = None) -> int:
     if not isinstance(config, EvalConfig):
         raise ValueError(f"config must be an EvalConfig, got {type(config).__name__}")
     if "bc" in config.methods:
-        raise ValueError("methods: 'bc' is not implemented: issue 8/9's BC evaluation (use 'tt')")
+        raise ValueError("methods: trajectory transfer's run_eval runs 'tt' only (BC: evaluate.bc.run_eval)")
     robots: dict[int, TTContext] = {}
     if context is not None:
         want = robot_context(config, 0)

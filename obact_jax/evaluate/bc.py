@@ -1,0 +1,266 @@
+r"""Behaviour-cloning episodes (§III-D "AV Behaviour Cloning") and ``obact eval --method bc``.
+
+A test episode resets a randomised scene and puts the observer's camera where the policy's camera mode
+says, then the actor runs the policy closed-loop (``bc_loop.run_policy``):
+
+* ``av``: exploration, roles and the active-vision view exactly as trajectory transfer's AV cells
+  (``tt.scene_view``: the same demo image, the same plan; with a view cache the two grids share one
+  pipeline run per scene); the actor is the roles' actor (eq. 6's camera frame lets one policy serve both
+  arms), the welded tool's arm where the task welds one;
+* ``static``: the static datasets' camera (``imitation.collect.static_camera``: exploration pose 3, held by
+  the right arm, fixed in the world and set up before the episode, as the recording set it up), the left
+  arm acting, and object yaw within 45 deg of the demonstration's (``collect.task_config``), as the paper
+  restricts static BC in training and evaluation.
+
+Scenes come from the episode seed as for TT (paired cells share them); the static cells draw their yaw from
+the restricted range, so static and AV BC share the object position and the occluders but not the yaw
+(the paper's protocol).  The task's predicate (truth) scores the physics; nothing the robot decides reads
+the simulator's poses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+
+from obact_jax import robot
+from obact_jax.evaluate.bc_loop import BCPolicy, PolicyJob, PolicyStage, run_policy
+from obact_jax.evaluate.config import PROTOCOL, EvalConfig
+from obact_jax.evaluate.plan_cache import ViewCache
+from obact_jax.evaluate.tt import EpisodeScene, scene_view
+from obact_jax.evaluate.tt_context import TTContext
+from obact_jax.evaluate.tt_record import RolesStage, ViewStage
+from obact_jax.sim.tasks import TaskConfig, get_task
+
+CAMERA_MODES = ("static", "av")
+POLICY_FILE = "best.npz"
+# an episode may run this much longer than the training demos on average (ACT's evaluations use a fixed
+# limit of the demos' length and some margin)
+TIME_MARGIN, TIME_EXTRA_S = 1.5, 2.0
+
+
+def load_policy(ckpt_dir: str | os.PathLike) -> BCPolicy:
+    """The policy of an ``obact train`` checkpoint folder (best.npz, train.json): its image size, stride and
+    frame from the dataset it was trained on, its time limit TIME_MARGIN x the demos' mean length +
+    TIME_EXTRA_S."""
+    from obact_jax.imitation.bc_train import read_train_record
+    from obact_jax.imitation.checkpoint import load_checkpoint
+
+    ckpt_dir = os.fspath(ckpt_dir)
+    path = os.path.join(ckpt_dir, POLICY_FILE)
+    if not os.path.exists(path):
+        raise ValueError(f"policy: {ckpt_dir!r} has no {POLICY_FILE} (an `obact train --out` folder)")
+    params, cfg, stats, _ = load_checkpoint(path)
+    if stats is None:
+        raise ValueError(f"policy: {path!r} has no normalisation statistics")
+    rec = read_train_record(ckpt_dir)
+    ds = rec.dataset
+    n_eps = max(len(ds.get("episodes", ())), 1)
+    mean_s = float(ds.get("frames", 0)) / n_eps * int(ds["stride"]) / 50.0
+    return BCPolicy(params, cfg, stats, int(ds["width"]), int(ds["height"]), int(ds["stride"]), rec.frame,
+                    max(TIME_MARGIN * mean_s + TIME_EXTRA_S, TIME_EXTRA_S), task=str(ds["task"]),
+                    camera=str(ds["camera"]))
+
+
+def policy_dir(root: str | os.PathLike, task: str, camera: str) -> str:
+    """Where ``obact eval --method bc --policy ROOT`` looks for the policy of (task, camera):
+    ROOT/<task>_<camera>/ (an ``obact train --out`` folder)."""
+    return os.path.join(os.fspath(root), f"{task}_{camera}")
+
+
+# ------------------------------------------------------------------------------------------ the record
+@dataclasses.dataclass(frozen=True)
+class BCRecord:
+    """One behaviour-cloning episode.  roles / view: stages 1-3 (AV only; None for the static camera);
+    policy: the closed loop (None when no view was reached); actor / observer: the arms (method);
+    static_ik_ok: the static camera's believed IK reached its pose (static only)."""
+
+    camera_mode: str
+    protocol: str
+    robot_seed: int
+    distractors: bool
+    planner_world: str
+    policy_task: str
+    policy_camera: str
+    actor: str
+    observer: str
+    roles: RolesStage | None = None
+    view: ViewStage | None = None
+    policy: PolicyStage | None = None
+    static_ik_ok: bool | None = None
+    view_cached: bool = False
+    times: dict = dataclasses.field(default_factory=dict)
+    total_s: float = 0.0
+
+    @property
+    def success(self) -> bool:
+        return self.policy is not None and self.policy.success
+
+    @property
+    def failure(self) -> str:
+        """'' (success), 'view' (no test view showing the object), 'unstable' (physics), 'ik' (the policy's
+        targets mostly out of reach), else 'timeout' (the task not done in time)."""
+        if self.success:
+            return ""
+        if self.policy is None:
+            return "view"
+        if not self.policy.stable:
+            return "unstable"
+        if self.policy.ik_ok < 0.5:
+            return "ik"
+        return "timeout"
+
+    def to_json(self) -> dict:
+        out = {"success": self.success, "camera_mode": self.camera_mode, "protocol": self.protocol,
+               "robot_seed": self.robot_seed, "distractors": self.distractors, "planner_world": self.planner_world,
+               "policy_task": self.policy_task, "policy_camera": self.policy_camera, "actor": self.actor,
+               "observer": self.observer}
+        for stage in (self.roles, self.view, self.policy):
+            if stage is not None:
+                out.update(stage.to_json())
+        if self.static_ik_ok is not None:
+            out["static_ik_ok"] = self.static_ik_ok
+        if self.view_cached:
+            out["view_cached"] = True
+        out.update(times=dict(self.times), total_s=self.total_s, failure=self.failure)
+        return out
+
+
+# ------------------------------------------------------------------------------------------ episodes
+def _other(arm: str) -> str:
+    return "left" if arm == "right" else "right"
+
+
+def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipeline_config, roles_method: str,
+             view_cache: ViewCache | None, matcher=None) -> tuple[dict, PolicyJob | None, float]:
+    """The episode up to the closed loop: (the record's fields so far, the job or None when no view was
+    reached, the start time)."""
+    from obact_jax.active.pipeline import PipelineConfig
+    from obact_jax.imitation import collect
+
+    t_all = time.perf_counter()
+    cell = spec.cell
+    mode = cell.camera
+    if mode not in CAMERA_MODES:
+        raise ValueError(f"camera must be 'static' or 'av', got {mode!r}")
+    if (policy.task, policy.camera) != (cell.task, mode):
+        raise ValueError(f"the policy was trained for {policy.task}/{policy.camera}, the cell is {cell.task}/{mode}")
+    pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
+    task = get_task(cell.task)
+    base = collect.task_config(mode)
+    ts = task.build(dataclasses.replace(base, occluders=bool(cell.occlusion), distractors=bool(distractors)))
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+    state = task.randomise(spec.seed, ts.config)
+    data = task.reset(ts, state)
+    tools = ctx.tools(ts)
+    times["reset"] = time.perf_counter() - t0
+    head = dict(camera_mode=mode, protocol=PROTOCOL, robot_seed=ctx.robot, distractors=bool(distractors),
+                planner_world=pipeline_config.planner_world, policy_task=policy.task, policy_camera=policy.camera)
+    if mode == "static":
+        T_cam, observer = collect.static_camera()
+        q_cmd, ok, _, _ = robot.camera_ik(ctx.calib, observer, T_cam[None], seed=0)
+        # a fixed camera, set up before the episode as the recordings set it up (no motion to plan)
+        task.place_arm(ts, data, observer, robot.true_joints(ctx.calib, observer, q_cmd[0]))
+        fields = dict(head, actor=_other(observer), observer=observer, static_ik_ok=bool(ok[0]), times=times)
+        return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, _other(observer), observer), t_all
+    demo = ctx.demo(task)
+    scene = EpisodeScene(task, ts, tools, state, data, int(spec.seed))
+    view = scene_view(ctx, scene, demo, "av", roles_method=roles_method, matcher=matcher,
+                      pipeline_config=pipeline_config, cache=view_cache)
+    times.update(view.times)
+    roles = view.roles
+    actor, observer = roles.actor, roles.observer
+    fields = dict(head, actor=actor, observer=observer, roles=roles, view=view.view, view_cached=view.cached,
+                  times=times)
+    if view.view is None or not view.view.test_view_ok:
+        return fields, None, t_all
+    return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, actor, observer), t_all
+
+
+def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipeline_config=None,
+                roles_method: str = "location", view_cache: ViewCache | None = None, matcher=None,
+                max_steps: int | None = None) -> list[BCRecord]:
+    """Behaviour-cloning episodes of one cell (``specs``: ``grid.EpisodeSpec``s), their closed loops run as one
+    batch (``run_policy``).  contexts: one ``TTContext`` for all or one per spec (the robots of a
+    population); distractors: a bool or one per spec; view_cache: shared with trajectory transfer's AV cells;
+    max_steps: the policy steps of the loop (default the policy's time limit)."""
+    specs = list(specs)
+    ctxs = [contexts] * len(specs) if isinstance(contexts, TTContext) else list(contexts)
+    dis = [bool(distractors)] * len(specs) if isinstance(distractors, (bool, np.bool_)) else [bool(d) for d in distractors]
+    if len(ctxs) != len(specs) or len(dis) != len(specs):
+        raise ValueError(f"contexts and distractors: one per spec ({len(specs)})")
+    prepared = [_prepare(s, c, policy, distractors=d, pipeline_config=pipeline_config, roles_method=roles_method,
+                         view_cache=view_cache, matcher=matcher) for s, c, d in zip(specs, ctxs, dis)]
+    todo = [i for i, (_, job, _) in enumerate(prepared) if job is not None]
+    t0 = time.perf_counter()
+    stages = run_policy([prepared[i][1] for i in todo], policy, max_steps=max_steps)
+    share = (time.perf_counter() - t0) / max(len(todo), 1)
+    out = []
+    for i, (fields, job, t_all) in enumerate(prepared):
+        fields = dict(fields)
+        if i in todo:
+            fields["policy"] = stages[todo.index(i)]
+            fields["times"] = {**fields["times"], "policy": share}
+        out.append(BCRecord(**fields, total_s=time.perf_counter() - t_all if job is None
+                            else (t0 - t_all) / len(specs) + share))
+    return out
+
+
+def bc_episode(spec, context: TTContext, policy: BCPolicy, **kwargs) -> BCRecord:
+    """One behaviour-cloning episode (``bc_episodes`` of one spec)."""
+    return bc_episodes([spec], context, policy, **kwargs)[0]
+
+
+# ------------------------------------------------------------------------------------------ obact eval
+def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTContext | None = None) -> int:
+    """``obact eval --method bc --policy ROOT``: the grid of ``config`` through ``bc_episodes``, each cell's
+    policy from ``policy_dir(ROOT, task, camera)``; the robots, sensor noise, distractors and view cache as
+    ``tt.run_eval``.  Returns the exit status."""
+    from obact_jax.evaluate.grid import eval_main
+    from obact_jax.evaluate.tt import robot_context
+
+    if not isinstance(config, EvalConfig):
+        raise ValueError(f"config must be an EvalConfig, got {type(config).__name__}")
+    if config.methods != ("bc",):
+        raise ValueError(f"methods: run_eval of bc runs only 'bc', got {config.methods}")
+    if policy_root is None:
+        raise ValueError("policy: --method bc needs --policy ROOT (ROOT/<task>_<camera>/ from obact train)")
+    missing = [policy_dir(policy_root, t, c) for t in config.tasks for c in config.cameras
+               if not os.path.exists(os.path.join(policy_dir(policy_root, t, c), POLICY_FILE))]
+    if missing and not config.report:
+        raise ValueError(f"policy: no trained policy at {missing} (train each with obact train --out there)")
+    policies: dict = {}
+    robots: dict[int, TTContext] = {} if context is None else {0: context}
+    cache = None if config.view_cache_dir is None else ViewCache(config.view_cache_dir)
+
+    def robot_of(spec) -> TTContext:
+        r = config.robot_of(spec.episode)
+        if r not in robots:
+            robots[r] = robot_context(config, r)
+        return robots[r]
+
+    def policy_of(cell) -> BCPolicy:
+        k = (cell.task, cell.camera)
+        if k not in policies:
+            policies[k] = load_policy(policy_dir(policy_root, *k))
+        return policies[k]
+
+    def batch_fn(specs):
+        recs = bc_episodes(specs, [robot_of(s) for s in specs], policy_of(specs[0].cell),
+                           distractors=[config.distractors_in(s.episode) for s in specs],
+                           pipeline_config=config.pipeline_config, roles_method=config.roles, view_cache=cache)
+        return [r.to_json() for r in recs]
+
+    try:
+        return eval_main(config, batch_episode_fn=batch_fn)
+    finally:
+        for c in robots.values():
+            if c is not context:
+                c.close()
+
+
+__all__ = ["BCRecord", "CAMERA_MODES", "bc_episode", "bc_episodes", "load_policy", "policy_dir", "run_eval"]
