@@ -107,6 +107,27 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
         distractors=args.distractors)
 
 
+def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``obact collect`` options to ``parser`` and return it: --task --camera av|static --demos N
+    --out DIR  --seed 0  --robots 5  --sensor-noise d405|off  --width 128 --height 96 --stride 5
+    --perfect-calibration  --no-progress (``imitation.collect.CollectConfig``)."""
+    parser.add_argument("--task", required=True, choices=_paper.TASKS, help="task name")
+    parser.add_argument("--camera", required=True, choices=("av", "static"),
+                        help="'av': the observer at a demonstration view around v*_demo per demo; 'static': one "
+                             "fixed exploration pose, object yaw within 45 deg")
+    parser.add_argument("--demos", type=int, required=True, help="demonstrations to record (successful ones)")
+    parser.add_argument("--out", required=True, help="dataset folder (rerun with the same arguments to resume)")
+    parser.add_argument("--seed", type=int, default=0, help="run seed: demo scenes and the robot population")
+    parser.add_argument("--robots", type=int, default=5, help="robot population K: demo d on robot d mod K")
+    parser.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="d405", help="wrist-camera noise")
+    parser.add_argument("--width", type=int, default=128, help="policy image width (default 128)")
+    parser.add_argument("--height", type=int, default=96, help="policy image height (default 96)")
+    parser.add_argument("--stride", type=int, default=5, help="control steps per policy step (default 5: 10 Hz)")
+    parser.add_argument("--perfect-calibration", action="store_true", help="no calibration error on any robot")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="obact",
@@ -123,6 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="d405",
                    help="wrist-camera noise: 'd405' (default; sim.sensor) or 'off' (exact renders)")
     add_eval_arguments(sub.add_parser("eval", help="run the Table I evaluation grid (trajectory transfer)"))
+    add_collect_arguments(sub.add_parser("collect", help="record oracle demonstrations for behaviour cloning"))
     return p
 
 
@@ -153,6 +175,21 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(str(e))
         from obact_jax.evaluate.tt import run_eval
         return int(run_eval(config))
+    if args.command == "collect":
+        from obact_jax.imitation import collect as _collect
+        try:
+            config = _collect.CollectConfig(
+                out=args.out, task=args.task, camera=args.camera, demos=args.demos, seed=args.seed,
+                robots=args.robots, sensor_noise=args.sensor_noise, width=args.width, height=args.height,
+                stride=args.stride, perfect_calibration=args.perfect_calibration, progress=not args.no_progress)
+        except ValueError as e:
+            parser.error(str(e))
+        try:
+            info = _collect.collect(config)
+        except _collect.DatasetMismatch as e:
+            parser.error(str(e))
+        print(_collect.summary(info, args.out))
+        return 0
     parser.error(f"unknown command {args.command!r}")
     return 2
 
