@@ -65,7 +65,9 @@ is written first).  Rerunning with the same arguments skips the finished demos (
 none is left); ``--demos`` may grow; any other difference from the stored dataset.json is a
 ``DatasetMismatch`` naming the fields.
 
-Host-side numpy (4, 4) float64 poses, as ``sim.tasks``; the kinematics in batched float32 JAX calls.
+Host-side numpy (4, 4) float64 poses, as ``sim.tasks``; the kinematics in batched float32 JAX calls.  The one
+module of ``imitation`` that needs the simulator (MuJoCo): ``obact_jax.imitation`` does not import it, and
+it imports ``evaluate`` (the robot population, the protocol name, the code version) only inside functions.
 """
 
 from __future__ import annotations
