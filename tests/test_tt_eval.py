@@ -29,10 +29,11 @@ from obact_jax.sim.tasks import TaskConfig, get_task
 from obact_jax.sim.tasks.base import EXPLORATION_ARMS, exploration_joints
 
 TASK = "pick_mug"
-# The record of the episode below as main wrote it at 97bc372 (in the layout of 898c776's, before the TTRecord
-# split: timings dropped); rewritten there because the IK's random starts moved from jax.random to NumPy
-# (the exploration's camera IK picks other joints among equally good ones, so the captures differ slightly)
-MAIN_RECORD = os.path.join(os.path.dirname(__file__), "data", "tt_static_perfect_ep1_97bc372.json")
+# The record of the episode below (in the layout of 898c776's, before the TTRecord split: timings dropped),
+# rewritten at 97bc372 because the IK's random starts moved from jax.random to NumPy, and again when the
+# renderer's camera pose moved from float32 JAX to float64 NumPy (the wrist camera sits ~1e-7 m elsewhere, so
+# a few pixels and one SIFT match differ: Delta^C 1.45 -> 1.70 deg, the same success)
+MAIN_RECORD = os.path.join(os.path.dirname(__file__), "data", "tt_static_perfect_ep1_render64.json")
 
 
 @pytest.fixture(scope="module")

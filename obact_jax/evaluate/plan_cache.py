@@ -35,7 +35,7 @@ from obact_jax.geometry import Camera
 from obact_jax.robot import Observation
 from obact_jax.robot.world import MapConfig, OccupancyMap
 
-VIEW_FORMAT = "obact-view-v1"
+VIEW_FORMAT = "obact-view-v2"  # v2: the renderer's camera pose in float64 NumPy
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 
 

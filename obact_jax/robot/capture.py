@@ -24,6 +24,6 @@ def capture(renderer: SceneRenderer, task: Task, ts: TaskScene, data: mujoco.MjD
     return Observation(
         arm=arm, rgb=res.rgb, depth=res.depth, seg=res.seg, obj_mask=obj, camera=camera,
         T_world_cam_reported=reported_camera_pose(calib, arm, q_true),
-        T_world_cam_true=host.to_matrix(renderer.camera_pose(data, f"{arm}/wrist")), q_true=q_true,
+        T_world_cam_true=renderer.camera_matrix(data, f"{arm}/wrist"), q_true=q_true,
         key_visibility=float(frac), key_pixels=int(pixels),
     )

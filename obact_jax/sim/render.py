@@ -29,7 +29,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from obact_jax.geometry import host  # noqa: E402
-from obact_jax.geometry.camera import Camera, cv_pose_to_gl, gl_pose_to_cv  # noqa: E402
+from obact_jax.geometry.camera import Camera, cv_pose_to_gl_np, gl_pose_to_cv_np  # noqa: E402
 from obact_jax.geometry.se3 import SE3  # noqa: E402
 from obact_jax.sim import aloha  # noqa: E402
 from obact_jax.sim.aloha import AlohaScene  # noqa: E402
@@ -138,15 +138,19 @@ class SceneRenderer:
         mujoco.mj_camlight(self.scene.model, d)
         return d
 
-    def camera_pose(self, state, camera: str) -> SE3:
-        """True OpenCV pose T_world_cam of a wrist camera ('left/wrist' or 'right/wrist') for a state
-        (qpos (nq,) or MjData after kinematics)."""
+    def camera_matrix(self, state, camera: str) -> np.ndarray:
+        """True OpenCV pose T_world_cam (4, 4) float64 of a wrist camera ('left/wrist' or 'right/wrist') for a
+        state (qpos (nq,) or MjData after kinematics)."""
         if camera not in self.scene.camera_id:
             raise ValueError(f"camera must be one of {tuple(self.scene.camera_id)} or an SE3 pose, got {camera!r}")
         d = self._set_state(state)
         cid = self.scene.camera_id[camera]
-        T_world_gl = host.to_se3(host.pose(d.cam_xmat[cid].reshape(3, 3), d.cam_xpos[cid]))
-        return gl_pose_to_cv(T_world_gl)
+        # host NumPy: the JAX version of these few products cost two thirds of a small render
+        return gl_pose_to_cv_np(host.pose(d.cam_xmat[cid].reshape(3, 3), d.cam_xpos[cid]))
+
+    def camera_pose(self, state, camera: str) -> SE3:
+        """``camera_matrix`` as an SE3 () (float32)."""
+        return host.to_se3(self.camera_matrix(state, camera))
 
     def _scene_option(self, only_group: int | None) -> mujoco.MjvOption:
         if only_group is None:
@@ -197,20 +201,21 @@ class SceneRenderer:
             if camera not in self.scene.camera_id:
                 raise ValueError(f"camera must be one of {tuple(self.scene.camera_id)} or an SE3 pose, got {camera!r}")
             d = self._set_state(state)
-            T_world_cam = self.camera_pose(d, camera)
+            T_wc = self.camera_matrix(d, camera)
         elif isinstance(camera, SE3):
             if camera.batch_shape != ():
                 raise ValueError(f"camera pose must be a single SE3, got batch shape {camera.batch_shape}")
             if not np.all(np.isfinite(np.asarray(camera.wxyz_xyz))):
                 raise ValueError("camera pose has non-finite values")
             d = self._set_state(state)
-            T_world_cam = SE3(jnp.asarray(camera.wxyz_xyz, jnp.float32)).normalize()
+            T_given = SE3(jnp.asarray(camera.wxyz_xyz, jnp.float32)).normalize()
+            T_wc = host.to_matrix(T_given)
         else:
             raise ValueError(f"camera must be a wrist camera name or an SE3 pose, got {type(camera).__name__}")
 
         r = self._renderer(w, h)
         r.update_scene(d, camera=-1, scene_option=option)
-        self._write_gl_camera(r.scene, T_world_cam, intrinsics)
+        self._write_gl_camera(r.scene, T_wc, intrinsics)
 
         out_rgb = out_depth = out_seg = out_geom = None
         if rgb:
@@ -232,7 +237,7 @@ class SceneRenderer:
             out_seg = np.where(is_geom, self.scene.geom_label[ids], 0).astype(np.int32)
             out_geom = np.where(is_geom, seg_raw[..., 0], -1).astype(np.int32)
         if self.sensor is not None and (rgb or depth):
-            key = (camera.encode() if isinstance(camera, str) else np.asarray(T_world_cam.wxyz_xyz).tobytes())
+            key = (camera.encode() if isinstance(camera, str) else np.asarray(T_given.wxyz_xyz).tobytes())
             key += np.asarray([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, w, h], np.float32).tobytes()
             key += np.asarray(d.qpos, np.float64).tobytes()
             out_rgb, out_depth = apply_sensor_noise(self.sensor, out_rgb, out_depth, key)
@@ -240,9 +245,8 @@ class SceneRenderer:
         T_base_cam = {}
         for a in aloha.ARMS:
             b = self.scene.base_body_id[a]
-            T_world_base = host.to_se3(host.pose(d.xmat[b].reshape(3, 3), d.xpos[b]))
-            T_base_cam[a] = T_world_base.inverse() @ T_world_cam
-        return RenderResult(out_rgb, out_depth, out_seg, intrinsics, T_world_cam, T_base_cam, self.scene.labels,
+            T_base_cam[a] = host.to_se3(host.inv(host.pose(d.xmat[b].reshape(3, 3), d.xpos[b])) @ T_wc)
+        return RenderResult(out_rgb, out_depth, out_seg, intrinsics, host.to_se3(T_wc), T_base_cam, self.scene.labels,
                             out_geom)
 
     def geom_visibility(self, state, camera: str | SE3, geom_ids, group: int, *, width: int = 128,
@@ -272,9 +276,9 @@ class SceneRenderer:
         return int((full & alone).sum()) / n_alone, n_alone
 
     @staticmethod
-    def _write_gl_camera(mjv_scene, T_world_cam: SE3, cam: Camera) -> None:
-        """Put an OpenCV pose and pinhole intrinsics into both eyes of MuJoCo's GL camera."""
-        m = host.to_matrix(cv_pose_to_gl(T_world_cam))
+    def _write_gl_camera(mjv_scene, T_world_cam: np.ndarray, cam: Camera) -> None:
+        """Put an OpenCV pose (4, 4) and pinhole intrinsics into both eyes of MuJoCo's GL camera."""
+        m = cv_pose_to_gl_np(T_world_cam)
         R, t = m[:3, :3], m[:3, 3]
         forward, up = -R[:, 2], R[:, 1]  # GL camera looks down -z, y up
         fx, fy, cx, cy = (float(np.asarray(v)) for v in (cam.fx, cam.fy, cam.cx, cam.cy))
