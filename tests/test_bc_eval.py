@@ -1,0 +1,93 @@
+"""Behaviour cloning end to end (issue 22): two tiny demonstrations, a few dozen training steps of the small
+config, one closed-loop episode through ``obact eval --method bc``; and the episode's record and checks.
+
+A policy trained this briefly does not do the task; what must hold is the wiring: the static camera where
+the recordings had it, the policy's time limit, the record's fields and failure label, and resume."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from obact_jax.cli import main
+from obact_jax.evaluate import bc
+from obact_jax.imitation import collect
+from obact_jax.imitation.bc_train import train_bc
+
+TASK = "pick_mug"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bc")
+    data = root / "data"
+    collect.collect(collect.CollectConfig(out=str(data), task=TASK, camera="static", demos=2, width=32, height=24,
+                                          stride=10, progress=False))
+    policies = root / "policies"
+    rec = train_bc(str(data), bc.policy_dir(policies, TASK, "static"), config_name="small", steps=12,
+                   batch_size=2, progress=False)
+    return root, policies, rec
+
+
+def test_load_policy_takes_the_datasets_settings(trained):
+    _, policies, rec = trained
+    p = bc.load_policy(bc.policy_dir(policies, TASK, "static"))
+    assert (p.width, p.height, p.stride, p.frame, p.task, p.camera) == (32, 24, 10, "camera", TASK, "static")
+    mean_s = rec.dataset["frames"] / len(rec.dataset["episodes"]) * 10 / 50.0
+    assert p.max_seconds == pytest.approx(bc.TIME_MARGIN * mean_s + bc.TIME_EXTRA_S)
+    with pytest.raises(ValueError, match="no best.npz"):
+        bc.load_policy(policies)
+
+
+def test_static_episode_through_the_cli_records_and_resumes(trained, capsys):
+    root, policies, _ = trained
+    out = root / "eval"
+    argv = ["eval", "--method", "bc", "--policy", str(policies), "--camera", "static", "--occlusion", "off",
+            "--tasks", TASK, "--episodes", "1", "--robots", "1", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 1
+    r = json.loads(lines[0])
+    assert (r["method"], r["camera"], r["camera_mode"], r["policy_task"], r["policy_camera"]) == (
+        "bc", "static", "static", TASK, "static")
+    assert (r["observer"], r["actor"]) == ("right", "left") and r["static_ik_ok"] is True
+    assert r["policy_steps"] >= 1 and 0.0 <= r["ik_ok"] <= 1.0 and r["stable"]
+    assert r["failure"] in ("", "timeout", "ik") and r["success"] == (r["failure"] == "")
+    if not r["success"]:  # it ran to the policy's time limit
+        p = bc.load_policy(bc.policy_dir(policies, TASK, "static"))
+        assert r["policy_steps"] == p.max_steps and r["timeout"]
+    assert "bc" in (out / "table.md").read_text().lower()
+    assert json.loads((out / "run.json").read_text())["policy"] == os.path.abspath(policies)
+    # a rerun resumes: nothing new
+    assert main(argv) == 0
+    assert (out / "episodes.jsonl").read_text().splitlines() == lines
+    # other policies into the same folder are refused
+    shutil.copytree(policies, root / "policies2")
+    with pytest.raises(ValueError, match="other settings"):
+        main(argv[:4] + [str(root / "policies2")] + argv[5:])
+
+
+def test_static_camera_is_where_the_recordings_put_it(trained):
+    """The static BC episode's camera pose (truth, from the physics) is the recordings' (their sidecars'
+    truth_T_world_cam at the first frame), to the IK's tolerance."""
+    root, _, _ = trained
+    from obact_jax.evaluate.grid import Cell, EpisodeSpec, episode_seed
+    from obact_jax.evaluate.tt import robot_context
+    from obact_jax.evaluate.config import EvalConfig
+
+    cfg = EvalConfig(robots=1)
+    ctx = robot_context(cfg, 0)
+    try:
+        cell = Cell("bc", "static", False, TASK)
+        spec = EpisodeSpec(cell, 0, episode_seed(0, cell, 0))
+        p = bc.load_policy(bc.policy_dir(root / "policies", TASK, "static"))
+        fields, job, _ = bc._prepare(spec, ctx, p, distractors=False, pipeline_config=None, roles_method="location",
+                                     view_cache=None)
+        T = job.renderer.camera_matrix(job.data, f"{job.observer}/wrist")
+        T_want, arm = collect.static_camera()
+        assert arm == job.observer
+        assert np.linalg.norm(T[:3, 3] - T_want[:3, 3]) < 0.02  # believed IK with the robot's calibration error
+    finally:
+        ctx.close()
