@@ -1,6 +1,13 @@
 """Training loop for ACT: AdamW (separate backbone learning rate), global-norm clipping,
 one jitted train step, seeded data order, periodic validation, best-validation checkpoint.
 
+**Data parallel.** :func:`train_act` shards every batch over the local devices along its leading axis
+(a one-axis ``jax.sharding.Mesh`` named ``"data"``, :func:`data_mesh`); parameters, optimiser state and
+the PRNG key are replicated, and the jitted step's gradient mean becomes a cross-device reduction that
+XLA inserts itself.  The batch size must be divisible by the device count; on one device the mesh
+has one entry and nothing is split.  The loop does not read a metric back per step: metrics stay on the device until
+the next evaluation, and at most ``MAX_IN_FLIGHT`` steps are queued ahead of the device.
+
 The optimiser is ``chain(clip_by_global_norm(c), multi_transform({...}))`` with three
 labels from :func:`obact_jax.imitation.act.backbone_labels`: ``head`` (everything
 outside the backbone, AdamW at ``lr``), ``backbone`` (AdamW at ``lr_backbone``) and
@@ -10,11 +17,13 @@ backbone lr 1e-5, weight decay 1e-4, batch 8 (ACT does not clip; LeRobot clips a
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
 import os
-from typing import Any, NamedTuple
+import time
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +33,9 @@ from obact_jax import optim
 from obact_jax.imitation.act import ACTConfig, act_apply, act_init, act_loss, backbone_labels
 from obact_jax.imitation.checkpoint import save_checkpoint
 from obact_jax.imitation.dataset import ChunkDataset
+
+DATA_AXIS = "data"
+MAX_IN_FLIGHT = 2  # train steps dispatched ahead of the device before the loop waits for the oldest
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,17 +111,55 @@ def _init_state_fn(cfg: ACTConfig, tcfg: TrainConfig, fresh: bool):
     return jax.jit(init)
 
 
-def make_train_step(cfg: ACTConfig, tcfg: TrainConfig):
+# --------------------------------------------------------------------------- data parallel
+def data_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh:
+    """A one-axis mesh (axis ``"data"``) over ``devices`` (default: ``jax.local_devices()``)."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices must not be empty")
+    return jax.sharding.Mesh(np.asarray(devices, dtype=object), (DATA_AXIS,))
+
+
+def batch_sharding(mesh: jax.sharding.Mesh) -> jax.sharding.NamedSharding:
+    """Leading (batch) axis split over the mesh's ``"data"`` axis; the other axes whole."""
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(DATA_AXIS))
+
+
+def replicated(mesh: jax.sharding.Mesh) -> jax.sharding.NamedSharding:
+    """Every device holds the whole array (parameters, optimiser state, keys, metrics)."""
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+
+def check_batch_divisible(batch_size: int, mesh: jax.sharding.Mesh) -> None:
+    """Raise ValueError unless ``batch_size`` splits evenly over the mesh's devices."""
+    n = mesh.devices.size
+    if batch_size % n:
+        raise ValueError(f"batch_size must be divisible by the number of devices ({n}: "
+                         f"{[str(d) for d in mesh.devices.flat]}), got {batch_size}")
+
+
+def shard_batch(batch: dict, mesh: jax.sharding.Mesh | None) -> dict:
+    """Host batch {name: (B, ...)} -> device arrays, split along B over ``mesh`` (asynchronous copy)."""
+    if mesh is None:
+        return jax.device_put(batch)
+    return jax.device_put(batch, batch_sharding(mesh))
+
+
+def make_train_step(cfg: ACTConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
     """Returns a jitted ``step(state, batch) -> (state, metrics)``; it compiles once per batch shape.
 
-    The function is cached per (model config, optimiser settings), so repeated
+    batch: {'images' (B, n_cam, H, W, 3), 'proprio' (B, S), 'actions' (B, K, A), 'is_pad' (B, K)
+    [, 'camera_pose' (B, 9)]}; metrics: {'loss', 'l1', 'kl', 'grad_norm'} scalars.
+    With ``mesh``, the step takes the batch split along B over the mesh (:func:`shard_batch`) and the
+    state replicated (``jax.device_put(state, replicated(mesh))``), and returns both replicated.
+    The function is cached per (model config, optimiser settings, mesh), so repeated
     :func:`train_act` calls with the same settings reuse the compiled step.
     """
-    return _train_step(cfg, dataclasses.replace(tcfg, num_steps=1, eval_every=1, batch_size=1, seed=0))
+    return _train_step(cfg, dataclasses.replace(tcfg, num_steps=1, eval_every=1, batch_size=1, seed=0), mesh)
 
 
 @functools.lru_cache(maxsize=8)
-def _train_step(cfg: ACTConfig, tcfg: TrainConfig):
+def _train_step(cfg: ACTConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh | None):
     opt = make_optimizer(tcfg)
 
     def step(state: TrainState, batch: dict):
@@ -120,15 +170,19 @@ def _train_step(cfg: ACTConfig, tcfg: TrainConfig):
         params = optim.apply_updates(state.params, updates)
         return TrainState(params, opt_state, key, state.step + 1), metrics
 
-    return jax.jit(step)
+    if mesh is None:
+        return jax.jit(step)
+    rep, data = replicated(mesh), batch_sharding(mesh)
+    return jax.jit(step, in_shardings=(rep, data), out_shardings=(rep, rep), donate_argnums=0)
 
 
 @functools.lru_cache(maxsize=8)
-def make_eval_step(cfg: ACTConfig):
+def make_eval_step(cfg: ACTConfig, mesh: jax.sharding.Mesh | None = None):
     """Jitted ``(params, batch, weight (B,)) -> sums`` for an exact weighted validation loss.
 
     Uses the posterior mean and no dropout (deterministic).  Returns
-    {'l1_sum', 'count', 'kl_sum', 'n'} so batches of any padding combine exactly.
+    {'l1_sum', 'count', 'kl_sum', 'n'} so batches of any padding combine exactly.  With ``mesh``,
+    batch and weight are split along B as in :func:`make_train_step`, params replicated.
     """
 
     def ev(params, batch, weight):
@@ -140,70 +194,117 @@ def make_eval_step(cfg: ACTConfig):
         return {"l1_sum": jnp.sum(err * valid), "count": jnp.sum(valid) * cfg.action_dim,
                 "kl_sum": jnp.sum(kl * weight), "n": jnp.sum(weight)}
 
-    return jax.jit(ev)
+    if mesh is None:
+        return jax.jit(ev)
+    rep, data = replicated(mesh), batch_sharding(mesh)
+    return jax.jit(ev, in_shardings=(rep, data, data), out_shardings=rep)
 
 
-def evaluate(eval_step, params, cfg: ACTConfig, ds: ChunkDataset, batch_size: int) -> dict:
-    """Loss over every sample of ``ds`` (the last batch is padded with weight-0 repeats)."""
+def evaluate(eval_step, params, cfg: ACTConfig, ds: ChunkDataset, batch_size: int,
+             mesh: jax.sharding.Mesh | None = None) -> dict:
+    """Loss over every sample of ``ds`` (the last batch is padded with weight-0 repeats).
+
+    The per-batch sums stay on the device and are read back once at the end.  Returns
+    {'l1', 'kl', 'loss'} floats.  ``mesh``: the one ``eval_step`` was made for.
+    """
     n = len(ds)
-    tot = {"l1_sum": 0.0, "count": 0.0, "kl_sum": 0.0, "n": 0.0}
+    sums = []
     for i in range(math.ceil(n / batch_size)):
         idx = np.arange(i * batch_size, (i + 1) * batch_size)
         weight = (idx < n).astype(np.float32)
-        out = eval_step(params, ds.get_batch(np.minimum(idx, n - 1)), weight)
-        for k in tot:
-            tot[k] += float(out[k])
+        batch = shard_batch({**ds.get_batch(np.minimum(idx, n - 1)), "weight": weight}, mesh)
+        weight = batch.pop("weight")
+        sums.append(eval_step(params, batch, weight))
+    tot = {k: float(np.sum([np.float64(s[k]) for s in jax.device_get(sums)])) for k in sums[0]}
     l1 = tot["l1_sum"] / max(tot["count"], 1.0)
     kl = tot["kl_sum"] / max(tot["n"], 1.0) if cfg.use_cvae else 0.0
     return {"l1": l1, "kl": kl, "loss": l1 + cfg.kl_weight * kl}
 
 
+class TrainTiming(NamedTuple):
+    """Wall-clock split of a :func:`train_act` run (seconds)."""
+
+    first_step_s: float  # the first train step: trace + compile + one step, waited for
+    train_s: float  # steps 2..N, evaluation and checkpoint writing excluded
+    eval_s: float  # validation passes (their first one compiles the eval step) and checkpoint writes
+    steps_per_s: float  # (N - 1) / train_s; nan when N == 1
+    devices: tuple  # str of each device the batch was split over
+
+
 class TrainResult(NamedTuple):
-    params: Any  # final parameters
-    best_params: Any  # parameters with the lowest validation (or training) loss
+    params: Any  # final parameters (host copies: numpy arrays)
+    best_params: Any  # parameters with the lowest validation (or training) loss (host copies)
     best_loss: float
-    history: list  # [{'step', 'train_loss', 'train_l1', 'train_kl', 'val_loss'?}]
+    history: list  # [{'step', 'train_loss', 'train_l1', 'train_kl'[, 'val_loss', 'val_l1', 'val_kl']}]
+    best_step: int = 0  # the step of best_params (an entry of history)
+    timing: TrainTiming | None = None
 
 
 def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds: ChunkDataset | None = None,
-          out_dir: str | os.PathLike | None = None, params=None, progress: bool = True) -> TrainResult:
+              out_dir: str | os.PathLike | None = None, params=None, progress: bool = True,
+              devices: Sequence[jax.Device] | None = None, checkpoint_extra: dict | None = None) -> TrainResult:
     """Train ACT; every ``eval_every`` steps (and at the end) validate and keep the best.
 
-    With ``out_dir``, ``best.npz`` (+ ``best.json``) is rewritten whenever validation
-    improves and ``last.npz`` is written at the end, each with the training set's
-    normalisation statistics.  Without ``val_ds`` the mean training loss since the last
-    evaluation selects the best.
+    Each batch (``tcfg.batch_size`` samples, divisible by the device count) is split over ``devices``
+    (default: every local device); see the module docstring.  With ``out_dir``, ``best.npz``
+    (+ ``best.json``) is rewritten whenever validation improves and ``last.npz`` is written at the end,
+    each with the training set's normalisation statistics and ``checkpoint_extra`` (JSON-serialisable)
+    in its metadata.  Without ``val_ds`` the mean training loss since the last evaluation selects the
+    best.  Returns a :class:`TrainResult` whose ``timing`` separates compile, train and eval time.
     """
     if train_ds.chunk_size != cfg.chunk_size:
         raise ValueError(f"train_ds.chunk_size {train_ds.chunk_size} != cfg.chunk_size {cfg.chunk_size}")
     from tqdm.auto import tqdm
 
-    state = init_train_state(jax.random.PRNGKey(tcfg.seed), cfg, tcfg, params)
-    step_fn = make_train_step(cfg, tcfg)
-    eval_fn = make_eval_step(cfg) if val_ds is not None else None
+    mesh = data_mesh(devices)
+    check_batch_divisible(tcfg.batch_size, mesh)
+    state = jax.device_put(init_train_state(jax.random.PRNGKey(tcfg.seed), cfg, tcfg, params), replicated(mesh))
+    step_fn = make_train_step(cfg, tcfg, mesh)
+    eval_fn = make_eval_step(cfg, mesh) if val_ds is not None else None
     batches = train_ds.batches(tcfg.batch_size, tcfg.seed)
-    best_loss, best_params, history, window = math.inf, state.params, [], []
+    extra = dict(checkpoint_extra or {})
+    best_loss, best_params, best_step, history, window = math.inf, None, 0, [], []
+    in_flight: collections.deque = collections.deque()
+    first_step_s = train_s = eval_s = 0.0
     bar = tqdm(range(1, tcfg.num_steps + 1), disable=not progress, desc="ACT train", dynamic_ncols=True)
+    t0 = time.perf_counter()
     for it in bar:
-        state, m = step_fn(state, next(batches))
+        state, m = step_fn(state, shard_batch(next(batches), mesh))
         window.append(m)
+        if it == 1:  # the compile, timed apart
+            jax.block_until_ready(m)
+            first_step_s, t0 = time.perf_counter() - t0, time.perf_counter()
+        in_flight.append(m["loss"])
+        if len(in_flight) > MAX_IN_FLIGHT:  # bound the queue; the device still has work queued
+            in_flight.popleft().block_until_ready()
         if it % tcfg.eval_every == 0 or it == tcfg.num_steps:
-            mean = {k: float(np.mean([float(w[k]) for w in window])) for k in ("loss", "l1", "kl")}
-            window = []
+            got = jax.device_get(window)  # the only read-back of the train metrics
+            train_s += time.perf_counter() - t0
+            t_eval = time.perf_counter()
+            mean = {k: float(np.mean([w[k] for w in got])) for k in ("loss", "l1", "kl")}
+            window, in_flight = [], collections.deque()
             rec = {"step": it, "train_loss": mean["loss"], "train_l1": mean["l1"], "train_kl": mean["kl"]}
             score = mean["loss"]
             if eval_fn is not None:
-                v = evaluate(eval_fn, state.params, cfg, val_ds, tcfg.batch_size)
+                v = evaluate(eval_fn, state.params, cfg, val_ds, tcfg.batch_size, mesh)
                 rec.update(val_loss=v["loss"], val_l1=v["l1"], val_kl=v["kl"])
                 score = v["loss"]
             history.append(rec)
-            if score < best_loss:
-                best_loss, best_params = score, state.params
+            if score < best_loss or best_params is None:
+                best_loss, best_step = score, it
+                best_params = jax.device_get(state.params)  # a host copy: the device buffers are donated
                 if out_dir is not None:
                     save_checkpoint(os.path.join(out_dir, "best.npz"), best_params, cfg, train_ds.stats,
-                                    {"step": it, "loss": score, "train_config": dataclasses.asdict(tcfg)})
+                                    {**extra, "step": it, "loss": score, "train_config": dataclasses.asdict(tcfg)})
             bar.set_postfix(loss=f"{rec['train_loss']:.4f}", **({"val": f"{rec['val_loss']:.4f}"} if "val_loss" in rec else {}))
+            eval_s += time.perf_counter() - t_eval
+            t0 = time.perf_counter()
+    final = jax.device_get(state.params)
     if out_dir is not None:
-        save_checkpoint(os.path.join(out_dir, "last.npz"), state.params, cfg, train_ds.stats,
-                        {"step": tcfg.num_steps, "history": history, "train_config": dataclasses.asdict(tcfg)})
-    return TrainResult(state.params, best_params, best_loss, history)
+        save_checkpoint(os.path.join(out_dir, "last.npz"), final, cfg, train_ds.stats,
+                        {**extra, "step": tcfg.num_steps, "history": history,
+                         "train_config": dataclasses.asdict(tcfg)})
+    n_timed = tcfg.num_steps - 1
+    timing = TrainTiming(first_step_s, train_s, eval_s, n_timed / train_s if n_timed and train_s > 0 else math.nan,
+                         tuple(str(d) for d in mesh.devices.flat))
+    return TrainResult(final, best_params, best_loss, history, best_step, timing)
