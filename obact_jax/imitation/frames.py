@@ -19,14 +19,21 @@ Frame modes (``ACTConfig.action_frame``):
 * ``"camera"`` (ours): proprio and actions are eq. (6) camera-frame pose vectors.
 * ``"robot"`` (Table II ablation): proprio and actions are actor-base-frame pose
   vectors and the camera pose ``T_A_C`` (9 numbers) is an extra policy input.
+
+Recorded episodes store the camera-frame vectors and ``camera_pose`` (``T_A_C``); :func:`episode_in_frame`
+turns one into the vectors of a frame mode.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from obact_jax.geometry.se3 import SE3, SO3
+from obact_jax.imitation.dataset import Episode
 
 Array = jax.Array
 
@@ -97,3 +104,45 @@ def decode_actions(frame: str, actions: Array, T_A_C: SE3) -> tuple[SE3, Array]:
     if frame == "robot":
         return T, grip
     raise ValueError(f"frame must be 'camera' or 'robot', got {frame!r}")
+
+
+FRAMES = ("camera", "robot")
+
+
+def episode_in_frame(episode: Episode, frame: str) -> Episode:
+    """A recorded episode (camera-frame vectors, as ``obact collect`` writes) in a frame mode.
+
+    episode: proprio (T, 10) and action (T, 10) eq. (6) camera-frame pose-action vectors, camera_pose
+    (T, 9) = ``pose_to_vector(T_A_C)`` (required for 'robot').
+    'camera': returned unchanged.  'robot': proprio and action become actor-base vectors,
+    ``T_A_EA = T_A_C T_C_EA`` frame by frame (the gripper entry is copied), and camera_pose is kept as
+    the policy's extra input.  Returns an Episode of the same shapes (float32).
+    """
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+    if frame == "camera":
+        return episode
+    if episode.camera_pose is None:
+        raise ValueError("frame 'robot' needs the episode's camera_pose (T, 9), and it has none")
+    for name in ("proprio", "action"):
+        dim = getattr(episode, name).shape[1]
+        if dim != POSE_ACTION_DIM:
+            raise ValueError(f"frame 'robot' converts pose-action vectors of {POSE_ACTION_DIM} numbers; "
+                             f"episode.{name} has {dim}")
+    t = len(episode)
+    rows = max(64, 1 << (t - 1).bit_length())  # pad to a power of two: a few compiles for all episode lengths
+    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], rows - t, axis=0)])
+    proprio, action = _camera_to_base_jit(jnp.asarray(pad(episode.camera_pose)), jnp.asarray(pad(episode.proprio)),
+                                          jnp.asarray(pad(episode.action)))
+    return dataclasses.replace(episode, proprio=np.asarray(proprio)[:t], action=np.asarray(action)[:t])
+
+
+@jax.jit
+def _camera_to_base_jit(camera_pose, *vectors):
+    """camera_pose (N, 9) = T_A_C; each vector (N, 10) camera-frame -> (N, 10) actor-base, T_A_C T_C_EA."""
+    T_A_C = vector_to_pose(camera_pose)
+    out = []
+    for v in vectors:
+        T_C_EA, grip = split_pose_action(v)
+        out.append(pose_action(T_A_C @ T_C_EA, grip))
+    return tuple(out)
