@@ -1,6 +1,7 @@
-"""The ``obact`` command: ``obact demo`` (the active-vision loop on an embedded scene) and ``obact eval``
-(the Table I grid).  The command line is parsed here, and only here: ``obact eval``'s options become one
-frozen ``evaluate.EvalConfig`` (``eval_config``), which is what the library sees."""
+"""The ``obact`` command: ``obact demo`` (the active-vision loop on an embedded scene), ``obact eval``
+(the Table I grid) and ``obact train`` (a BC policy from a demonstration dataset).  The command line is
+parsed here, and only here: ``obact eval``'s options become one frozen ``evaluate.EvalConfig``
+(``eval_config``), which is what the library sees; ``obact train``'s go to ``imitation.bc_train.train_bc``."""
 
 from __future__ import annotations
 
@@ -123,7 +124,56 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="d405",
                    help="wrist-camera noise: 'd405' (default; sim.sensor) or 'off' (exact renders)")
     add_eval_arguments(sub.add_parser("eval", help="run the Table I evaluation grid (trajectory transfer)"))
+    add_train_arguments(sub.add_parser("train", help="train an ACT policy on an obact collect dataset"))
     return p
+
+
+TRAIN_FLAGS = {"data": "--data", "out": "--out", "config_name": "--config", "frame": "--frame", "steps": "--steps",
+               "batch_size": "--batch-size", "seed": "--seed", "val_fraction": "--val-fraction",
+               "backbone_weights": "--backbone-weights"}
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``obact train --data DIR --out CKPT [--config default|small] [--frame camera|robot] [--steps N]
+    [--batch-size B] [--seed S] [--val-fraction F] [--backbone-weights NPZ] [--no-progress]``."""
+    parser.add_argument("--data", required=True, help="dataset directory written by obact collect")
+    parser.add_argument("--out", required=True,
+                        help="checkpoint directory: best.npz, last.npz, train.json, curves.png")
+    # The names are imitation.presets.PRESETS and imitation.frames.FRAMES (not imported here: parsing stays
+    # free of JAX); tests/test_train_cli.py checks that they agree.
+    parser.add_argument("--config", choices=("default", "small"), default="small",
+                        help="'small' (default; small CNN, trains on a CPU in minutes) or 'default' (ACT's: "
+                             "ResNet-18, hidden 512; for a GPU)")
+    parser.add_argument("--frame", choices=("camera", "robot"), default="camera",
+                        help="'camera' (default; eq. 6 camera-frame proprio/actions) or 'robot' (actor-base frame "
+                             "plus the camera pose as input; the Table II ablation)")
+    parser.add_argument("--steps", type=int, default=None, help="train steps (default: the config's)")
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help="batch size, split over every local device (default: the config's, 8)")
+    parser.add_argument("--seed", type=int, default=0, help="train/validation split, initialisation, batch order")
+    parser.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out (default 0.1)")
+    parser.add_argument("--backbone-weights", default=None,
+                        help="torchvision ResNet-18 state dict as .npz, for --config default")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def run_train(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from obact_jax.evaluate.grid import code_version
+    from obact_jax.imitation.bc_train import TrainInputError, train_bc
+
+    try:
+        rec = train_bc(args.data, args.out, config_name=args.config, frame=args.frame, steps=args.steps,
+                       batch_size=args.batch_size, seed=args.seed, val_fraction=args.val_fraction,
+                       progress=not args.no_progress, backbone_weights=args.backbone_weights, code=code_version())
+    except TrainInputError as e:
+        parser.error(f"{TRAIN_FLAGS.get(e.argument, e.argument)}: {e}")
+    last = rec.history[-1]
+    val = f", val L1 {last['val_l1']:.4f}" if "val_l1" in last else ""
+    print(f"trained {rec.config_name} ({rec.frame} frame) for {rec.train_config['num_steps']} steps on "
+          f"{len(rec.train_episodes)} episodes: train L1 {last['train_l1']:.4f}{val}; best step {rec.best_step}; "
+          f"{rec.steps_per_s:.2f} steps/s on {len(rec.devices)} device(s); wrote {args.out}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -153,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(str(e))
         from obact_jax.evaluate.tt import run_eval
         return int(run_eval(config))
+    if args.command == "train":
+        return run_train(parser, args)
     parser.error(f"unknown command {args.command!r}")
     return 2
 
