@@ -34,7 +34,7 @@ def trained(tmp_path_factory):
 def test_load_policy_takes_the_datasets_settings(trained):
     _, policies, rec = trained
     p = bc.load_policy(bc.policy_dir(policies, TASK, "static"))
-    assert (p.width, p.height, p.stride, p.frame, p.task, p.camera) == (32, 24, 10, "camera", TASK, "static")
+    assert (p.width, p.height, p.stride, p.frame, p.task, p.camera_mode) == (32, 24, 10, "camera", TASK, "static")
     mean_s = rec.dataset["frames"] / len(rec.dataset["episodes"]) * 10 / 50.0
     assert p.max_seconds == pytest.approx(bc.TIME_MARGIN * mean_s + bc.TIME_EXTRA_S)
     with pytest.raises(ValueError, match="no best.npz"):

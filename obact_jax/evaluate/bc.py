@@ -62,7 +62,7 @@ def load_policy(ckpt_dir: str | os.PathLike) -> BCPolicy:
     mean_s = float(ds.get("frames", 0)) / n_eps * int(ds["stride"]) / 50.0
     return BCPolicy(params, cfg, stats, int(ds["width"]), int(ds["height"]), int(ds["stride"]), rec.frame,
                     max(TIME_MARGIN * mean_s + TIME_EXTRA_S, TIME_EXTRA_S), task=str(ds["task"]),
-                    camera=str(ds["camera"]))
+                    camera_mode=str(ds["camera"]))
 
 
 def policy_dir(root: str | os.PathLike, task: str, camera: str) -> str:
@@ -146,8 +146,8 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
     mode = cell.camera
     if mode not in CAMERA_MODES:
         raise ValueError(f"camera must be 'static' or 'av', got {mode!r}")
-    if (policy.task, policy.camera) != (cell.task, mode):
-        raise ValueError(f"the policy was trained for {policy.task}/{policy.camera}, the cell is {cell.task}/{mode}")
+    if (policy.task, policy.camera_mode) != (cell.task, mode):
+        raise ValueError(f"the policy was trained for {policy.task}/{policy.camera_mode}, the cell is {cell.task}/{mode}")
     pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
     task = get_task(cell.task)
     base = collect.task_config(mode)
@@ -159,7 +159,7 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
     tools = ctx.tools(ts)
     times["reset"] = time.perf_counter() - t0
     head = dict(camera_mode=mode, protocol=PROTOCOL, robot_seed=ctx.robot, distractors=bool(distractors),
-                planner_world=pipeline_config.planner_world, policy_task=policy.task, policy_camera=policy.camera)
+                planner_world=pipeline_config.planner_world, policy_task=policy.task, policy_camera=policy.camera_mode)
     if mode == "static":
         T_cam, observer = collect.static_camera()
         q_cmd, ok, _, _ = robot.camera_ik(ctx.calib, observer, T_cam[None], seed=0)

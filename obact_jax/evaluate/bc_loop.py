@@ -49,7 +49,7 @@ class BCPolicy:
     """A trained ACT policy and how it was trained to be used.  params / config / stats: the checkpoint
     (``imitation.checkpoint``); width, height: its images (the wrist camera at that size); stride: control
     steps per policy step; frame: "camera" (eq. 6) or "robot" (Table II's ablation); max_seconds: the time
-    limit of an episode; task / camera: what it was trained for (its dataset's; "" when unknown)."""
+    limit of an episode; task / camera_mode: what it was trained for (its dataset's; "" when unknown)."""
 
     params: dict
     config: ACTConfig
@@ -60,7 +60,7 @@ class BCPolicy:
     frame: str = "camera"
     max_seconds: float = 20.0
     task: str = ""
-    camera: str = ""
+    camera_mode: str = ""
 
     def __post_init__(self):
         if self.frame not in ("camera", "robot"):
@@ -79,8 +79,8 @@ class BCPolicy:
             raise ValueError(f"max_seconds must be > 0, got {self.max_seconds}")
 
     @property
-    def camera(self) -> Camera:
-        """The wrist camera at the policy's image size."""
+    def wrist_camera(self) -> Camera:
+        """The wrist camera's intrinsics at the policy's image size."""
         return aloha.wrist_camera(self.width, self.height)
 
     @property
@@ -156,7 +156,7 @@ def run_policy(jobs: list[PolicyJob], policy: BCPolicy, *, max_steps: int | None
     if steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
     t_start = time.perf_counter()
-    b, stride, cam = len(jobs), policy.stride, policy.camera
+    b, stride, cam = len(jobs), policy.stride, policy.wrist_camera
     sc = [j.ts.scene for j in jobs]
     off = np.stack([np.asarray(j.calib.encoder_offset[j.actor], np.float64) for j in jobs])
     T_A_C = np.stack([policy_io.camera_in_actor_base(j.calib, j.observer, j.actor,
