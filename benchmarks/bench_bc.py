@@ -14,6 +14,13 @@ Sections (``--sections``, a comma list; each is one function ``section_<name>(be
                          sharded ``device_put``, step, no wait in between; timed per LOOP steps, reported
                          per step, so host batching overlaps the device
           steps_per_s = 1 / median per-step time.  Ratio: train_loop / train_step per step.
+  rollout the closed loop (``evaluate.bc_loop.run_policy``) on Pick Mug scenes with a policy of the preset
+          (random weights: the cost, not the content) at batch 1 / 8 / 32 (``--rollout-batches``):
+            policy_call  one batched policy call (``BCPolicy.chunks``), waited for: the policy's latency
+            rollout      ``--rollout-steps`` policy steps of the whole batch: render, proprio, policy,
+                         ensembling, IK, physics (``stride`` control steps each), per policy step
+          env_steps_per_s = batch x stride / median per-step time (50 Hz control steps of all episodes).
+          Ratio: rollout / policy_call per batch (the share the policy is of the loop).
 
 Defaults: the small preset on CPU; small and default on a GPU at 96x128 (the contract's policy image),
 240x320 (bench_act's reference size) and 480x640.  Which device ran each row is in ``machine``.
@@ -24,6 +31,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -98,30 +106,92 @@ def section_train(bench: Bench, args) -> None:
                 bench.skip(f"train[{name} {hw}]", f"{type(e).__name__}: {e}"[:500], **common)
 
 
-SECTIONS = {"train": section_train}
+def section_rollout(bench: Bench, args) -> None:
+    import jax.numpy as jnp
+
+    from obact_jax.evaluate.bc_loop import BCPolicy, PolicyJob, run_policy
+    from obact_jax.imitation.act import act_init
+    from obact_jax.imitation.dataset import NormStats
+    from obact_jax.sim.render import SceneRenderer
+    from obact_jax.sim.tasks import TaskConfig, get_task
+    from obact_jax.evaluate.tt_context import run_calibration
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    task = get_task("pick_mug")
+    ts = task.build(TaskConfig())
+    renderer = SceneRenderer(ts.scene)
+    calib = run_calibration(0, robot=1)
+    stride = int(round(50.0 / POLICY_HZ))
+    for name in args.presets:
+        for hw in args.images:
+            h, w = (int(v) for v in hw.split("x"))
+            cfg = presets.act_preset(name, (h, w), POLICY_HZ)
+            stats = NormStats(jnp.zeros(10), jnp.full(10, 0.05), jnp.zeros(10), jnp.full(10, 0.02))
+            policy = BCPolicy(act_init(jax.random.PRNGKey(0), cfg), cfg, stats, w, h, stride, "camera", 60.0)
+            for b in args.rollout_batches:
+                common = dict(preset=name, image=hw, batch=b, stride=stride)
+                try:
+                    imgs = np.zeros((b, h, w, 3), np.uint8)
+                    prop = np.zeros((b, 10), np.float32)
+                    call = time_fn(lambda: np.asarray(policy.chunks(imgs, prop, None)), repeats=args.repeats,
+                                   warmup=2)
+                    bench.add("policy_call", call, **common, calls_per_s=round(1.0 / call.median_s, 2))
+
+                    def episodes():
+                        out = []
+                        for i in range(b):
+                            st = task.randomise(100 + i, ts.config)
+                            out.append(PolicyJob(task, ts, task.reset(ts, st), renderer, calib, st.actor, st.observer))
+                        return out
+
+                    times, first = [], None
+                    for rep in range(3):
+                        jobs = episodes()  # fresh physics: each repeat runs the same steps
+                        t0 = time.perf_counter()
+                        run_policy(jobs, policy, max_steps=args.rollout_steps)
+                        dt = (time.perf_counter() - t0) / args.rollout_steps
+                        if rep == 0:
+                            first = dt * args.rollout_steps
+                        else:
+                            times.append(dt)
+                    r = Timing(first, float(np.median(times)), min(times), max(times), len(times), times)
+                    bench.add("rollout", r, **common, env_steps_per_s=round(b * stride / r.median_s, 1),
+                              policy_steps_per_s=round(b / r.median_s, 2))
+                    bench.ratio("rollout", "policy_call", label="loop step / policy call", preset=name, image=hw,
+                                batch=b)
+                except Exception as e:  # keep the other batches' numbers
+                    bench.skip(f"rollout[{name} {hw} b{b}]", f"{type(e).__name__}: {e}"[:500], **common)
+    renderer.close()
+
+
+SECTIONS = {"train": section_train, "rollout": section_rollout}
 
 
 def main() -> None:
     gpu = jax.default_backend() != "cpu"
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sections", default="train", help=f"comma list of {', '.join(SECTIONS)}")
+    ap.add_argument("--sections", default="train,rollout", help=f"comma list of {', '.join(SECTIONS)}")
     ap.add_argument("--presets", default="small,default" if gpu else "small",
                     help=f"comma list of {', '.join(presets.PRESETS)}")
     ap.add_argument("--images", default="96x128,240x320,480x640" if gpu else "96x128", help="comma list of HxW")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=30 if gpu else 10)
     ap.add_argument("--loop", type=int, default=10, help="steps per timed call of the train_loop row")
+    ap.add_argument("--rollout-batches", default="1,8,32", help="comma list of closed-loop batch sizes")
+    ap.add_argument("--rollout-steps", type=int, default=10, help="policy steps per timed rollout")
     ap.add_argument("--out-dir", default=None)
     args = ap.parse_args()
     args.sections = [s for s in args.sections.split(",") if s]
     args.presets = [p for p in args.presets.split(",") if p]
     args.images = [s for s in args.images.split(",") if s]
+    args.rollout_batches = [int(b) for b in args.rollout_batches.split(",") if b]
     bad = [s for s in args.sections if s not in SECTIONS] + [p for p in args.presets if p not in presets.PRESETS]
     if bad or args.batch < 1 or args.repeats < 1 or args.loop < 1:
         raise SystemExit(f"unknown section/preset {bad} or --batch/--repeats/--loop < 1")
     bench = Bench("bc_gpu" if gpu else "bc", out_dir=args.out_dir,
                   config={"sections": args.sections, "presets": args.presets, "images": args.images,
                           "batch": args.batch, "repeats": args.repeats, "loop": args.loop, "policy_hz": POLICY_HZ,
+                          "rollout_batches": args.rollout_batches, "rollout_steps": args.rollout_steps,
                           "cores": len(os.sched_getaffinity(0))})
     for s in args.sections:
         SECTIONS[s](bench, args)

@@ -38,7 +38,9 @@ from obact_jax.imitation.dataset import NormStats
 from obact_jax.sim import aloha, control, noise
 from obact_jax.sim.render import SceneRenderer
 from obact_jax.sim.tasks import Task, TaskScene
-from obact_jax.sim.tasks.base import solve_dense
+from obact_jax.geometry.se3 import SE3
+from obact_jax.sim import ik, kinematics
+from obact_jax.sim.tasks.base import IK_DENSE
 
 WELD_RELEASE = 0.1  # normalised opening past the welded tool's grip at which the fingers let go
 ENSEMBLE_K = 0.01  # ACT's temporal-ensembling weight exp(-k i)
@@ -141,6 +143,15 @@ def _ensemble_fn(k: float):
     return jax.jit(jax.vmap(lambda s, c: temporal_ensemble(s, c, k)))
 
 
+def _ik(T_base_ee: np.ndarray, q_init: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The execution's dense IK (``IK_DENSE``: one seed, warm-started) for (B, 4, 4) targets in the actor's
+    base: (q (B, 6) readings, ok (B,)).  Called directly rather than through ``solve_dense``, whose fixed
+    256-row chunks would be mostly padding here."""
+    params = kinematics.ArmParams(SE3.identity(), kinematics.T_ee_cam())
+    r = ik.solve_ik(jax.random.PRNGKey(0), host.to_se3(T_base_ee), params, q_init=q_init, config=IK_DENSE)
+    return np.asarray(r.q, np.float64), np.asarray(r.feasible)
+
+
 def _stable(data: mujoco.MjData) -> bool:
     return int(data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number) == 0 and bool(np.isfinite(data.qpos).all())
 
@@ -178,7 +189,8 @@ def run_policy(jobs: list[PolicyJob], policy: BCPolicy, *, max_steps: int | None
     ran = np.zeros(b, int)
     ik_hits = np.zeros(b, int)
     images = np.zeros((b, policy.height, policy.width, 3), np.uint8)
-    proprio = np.zeros((b, 10), np.float32)
+    q_read = q_cmd.copy()
+    opening = np.zeros(b)
     for _ in range(steps):
         live = np.nonzero(~done)[0]
         if live.size == 0:
@@ -186,14 +198,16 @@ def run_policy(jobs: list[PolicyJob], policy: BCPolicy, *, max_steps: int | None
         for i in live:
             j, s = jobs[i], sc[i]
             images[i] = policy_io.policy_image(j.renderer, j.ts, j.data, j.observer, cam)
-            q_read = j.data.qpos[s.arm_qpos_adr[j.actor]] + off[i]
-            proprio[i] = policy_io.proprio_vector(q_read, policy_io.finger_opening(s, j.data, j.actor), T_A_C[i])
+            q_read[i] = j.data.qpos[s.arm_qpos_adr[j.actor]] + off[i]
+            opening[i] = policy_io.finger_opening(s, j.data, j.actor)
+        # the whole batch in one FK call (finished rows keep their last values: one shape)
+        proprio = policy_io.proprio_vector(q_read, opening, T_A_C).astype(np.float32)
         prop_in = proprio if policy.frame == "camera" else policy_io.to_robot_frame(proprio, T_A_C)
         chunk = policy.chunks(images, prop_in, cam_vec)
         action, ens = ensemble(ens, chunk)
         action = np.asarray(action, np.float64)
         T_target, g_new = policy_io.action_target(action, T_A_C, policy.frame)
-        q_new, ok = solve_dense(T_target, q_cmd)
+        q_new, ok = _ik(T_target, q_cmd)
         for i in live:
             j, s = jobs[i], sc[i]
             ran[i] += 1

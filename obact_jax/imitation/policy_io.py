@@ -15,6 +15,7 @@ rotation columns, gripper).  Host-side numpy: poses (..., 4, 4) float64, vectors
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -57,16 +58,20 @@ def vector_pose(v: np.ndarray) -> np.ndarray:
     return T
 
 
+# one compiled program per batch shape: the eager FK dispatches ~30 small ops a call
+_fk_ee_base = jax.jit(kinematics.fk_ee_base)
+
+
 def ee_in_camera(q_read: np.ndarray, T_A_C: np.ndarray) -> np.ndarray:
     """The actor's end-effector in the camera frame, T_C_EA (..., 4, 4), from encoder readings (..., 6)."""
-    T_A_EA = host.to_matrix(kinematics.fk_ee_base(jnp.asarray(q_read, jnp.float32)))
+    T_A_EA = host.to_matrix(_fk_ee_base(jnp.asarray(q_read, jnp.float32)))
     return host.inv(np.asarray(T_A_C, np.float64)) @ T_A_EA
 
 
 def proprio_vector(q_read: np.ndarray, opening, T_A_C: np.ndarray) -> np.ndarray:
-    """(10,): the actor's end-effector (encoder readings q_read (6,), nominal kinematics) in the camera
-    frame, then its finger opening (normalised)."""
-    return np.append(pose_vector(ee_in_camera(q_read, T_A_C)), float(opening))
+    """(..., 10): the actor's end-effector (encoder readings q_read (..., 6), nominal kinematics) in the
+    camera frame T_A_C (..., 4, 4), then its finger opening (...) (normalised)."""
+    return np.concatenate([pose_vector(ee_in_camera(q_read, T_A_C)), np.asarray(opening, np.float64)[..., None]], -1)
 
 
 def action_vector(T_A_EA: np.ndarray, opening, T_A_C: np.ndarray) -> np.ndarray:
