@@ -1,7 +1,8 @@
 """The ``obact`` command: ``obact demo`` (the active-vision loop on an embedded scene), ``obact eval``
-(the Table I grid) and ``obact train`` (a BC policy from a demonstration dataset).  The command line is
-parsed here, and only here: ``obact eval``'s options become one frozen ``evaluate.EvalConfig``
-(``eval_config``), which is what the library sees; ``obact train``'s go to ``imitation.bc_train.train_bc``."""
+(the Table I grid, TT or BC), ``obact collect`` (BC demonstration datasets) and ``obact train`` (a BC policy
+from a dataset).  The command line is parsed here, and only here: ``obact eval``'s options become one frozen
+``evaluate.EvalConfig`` (``eval_config``), which is what the library sees; ``obact collect``'s an
+``imitation.collect.CollectConfig``; ``obact train``'s go to ``imitation.bc_train.train_bc``."""
 
 from __future__ import annotations
 
