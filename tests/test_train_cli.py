@@ -225,7 +225,7 @@ def test_bad_inputs_name_the_argument(tmp_path, capsys, case, flag, text):
 
 # --------------------------------------------------------------------------- data parallel
 _TWO_DEVICE_SCRIPT = textwrap.dedent("""
-    import dataclasses, json
+    import concurrent.futures, dataclasses, json
     import jax, numpy as np
     from obact_jax.imitation import act as A, dataset as D, train as T
     assert len(jax.devices()) == 2, jax.devices()
@@ -235,11 +235,17 @@ _TWO_DEVICE_SCRIPT = textwrap.dedent("""
     tcfg = T.TrainConfig(lr=1e-3, lr_backbone=1e-3, batch_size=8, num_steps=3, eval_every=3, seed=0)
     ds = D.ChunkDataset(D.moving_square_episodes(4, 12, seed=0), cfg.chunk_size)
     init = jax.device_get(T.init_train_state(jax.random.PRNGKey(0), cfg, tcfg).params)
-    out = {}
+    runs = {}
     for name, devs in (("one", jax.devices()[:1]), ("two", jax.devices())):
         mesh = T.data_mesh(devs)
         state = jax.device_put(T.init_train_state(jax.random.PRNGKey(0), cfg, tcfg), T.replicated(mesh))
-        step = T.make_train_step(cfg, tcfg, mesh)
+        batch = T.shard_batch(next(ds.batches(tcfg.batch_size, seed=0)), mesh)
+        runs[name] = (mesh, state, T.make_train_step(cfg, tcfg, mesh).lower(state, batch))
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:  # XLA compiles the two programs side by side
+        compiled = dict(zip(runs, pool.map(lambda r: r[2].compile(), runs.values())))
+    out = {}
+    for name, (mesh, state, _) in runs.items():
+        devs, step = list(mesh.devices.flat), compiled[name]
         it, metrics = ds.batches(tcfg.batch_size, seed=0), []
         for _ in range(3):
             batch = T.shard_batch(next(it), mesh)

@@ -5,8 +5,9 @@ one jitted train step, seeded data order, periodic validation, best-validation c
 (a one-axis ``jax.sharding.Mesh`` named ``"data"``, :func:`data_mesh`); parameters, optimiser state and
 the PRNG key are replicated, and the jitted step's gradient mean becomes a cross-device reduction that
 XLA inserts itself.  The batch size must be divisible by the device count; on one device the mesh
-has one entry and nothing is split.  The loop does not read a metric back per step: metrics stay on the device until
-the next evaluation, and at most ``MAX_IN_FLIGHT`` steps are queued ahead of the device.
+has one entry and nothing is split.  The loop does not read a metric back per step: metrics stay on the
+device until the next evaluation, and at most ``MAX_IN_FLIGHT`` steps are queued ahead of the device.
+The evaluation step compiles in a thread beside the first train step.
 
 The optimiser is ``chain(clip_by_global_norm(c), multi_transform({...}))`` with three
 labels from :func:`obact_jax.imitation.act.backbone_labels`: ``head`` (everything
@@ -18,6 +19,7 @@ backbone lr 1e-5, weight decay 1e-4, batch 8 (ACT does not clip; LeRobot clips a
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import dataclasses
 import functools
 import math
@@ -226,7 +228,7 @@ class TrainTiming(NamedTuple):
 
     first_step_s: float  # the first train step: trace + compile + one step, waited for
     train_s: float  # steps 2..N, evaluation and checkpoint writing excluded
-    eval_s: float  # validation passes (their first one compiles the eval step) and checkpoint writes
+    eval_s: float  # validation passes and checkpoint writes (the eval step compiles beside the first train step)
     steps_per_s: float  # (N - 1) / train_s; nan when N == 1
     devices: tuple  # str of each device the batch was split over
 
@@ -260,7 +262,17 @@ def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds:
     check_batch_divisible(tcfg.batch_size, mesh)
     state = jax.device_put(init_train_state(jax.random.PRNGKey(tcfg.seed), cfg, tcfg, params), replicated(mesh))
     step_fn = make_train_step(cfg, tcfg, mesh)
-    eval_fn = make_eval_step(cfg, mesh) if val_ds is not None else None
+    eval_fn = None
+    if val_ds is not None:  # compile the eval step in a thread while the first train step compiles
+        example = shard_batch({**val_ds.get_batch(np.zeros(tcfg.batch_size, int)),
+                               "weight": np.ones(tcfg.batch_size, np.float32)}, mesh)
+        weight = example.pop("weight")
+        abstract = lambda t: jax.tree_util.tree_map(  # noqa: E731  shapes only: the step donates the state
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), t)
+        lowered = make_eval_step(cfg, mesh).lower(abstract(state.params), abstract(example), abstract(weight))
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-compile")
+        eval_compiling = pool.submit(lowered.compile)
+        pool.shutdown(wait=False)
     batches = train_ds.batches(tcfg.batch_size, tcfg.seed)
     extra = dict(checkpoint_extra or {})
     best_loss, best_params, best_step, history, window = math.inf, None, 0, [], []
@@ -285,7 +297,9 @@ def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds:
             window, in_flight = [], collections.deque()
             rec = {"step": it, "train_loss": mean["loss"], "train_l1": mean["l1"], "train_kl": mean["kl"]}
             score = mean["loss"]
-            if eval_fn is not None:
+            if val_ds is not None:
+                if eval_fn is None:
+                    eval_fn = eval_compiling.result()
                 v = evaluate(eval_fn, state.params, cfg, val_ds, tcfg.batch_size, mesh)
                 rec.update(val_loss=v["loss"], val_l1=v["l1"], val_kl=v["kl"])
                 score = v["loss"]
