@@ -91,3 +91,51 @@ def test_static_camera_is_where_the_recordings_put_it(trained):
         assert np.linalg.norm(T[:3, 3] - T_want[:3, 3]) < 0.02  # believed IK with the robot's calibration error
     finally:
         ctx.close()
+
+
+class _Replay:
+    """Stands in for a policy: each episode's recorded action chunk from the current step."""
+
+    def __init__(self, episodes, chunk):
+        self.episodes, self.chunk, self.t = episodes, chunk, 0
+
+    def __call__(self, images, proprio, camera_pose):
+        idx = np.arange(self.t, self.t + self.chunk)
+        self.t += 1
+        return np.stack([e.action[np.minimum(idx, len(e.action) - 1)] for e in self.episodes]).astype(np.float32)
+
+
+def test_recorded_actions_fed_back_through_the_closed_loop_succeed(trained):
+    """The closed loop's frames, timing and IK against the recordings': each demo's own actions, given to
+    ``run_policy`` in the demo's scene on the demo's robot with the static camera, do the task again."""
+    import dataclasses
+
+    from obact_jax import robot
+    from obact_jax.evaluate.bc_loop import PolicyJob, run_policy
+    from obact_jax.evaluate.tt_context import run_calibration
+    from obact_jax.sim.render import SceneRenderer
+    from obact_jax.sim.tasks import get_task
+
+    root, policies, _ = trained
+    info, episodes = collect.load_dataset(root / "data")
+    task = get_task(TASK)
+    ts = task.build(collect.task_config("static"))
+    renderer = SceneRenderer(ts.scene)
+    try:
+        jobs = []
+        for i in info.episodes:
+            side = json.loads((root / "data" / f"episode_{i:04d}.json").read_text())
+            calib = run_calibration(info.seed, robot=side["robot_seed"])
+            state = task.randomise(side["seed"], ts.config)
+            d = task.reset(ts, state)
+            q, ok, _, _ = robot.camera_ik(calib, state.observer, np.asarray(side["view"])[None], seed=0)
+            task.place_arm(ts, d, state.observer, robot.true_joints(calib, state.observer, q[0]))
+            jobs.append(PolicyJob(task, ts, d, renderer, calib, state.actor, state.observer))
+        policy = bc.load_policy(bc.policy_dir(policies, TASK, "static"))
+        replay = dataclasses.replace(policy)
+        object.__setattr__(replay, "chunks", _Replay(episodes, policy.config.chunk_size))
+        res = run_policy(jobs, replay)
+        assert [r.success for r in res] == [True] * len(jobs), [r.to_json() for r in res]
+        assert all(r.ik_ok > 0.95 and r.steps < policy.max_steps for r in res)
+    finally:
+        renderer.close()
