@@ -8,7 +8,7 @@ world of the later moves) and the physics state after stage 3 (``mujoco.mj_getSt
 starts from a cached view continues from the very physics the loop left: the same test image, the same
 arm poses, the same object.
 
-The key (``ViewKey``) is everything the stages read: task, occlusion, distractors, episode seed, camera mode,
+The key (``ViewKey``) is everything the stages read: task, the scene's TaskConfig, episode seed, camera mode,
 protocol, roles method, the robot (a digest of its calibration and sensor noise), the pipeline config and
 the demonstration (a digest of its image, depth, mask and reported pose).  A changed key is a miss and is
 recomputed; an entry that exists but cannot be read, or whose stored key differs from the asked one, is an
@@ -75,6 +75,7 @@ class ViewKey:
     task: str
     occlusion: bool
     distractors: bool
+    scene: str  # the repr of the scene's TaskConfig (occlusion and distractors are in it too)
     seed: int
     camera_mode: str
     protocol: str

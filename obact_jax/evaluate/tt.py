@@ -304,7 +304,7 @@ def view_key(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mode:
     """The view cache's key of an episode's stages 1-3 (``plan_cache.ViewKey``)."""
     cfg = scene.ts.config
     return ViewKey(task=scene.task.name, occlusion=bool(cfg.occluders), distractors=bool(cfg.distractors),
-                   seed=int(scene.seed), camera_mode=camera_mode, protocol=PROTOCOL, roles_method=roles_method,
+                   scene=repr(cfg), seed=int(scene.seed), camera_mode=camera_mode, protocol=PROTOCOL, roles_method=roles_method,
                    robot=robot_digest(context.calib, context.sensor), pipeline=repr(pipeline_config),
                    demo=observation_digest(demo.obs))
 
