@@ -33,7 +33,7 @@ from obact_jax.evaluate.plan_cache import ViewCache
 from obact_jax.evaluate.tt import EpisodeScene, scene_view
 from obact_jax.evaluate.tt_context import TTContext
 from obact_jax.evaluate.tt_record import RolesStage, ViewStage
-from obact_jax.sim.tasks import TaskConfig, get_task
+from obact_jax.sim.tasks import get_task
 
 CAMERA_MODES = ("static", "av")
 POLICY_FILE = "best.npz"

@@ -469,7 +469,7 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
     if demo.task != task.name:
         raise ValueError(f"demo is of task {demo.task!r}, the episode's task is {task.name!r}")
     matcher = SiftMatcher() if matcher is None else matcher
-    from obact_jax.active.pipeline import PipelineConfig, planner
+    from obact_jax.active.pipeline import PipelineConfig
     pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
     ts = task.build(TaskConfig(occluders=occ, distractors=bool(distractors)))
     t0 = time.perf_counter()
