@@ -83,7 +83,7 @@ def test_static_camera_is_where_the_recordings_put_it(trained):
         cell = Cell("bc", "static", False, TASK)
         spec = EpisodeSpec(cell, 0, episode_seed(0, cell, 0))
         p = bc.load_policy(bc.policy_dir(root / "policies", TASK, "static"))
-        fields, job, _ = bc._prepare(spec, ctx, p, distractors=False, pipeline_config=None, roles_method="location",
+        fields, job = bc._prepare(spec, ctx, p, distractors=False, pipeline_config=None, roles_method="location",
                                      view_cache=None)
         T = job.renderer.camera_matrix(job.data, f"{job.observer}/wrist")
         T_want, arm = collect.static_camera()

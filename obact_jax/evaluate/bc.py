@@ -33,6 +33,7 @@ from obact_jax.evaluate.plan_cache import ViewCache
 from obact_jax.evaluate.tt import EpisodeScene, scene_view
 from obact_jax.evaluate.tt_context import TTContext
 from obact_jax.evaluate.tt_record import RolesStage, ViewStage
+from obact_jax.sim import aloha
 from obact_jax.sim.tasks import get_task
 
 CAMERA_MODES = ("static", "av")
@@ -59,7 +60,7 @@ def load_policy(ckpt_dir: str | os.PathLike) -> BCPolicy:
     rec = read_train_record(ckpt_dir)
     ds = rec.dataset
     n_eps = max(len(ds.get("episodes", ())), 1)
-    mean_s = float(ds.get("frames", 0)) / n_eps * int(ds["stride"]) / 50.0
+    mean_s = float(ds.get("frames", 0)) / n_eps * int(ds["stride"]) / aloha.CONTROL_HZ
     return BCPolicy(params, cfg, stats, int(ds["width"]), int(ds["height"]), int(ds["stride"]), rec.frame,
                     max(TIME_MARGIN * mean_s + TIME_EXTRA_S, TIME_EXTRA_S), task=str(ds["task"]),
                     camera_mode=str(ds["camera"]))
@@ -135,13 +136,12 @@ def _other(arm: str) -> str:
 
 
 def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipeline_config, roles_method: str,
-             view_cache: ViewCache | None, matcher=None) -> tuple[dict, PolicyJob | None, float]:
+             view_cache: ViewCache | None, matcher=None) -> tuple[dict, PolicyJob | None]:
     """The episode up to the closed loop: (the record's fields so far, the job or None when no view was
-    reached, the start time)."""
+    reached)."""
     from obact_jax.active.pipeline import PipelineConfig
     from obact_jax.imitation import collect
 
-    t_all = time.perf_counter()
     cell = spec.cell
     mode = cell.camera
     if mode not in CAMERA_MODES:
@@ -166,7 +166,7 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
         # a fixed camera, set up before the episode as the recordings set it up (no motion to plan)
         task.place_arm(ts, data, observer, robot.true_joints(ctx.calib, observer, q_cmd[0]))
         fields = dict(head, actor=_other(observer), observer=observer, static_ik_ok=bool(ok[0]), times=times)
-        return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, _other(observer), observer), t_all
+        return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, _other(observer), observer)
     demo = ctx.demo(task)
     scene = EpisodeScene(task, ts, tools, state, data, int(spec.seed))
     view = scene_view(ctx, scene, demo, "av", roles_method=roles_method, matcher=matcher,
@@ -177,8 +177,8 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
     fields = dict(head, actor=actor, observer=observer, roles=roles, view=view.view, view_cached=view.cached,
                   times=times)
     if view.view is None or not view.view.test_view_ok:
-        return fields, None, t_all
-    return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, actor, observer), t_all
+        return fields, None
+    return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, actor, observer)
 
 
 def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipeline_config=None,
@@ -193,20 +193,23 @@ def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipelin
     dis = [bool(distractors)] * len(specs) if isinstance(distractors, (bool, np.bool_)) else [bool(d) for d in distractors]
     if len(ctxs) != len(specs) or len(dis) != len(specs):
         raise ValueError(f"contexts and distractors: one per spec ({len(specs)})")
-    prepared = [_prepare(s, c, policy, distractors=d, pipeline_config=pipeline_config, roles_method=roles_method,
-                         view_cache=view_cache, matcher=matcher) for s, c, d in zip(specs, ctxs, dis)]
-    todo = [i for i, (_, job, _) in enumerate(prepared) if job is not None]
+    prepared, prep_s = [], []
+    for s, c, d in zip(specs, ctxs, dis):
+        t0 = time.perf_counter()
+        prepared.append(_prepare(s, c, policy, distractors=d, pipeline_config=pipeline_config,
+                                 roles_method=roles_method, view_cache=view_cache, matcher=matcher))
+        prep_s.append(time.perf_counter() - t0)
+    todo = [i for i, (_, job) in enumerate(prepared) if job is not None]
     t0 = time.perf_counter()
     stages = run_policy([prepared[i][1] for i in todo], policy, max_steps=max_steps)
     share = (time.perf_counter() - t0) / max(len(todo), 1)
     out = []
-    for i, (fields, job, t_all) in enumerate(prepared):
+    for i, (fields, job) in enumerate(prepared):
         fields = dict(fields)
-        if i in todo:
+        if job is not None:
             fields["policy"] = stages[todo.index(i)]
             fields["times"] = {**fields["times"], "policy": share}
-        out.append(BCRecord(**fields, total_s=time.perf_counter() - t_all if job is None
-                            else (t0 - t_all) / len(specs) + share))
+        out.append(BCRecord(**fields, total_s=prep_s[i] + (share if job is not None else 0.0)))
     return out
 
 

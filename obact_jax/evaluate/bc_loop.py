@@ -12,7 +12,9 @@ Every ``stride`` control steps (the dataset's policy rate), for a batch of episo
    still), IK (believed kinematics, warm-started at the last command, one batched call) gives joint
    readings, and the command moves linearly there over the next ``stride`` control steps (a commanded
    reading puts the joint at reading - encoder offset, as ``Task.execute``);
-4. the physics of each episode advances; the task's predicate (truth) scores it and stops it on success.
+4. the physics of each episode advances; the task's predicate (truth) scores it and ends it on success
+   (scoring only: an episode counts once the task is done at some policy step, as ACT's simulated
+   evaluations score it; nothing the policy or the controller computes reads it).
 
 The welded tool of Hammer Nail / Insert Coin stays in the gripper until the commanded opening passes
 ``task.weld_gripper + WELD_RELEASE``: the fingers letting go, the one rule a physical grasp of a welded
@@ -73,10 +75,8 @@ class BCPolicy:
         if (self.config.action_frame == "robot") != (self.frame == "robot"):
             raise ValueError(f"frame {self.frame!r} does not match the policy's action_frame "
                              f"{self.config.action_frame!r}")
-        for name in ("stride",):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if isinstance(self.stride, bool) or not isinstance(self.stride, int) or self.stride < 1:
+            raise ValueError(f"stride must be an int >= 1, got {self.stride!r}")
         if not self.max_seconds > 0:
             raise ValueError(f"max_seconds must be > 0, got {self.max_seconds}")
 

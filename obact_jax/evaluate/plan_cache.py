@@ -73,9 +73,7 @@ class ViewKey:
     image the roles and the plan match against."""
 
     task: str
-    occlusion: bool
-    distractors: bool
-    scene: str  # the repr of the scene's TaskConfig (occlusion and distractors are in it too)
+    scene: str  # the repr of the scene's TaskConfig (occluders, distractors, ranges, actor rule)
     seed: int
     camera_mode: str
     protocol: str

@@ -302,9 +302,7 @@ class SceneView:
 def view_key(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mode: str, roles_method: str,
              pipeline_config) -> ViewKey:
     """The view cache's key of an episode's stages 1-3 (``plan_cache.ViewKey``)."""
-    cfg = scene.ts.config
-    return ViewKey(task=scene.task.name, occlusion=bool(cfg.occluders), distractors=bool(cfg.distractors),
-                   scene=repr(cfg), seed=int(scene.seed), camera_mode=camera_mode, protocol=PROTOCOL, roles_method=roles_method,
+    return ViewKey(task=scene.task.name, scene=repr(scene.ts.config), seed=int(scene.seed), camera_mode=camera_mode, protocol=PROTOCOL, roles_method=roles_method,
                    robot=robot_digest(context.calib, context.sensor), pipeline=repr(pipeline_config),
                    demo=observation_digest(demo.obs))
 

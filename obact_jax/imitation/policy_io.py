@@ -26,13 +26,15 @@ from obact_jax.imitation.transfer import camera_in_actor_base as _camera_in_acto
 from obact_jax.sim import aloha, kinematics, noise
 
 STATE_DIM = ACTION_DIM = frames.POSE_ACTION_DIM
+# one compiled program per batch shape: the eager FK dispatches ~30 small ops a call
+_fk_ee_base = jax.jit(kinematics.fk_ee_base)
 
 
 def camera_in_actor_base(calib: noise.Calibration, observer: str, actor: str, q_observer_true: np.ndarray) -> np.ndarray:
     """T_A_C (4, 4): the observer's wrist camera in the actor's base as the robot believes it, for the
     observer's true joints q_observer_true (6,) (read through its encoders)."""
     q_read = noise.measured_joints(calib, observer, jnp.asarray(q_observer_true, jnp.float32))
-    T_O_EO = kinematics.fk_ee_base(q_read)
+    T_O_EO = _fk_ee_base(q_read)
     b = calib.believed
     T_O_A = b[observer].T_world_base.inverse() @ b[actor].T_world_base
     return host.to_matrix(_camera_in_actor_base(T_O_EO, b[observer].T_ee_cam, T_O_A))
@@ -56,10 +58,6 @@ def vector_pose(v: np.ndarray) -> np.ndarray:
     T[..., :3, 3] = v[..., :3]
     T[..., 3, 3] = 1.0
     return T
-
-
-# one compiled program per batch shape: the eager FK dispatches ~30 small ops a call
-_fk_ee_base = jax.jit(kinematics.fk_ee_base)
 
 
 def ee_in_camera(q_read: np.ndarray, T_A_C: np.ndarray) -> np.ndarray:
