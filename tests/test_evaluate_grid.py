@@ -11,7 +11,7 @@ import pytest
 from obact_jax.cli import add_eval_arguments, eval_config
 from obact_jax.evaluate import EvalConfig, paper
 from obact_jax.evaluate.grid import (
-    Cell, EpisodeSpec, code_version, episode_seed, episode_specs, eval_main, expand_grid, run_grid,
+    Cell, EpisodeSpec, code_version, episode_seed, episode_specs, eval_main, expand_grid, machine, run_grid,
 )
 from obact_jax.evaluate.results import EpisodeStore
 
@@ -77,6 +77,7 @@ def test_resume_after_interruption_matches_uninterrupted_run(tmp_path):
     assert len(full) == 40
     # every record names the code that ran it (a grid may span sessions): here this checkout's commit
     assert {r["code"] for r in full} == {code_version()} and code_version()
+    assert {r["machine"] for r in full} == {machine()} and "| jax " in machine()
 
     calls = []
 

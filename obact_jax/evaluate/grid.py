@@ -16,6 +16,7 @@ import functools
 import hashlib
 import json
 import os
+import platform
 import subprocess
 import time
 import warnings
@@ -124,6 +125,7 @@ def _make_record(spec: EpisodeSpec, result: Mapping, wall_s: float) -> dict:
     rec["success"] = bool(s)
     rec.setdefault("wall_s", float(wall_s))
     rec.setdefault("code", code_version())
+    rec.setdefault("machine", machine())
     return rec
 
 
@@ -144,6 +146,24 @@ def code_version() -> str:
     return f"obact_jax {obact_jax.__version__}"
 
 
+@functools.cache
+def machine() -> str:
+    """Where a record ran: the CPU model, the cores this process may use and JAX's default backend (with the
+    device's name off the CPU), e.g. ``"AMD EPYC | 2 cores | jax cpu"``.  Floating-point results can differ
+    across CPUs and backends, so a grid merged from several machines says which episode came from which."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    import jax
+    backend = jax.default_backend()
+    dev = "" if backend == "cpu" else f" ({jax.devices()[0].device_kind})"
+    return f"{cpu} | {cores} cores | jax {backend}{dev}"
+
+
 def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequence[Cell], episodes: int,
              seed: int, store: EpisodeStore | str | os.PathLike, progress: bool = True, *,
              batch_episode_fn: Callable[[list[EpisodeSpec]], Sequence[Mapping]] | None = None,
@@ -161,7 +181,7 @@ def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequenc
     key is in ``store.completed_keys()`` are skipped, so calling again after an interruption (an exception,
     Ctrl-C, a crash) resumes where it stopped; exceptions from the episode function propagate after the
     records already finished are safely on disk.  A record is the episode function's mapping plus
-    method, camera, occlusion, task, episode, seed, ``code`` (``code_version()``) and ``wall_s`` (for a batch:
+    method, camera, occlusion, task, episode, seed, ``code`` (``code_version()``), ``machine`` (``machine()``) and ``wall_s`` (for a batch:
     its wall time / its size).
     Returns the store's records of this grid (every cell x episodes), in grid order.  Raises ValueError if
     the store already holds one of these episodes under a different seed (another grid seed or pairing).
@@ -334,4 +354,4 @@ def write_outputs(out: str | os.PathLike, records: Sequence[Mapping], *, methods
 
 
 __all__ = ["Cell", "EpisodeSpec", "OUTPUT_FILES", "REQUIRED_FIELDS", "RUN_FILE", "check_run_settings", "episode_seed",
-           "episode_specs", "eval_main", "expand_grid", "run_grid", "write_outputs"]
+           "episode_specs", "eval_main", "expand_grid", "machine", "run_grid", "write_outputs"]
