@@ -201,7 +201,7 @@ def run_train(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     except TrainInputError as e:
         parser.error(f"{TRAIN_FLAGS.get(e.argument, e.argument)}: {e}")
     last = rec.history[-1]
-    val = f", val L1 {last['val_l1']:.4f}" if "val_l1" in last else ""
+    val = f", val L1 {last['val_l1_z0']:.4f} acting (z = 0)" if "val_l1_z0" in last else ""
     print(f"trained {rec.config_name} ({rec.frame} frame) for {rec.train_config['num_steps']} steps on "
           f"{len(rec.train_episodes)} episodes: train L1 {last['train_l1']:.4f}{val}; best step {rec.best_step}; "
           f"{rec.steps_per_s:.2f} steps/s on {len(rec.devices)} device(s); wrote {args.out}")

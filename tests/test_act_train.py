@@ -135,7 +135,8 @@ def test_train_loop_validates_and_keeps_best(episodes, tmp_path):
     tcfg = dataclasses.replace(TCFG, num_steps=30, eval_every=10)
     res = T.train_act(CFG, tcfg, tr, va, out_dir=tmp_path, progress=False)
     assert [h["step"] for h in res.history] == [10, 20, 30]
-    assert res.best_loss == pytest.approx(min(h["val_loss"] for h in res.history))
+    # the best step is the acting policy's (z = 0) validation L1, not the posterior's
+    assert res.best_loss == pytest.approx(min(h["val_l1_z0"] for h in res.history))
     best_params, _, stats, extra = C.load_checkpoint(tmp_path / "best.npz")
     assert extra["loss"] == pytest.approx(res.best_loss)
     np.testing.assert_array_equal(best_params["action_head"]["w"], res.best_params["action_head"]["w"])
@@ -151,3 +152,13 @@ def test_train_loop_validates_and_keeps_best(episodes, tmp_path):
     assert ev["l1"] == pytest.approx(one["l1"], rel=1e-5)
     assert ev["kl"] == pytest.approx(one["kl"], rel=1e-4, abs=1e-7)
     assert ev["loss"] == pytest.approx(res.history[-1]["val_loss"], rel=1e-5)
+    assert ev["l1_z0"] == pytest.approx(one["l1_z0"], rel=1e-5)
+    # l1_z0 is the policy as it acts: the forward pass without the target chunk, by hand
+    b = va.get_batch(np.arange(len(va)))
+    out = A.act_apply(res.params, CFG, jnp.asarray(b["images"]), jnp.asarray(b["proprio"]),
+                      camera_pose=b.get("camera_pose"), train=False)
+    valid = ~np.asarray(b["is_pad"])
+    err = np.abs(np.asarray(out.actions) - np.asarray(b["actions"])).sum(-1)
+    assert ev["l1_z0"] == pytest.approx(float((err * valid).sum() / (valid.sum() * CFG.action_dim)), rel=1e-4)
+    if CFG.use_cvae:  # the posterior sees the targets: another pass (close here, 30 steps in)
+        assert ev["l1_z0"] != ev["l1"]

@@ -110,7 +110,7 @@ def test_cli_trains_small_config_and_writes_a_loadable_checkpoint(dataset_dir, t
     assert set(rec.train_episodes) | set(rec.val_episodes) == {f"episode_{i:04d}.npz" for i in range(3)}
     assert [h["step"] for h in rec.history] == [6, 12, 18, 24, 30]
     assert all(np.isfinite(h["val_l1"]) and np.isfinite(h["train_l1"]) for h in rec.history)
-    assert rec.best_loss == pytest.approx(min(h["val_loss"] for h in rec.history))
+    assert rec.best_loss == pytest.approx(min(h["val_l1_z0"] for h in rec.history))
     assert rec.best_step in {h["step"] for h in rec.history}
     assert rec.train_config["num_steps"] == 30 and rec.train_config["batch_size"] == 4
     assert rec.act_config["chunk_size"] == 20 and rec.act_config["backbone"] == "small_cnn"

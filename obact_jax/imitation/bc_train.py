@@ -122,8 +122,9 @@ class TrainRecord:
     """CKPT/train.json: what was trained on what, how it went and how fast.
 
     history: one entry per evaluation, {'step', 'train_loss', 'train_l1', 'train_kl'[, 'val_loss', 'val_l1',
-    'val_kl']} (normalised units: L1 of the normalised action chunk); best_step / best_loss: the evaluation
-    whose parameters are best.npz (validation loss, or training loss without a validation set);
+    'val_kl', 'val_l1_z0']} (normalised units: L1 of the normalised action chunk; val_l1 with the CVAE
+    posterior's z, val_l1_z0 as the policy acts, z = 0); best_step / best_loss: the evaluation whose
+    parameters are best.npz (val_l1_z0, or training loss without a validation set);
     steps_per_s: train steps 2..N per second of train time (compile and evaluation apart).
     """
 
@@ -203,7 +204,10 @@ def plot_curves(history: Sequence[dict], path: str | os.PathLike, title: str = "
     ax.plot(steps, [h["train_l1"] for h in history], "o-", label="train L1 (since last eval)")
     if any("val_l1" in h for h in history):
         ax.plot([h["step"] for h in history if "val_l1" in h], [h["val_l1"] for h in history if "val_l1" in h],
-                "s-", label="validation L1")
+                "s-", label="validation L1 (posterior z)")
+    if any("val_l1_z0" in h for h in history):
+        ax.plot([h["step"] for h in history if "val_l1_z0" in h],
+                [h["val_l1_z0"] for h in history if "val_l1_z0" in h], "^-", label="validation L1 (acting, z = 0)")
     ax.set_xlabel("step")
     ax.set_ylabel("L1, normalised actions")
     ax.set_yscale("log")

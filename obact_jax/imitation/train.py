@@ -182,9 +182,11 @@ def _train_step(cfg: ACTConfig, tcfg: TrainConfig, mesh: jax.sharding.Mesh | Non
 def make_eval_step(cfg: ACTConfig, mesh: jax.sharding.Mesh | None = None):
     """Jitted ``(params, batch, weight (B,)) -> sums`` for an exact weighted validation loss.
 
-    Uses the posterior mean and no dropout (deterministic).  Returns
-    {'l1_sum', 'count', 'kl_sum', 'n'} so batches of any padding combine exactly.  With ``mesh``,
-    batch and weight are split along B as in :func:`make_train_step`, params replicated.
+    Uses the posterior mean and no dropout (deterministic), and also the policy as it acts (no target
+    actions: z = 0, the prior's mean), whose L1 is what selects the best step: the posterior sees the
+    target chunk, so its L1 can fall while the acting policy's does not (seen on Pick Mug, 2026-12-17).
+    Returns {'l1_sum', 'l1_z0_sum', 'count', 'kl_sum', 'n'} so batches of any padding combine exactly.
+    With ``mesh``, batch and weight are split along B as in :func:`make_train_step`, params replicated.
     """
 
     def ev(params, batch, weight):
@@ -193,8 +195,14 @@ def make_eval_step(cfg: ACTConfig, mesh: jax.sharding.Mesh | None = None):
         valid = (~batch["is_pad"]).astype(jnp.float32) * weight[:, None]
         err = jnp.sum(jnp.abs(out.actions - batch["actions"]), axis=-1)
         kl = -0.5 * jnp.sum(1.0 + out.logvar - jnp.square(out.mu) - jnp.exp(out.logvar), axis=-1)
-        return {"l1_sum": jnp.sum(err * valid), "count": jnp.sum(valid) * cfg.action_dim,
-                "kl_sum": jnp.sum(kl * weight), "n": jnp.sum(weight)}
+        if cfg.use_cvae:  # the acting policy: no target chunk, z = 0
+            acting = act_apply(params, cfg, batch["images"], batch["proprio"],
+                               camera_pose=batch.get("camera_pose"), train=False)
+            err_z0 = jnp.sum(jnp.abs(acting.actions - batch["actions"]), axis=-1)
+        else:  # without a CVAE the two passes are the same
+            err_z0 = err
+        return {"l1_sum": jnp.sum(err * valid), "l1_z0_sum": jnp.sum(err_z0 * valid),
+                "count": jnp.sum(valid) * cfg.action_dim, "kl_sum": jnp.sum(kl * weight), "n": jnp.sum(weight)}
 
     if mesh is None:
         return jax.jit(ev)
@@ -207,7 +215,8 @@ def evaluate(eval_step, params, cfg: ACTConfig, ds: ChunkDataset, batch_size: in
     """Loss over every sample of ``ds`` (the last batch is padded with weight-0 repeats).
 
     The per-batch sums stay on the device and are read back once at the end.  Returns
-    {'l1', 'kl', 'loss'} floats.  ``mesh``: the one ``eval_step`` was made for.
+    {'l1', 'kl', 'loss', 'l1_z0'} floats (``l1_z0``: the acting policy's, z = 0; see
+    :func:`make_eval_step`).  ``mesh``: the one ``eval_step`` was made for.
     """
     n = len(ds)
     sums = []
@@ -220,7 +229,7 @@ def evaluate(eval_step, params, cfg: ACTConfig, ds: ChunkDataset, batch_size: in
     tot = {k: float(np.sum([np.float64(s[k]) for s in jax.device_get(sums)])) for k in sums[0]}
     l1 = tot["l1_sum"] / max(tot["count"], 1.0)
     kl = tot["kl_sum"] / max(tot["n"], 1.0) if cfg.use_cvae else 0.0
-    return {"l1": l1, "kl": kl, "loss": l1 + cfg.kl_weight * kl}
+    return {"l1": l1, "kl": kl, "loss": l1 + cfg.kl_weight * kl, "l1_z0": tot["l1_z0_sum"] / max(tot["count"], 1.0)}
 
 
 class TrainTiming(NamedTuple):
@@ -235,9 +244,9 @@ class TrainTiming(NamedTuple):
 
 class TrainResult(NamedTuple):
     params: Any  # final parameters (host copies: numpy arrays)
-    best_params: Any  # parameters with the lowest validation (or training) loss (host copies)
-    best_loss: float
-    history: list  # [{'step', 'train_loss', 'train_l1', 'train_kl'[, 'val_loss', 'val_l1', 'val_kl']}]
+    best_params: Any  # parameters with the lowest validation L1 of the acting policy (or training loss); host copies
+    best_loss: float  # that score: val_l1_z0, or train_loss without a validation set
+    history: list  # [{'step', 'train_loss', 'train_l1', 'train_kl'[, 'val_loss', 'val_l1', 'val_kl', 'val_l1_z0']}]
     best_step: int = 0  # the step of best_params (an entry of history)
     timing: TrainTiming | None = None
 
@@ -249,7 +258,8 @@ def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds:
 
     Each batch (``tcfg.batch_size`` samples, divisible by the device count) is split over ``devices``
     (default: every local device); see the module docstring.  With ``out_dir``, ``best.npz``
-    (+ ``best.json``) is rewritten whenever validation improves and ``last.npz`` is written at the end,
+    (+ ``best.json``) is rewritten whenever validation improves (the acting policy's L1, z = 0: see
+    :func:`make_eval_step`) and ``last.npz`` is written at the end,
     each with the training set's normalisation statistics and ``checkpoint_extra`` (JSON-serialisable)
     in its metadata.  Without ``val_ds`` the mean training loss since the last evaluation selects the
     best.  Returns a :class:`TrainResult` whose ``timing`` separates compile, train and eval time.
@@ -301,8 +311,8 @@ def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds:
                 if eval_fn is None:
                     eval_fn = eval_compiling.result()
                 v = evaluate(eval_fn, state.params, cfg, val_ds, tcfg.batch_size, mesh)
-                rec.update(val_loss=v["loss"], val_l1=v["l1"], val_kl=v["kl"])
-                score = v["loss"]
+                rec.update(val_loss=v["loss"], val_l1=v["l1"], val_kl=v["kl"], val_l1_z0=v["l1_z0"])
+                score = v["l1_z0"]
             history.append(rec)
             if score < best_loss or best_params is None:
                 best_loss, best_step = score, it
@@ -310,7 +320,7 @@ def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds:
                 if out_dir is not None:
                     save_checkpoint(os.path.join(out_dir, "best.npz"), best_params, cfg, train_ds.stats,
                                     {**extra, "step": it, "loss": score, "train_config": dataclasses.asdict(tcfg)})
-            bar.set_postfix(loss=f"{rec['train_loss']:.4f}", **({"val": f"{rec['val_loss']:.4f}"} if "val_loss" in rec else {}))
+            bar.set_postfix(loss=f"{rec['train_loss']:.4f}", **({"val": f"{rec['val_l1_z0']:.4f}"} if "val_l1_z0" in rec else {}))
             eval_s += time.perf_counter() - t_eval
             t0 = time.perf_counter()
     final = jax.device_get(state.params)
