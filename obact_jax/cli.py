@@ -13,7 +13,7 @@ from typing import Sequence
 
 import obact_jax
 from obact_jax.evaluate import paper as _paper
-from obact_jax.evaluate.config import DISTRACTOR_MODES, OCCLUSION_NAMES, ROLE_METHODS, SENSOR_NOISE, EvalConfig
+from obact_jax.evaluate.config import BC_YAW_MODES, DISTRACTOR_MODES, OCCLUSION_NAMES, ROLE_METHODS, SENSOR_NOISE, EvalConfig
 
 EVAL_METHODS = ("tt", "bc")  # one per run: the two grids share the view cache, not a process
 
@@ -48,12 +48,16 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     --method tt  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
     --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
     --reassign-actor  --roles location|match|reach  --sensor-noise d405|off  --robots 5  --distractors half|off|all
-    --first-episode F  --shard I/N  --view-cache DIR|none  --report.
+    --first-episode F  --shard I/N  --view-cache DIR|none  --report  --policy ROOT  --bc-yaw paper|static.
     ``eval_config`` turns the parsed options into an ``EvalConfig``."""
     parser.add_argument("--method", type=_csv(EVAL_METHODS), default=["tt"],
                         help="tt (trajectory transfer) or bc (behaviour cloning: needs --policy); one per run")
     parser.add_argument("--policy", default=None, metavar="ROOT",
                         help="bc: the folder of trained policies, ROOT/<task>_<camera>/ each an obact train --out")
+    parser.add_argument("--bc-yaw", choices=BC_YAW_MODES, default="paper",
+                        help="bc: object yaw of the scenes: 'paper' (default; static cells within 45 deg of the demo, "
+                             "AV cells the full range) or 'static' (AV cells too within 45 deg: the static cells' "
+                             "scenes, a paired comparison beside the paper's)")
     parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
                         help="comma list of static, av")
     parser.add_argument("--occlusion", type=_csv(tuple(OCCLUSION_NAMES)), default=list(OCCLUSION_NAMES),
@@ -114,7 +118,7 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
         paper=not args.no_paper, report=args.report, perfect_calibration=args.perfect_calibration,
         reassign_actor=args.reassign_actor, roles=args.roles, sensor_noise=args.sensor_noise, robots=args.robots,
         distractors=args.distractors, view_cache=None if args.view_cache.lower() == "none" else args.view_cache,
-        policy=args.policy)
+        policy=args.policy, bc_yaw=args.bc_yaw)
 
 
 def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

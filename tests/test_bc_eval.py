@@ -93,6 +93,32 @@ def test_static_camera_is_where_the_recordings_put_it(trained):
         ctx.close()
 
 
+def test_bc_yaw_static_gives_av_the_static_cells_scenes():
+    """--bc-yaw static: an AV cell's object pose is the static cell's (from the same seed);
+    the paper's protocol keeps the position but draws the AV yaw from the full range."""
+    from obact_jax.evaluate.config import EvalConfig
+    from obact_jax.sim.tasks import get_task
+
+    task = get_task(TASK)
+    pose = lambda cfg, seed: task.placement(seed, cfg)[0]  # noqa: E731
+    yaw = lambda T: np.degrees(np.arctan2(T[1, 0], T[0, 0]))  # noqa: E731
+    static, paper_av, paired_av = (bc.scene_config("static"), bc.scene_config("av"),
+                                   bc.scene_config("av", "static"))
+    assert paired_av.max_yaw_deg == static.max_yaw_deg == collect.STATIC_MAX_YAW_DEG
+    assert paper_av.max_yaw_deg > static.max_yaw_deg
+    differ = 0
+    for seed in range(6):
+        s, a, p = pose(static, seed), pose(paired_av, seed), pose(paper_av, seed)
+        np.testing.assert_allclose(a, s, atol=1e-12)
+        np.testing.assert_allclose(p[:3, 3], s[:3, 3], atol=1e-12)
+        differ += abs(yaw(p) - yaw(s)) > 1.0
+    assert differ >= 3
+    with pytest.raises(ValueError, match="bc_yaw"):
+        bc.scene_config("av", "full")
+    with pytest.raises(ValueError, match="bc_yaw"):
+        EvalConfig(bc_yaw="full")
+
+
 class _Replay:
     """Stands in for a policy: each episode's recorded action chunk from the current step."""
 

@@ -14,7 +14,9 @@ says, then the actor runs the policy closed-loop (``bc_loop.run_policy``):
 
 Scenes come from the episode seed as for TT (paired cells share them); the static cells draw their yaw from
 the restricted range, so static and AV BC share the object position and the occluders but not the yaw
-(the paper's protocol).  The task's predicate (truth) scores the physics; nothing the robot decides reads
+(the paper's protocol, ``bc_yaw="paper"``).  ``bc_yaw="static"`` draws the AV cells' yaw from the static
+range too: then both cells of an episode see the same object pose, the paired comparison a reviewer asks
+for beside the paper's (the AV policy still trained on the full range).  The task's predicate (truth) scores the physics; nothing the robot decides reads
 the simulator's poses.
 """
 
@@ -77,7 +79,8 @@ def policy_dir(root: str | os.PathLike, task: str, camera: str) -> str:
 class BCRecord:
     """One behaviour-cloning episode.  roles / view: stages 1-3 (AV only; None for the static camera);
     policy: the closed loop (None when no view was reached); actor / observer: the arms (method);
-    static_ik_ok: the static camera's believed IK reached its pose (static only)."""
+    static_ik_ok: the static camera's believed IK reached its pose (static only); bc_yaw: the scenes'
+    yaw range (``scene_config``)."""
 
     camera_mode: str
     protocol: str
@@ -93,6 +96,7 @@ class BCRecord:
     policy: PolicyStage | None = None
     static_ik_ok: bool | None = None
     view_cached: bool = False
+    bc_yaw: str = "paper"
     times: dict = dataclasses.field(default_factory=dict)
     total_s: float = 0.0
 
@@ -118,7 +122,7 @@ class BCRecord:
         out = {"success": self.success, "camera_mode": self.camera_mode, "protocol": self.protocol,
                "robot_seed": self.robot_seed, "distractors": self.distractors, "planner_world": self.planner_world,
                "policy_task": self.policy_task, "policy_camera": self.policy_camera, "actor": self.actor,
-               "observer": self.observer}
+               "observer": self.observer, "bc_yaw": self.bc_yaw}
         for stage in (self.roles, self.view, self.policy):
             if stage is not None:
                 out.update(stage.to_json())
@@ -135,8 +139,25 @@ def _other(arm: str) -> str:
     return "left" if arm == "right" else "right"
 
 
+def scene_config(camera: str, bc_yaw: str = "paper"):
+    """The ``TaskConfig`` (before occluders and distractors) of a BC test scene for camera mode ``camera``:
+    the dataset's (``collect.task_config``), with the static cells' yaw range for AV when ``bc_yaw`` is
+    "static" (see the module docstring)."""
+    from obact_jax.evaluate.config import BC_YAW_MODES
+    from obact_jax.imitation import collect
+
+    if camera not in CAMERA_MODES:
+        raise ValueError(f"camera must be 'static' or 'av', got {camera!r}")
+    if bc_yaw not in BC_YAW_MODES:
+        raise ValueError(f"bc_yaw must be one of {BC_YAW_MODES}, got {bc_yaw!r}")
+    base = collect.task_config(camera)
+    if camera == "av" and bc_yaw == "static":
+        base = dataclasses.replace(base, max_yaw_deg=collect.task_config("static").max_yaw_deg)
+    return base
+
+
 def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipeline_config, roles_method: str,
-             view_cache: ViewCache | None, matcher=None) -> tuple[dict, PolicyJob | None]:
+             view_cache: ViewCache | None, matcher=None, bc_yaw: str = "paper") -> tuple[dict, PolicyJob | None]:
     """The episode up to the closed loop: (the record's fields so far, the job or None when no view was
     reached)."""
     from obact_jax.active.pipeline import PipelineConfig
@@ -150,7 +171,7 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
         raise ValueError(f"the policy was trained for {policy.task}/{policy.camera_mode}, the cell is {cell.task}/{mode}")
     pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
     task = get_task(cell.task)
-    base = collect.task_config(mode)
+    base = scene_config(mode, bc_yaw)
     ts = task.build(dataclasses.replace(base, occluders=bool(cell.occlusion), distractors=bool(distractors)))
     times: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -158,7 +179,7 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
     data = task.reset(ts, state)
     tools = ctx.tools(ts)
     times["reset"] = time.perf_counter() - t0
-    head = dict(camera_mode=mode, protocol=PROTOCOL, robot_seed=ctx.robot, distractors=bool(distractors),
+    head = dict(camera_mode=mode, protocol=PROTOCOL, robot_seed=ctx.robot, distractors=bool(distractors), bc_yaw=bc_yaw,
                 planner_world=pipeline_config.planner_world, policy_task=policy.task, policy_camera=policy.camera_mode)
     if mode == "static":
         T_cam, observer = collect.static_camera()
@@ -183,11 +204,12 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
 
 def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipeline_config=None,
                 roles_method: str = "location", view_cache: ViewCache | None = None, matcher=None,
-                max_steps: int | None = None) -> list[BCRecord]:
+                max_steps: int | None = None, bc_yaw: str = "paper") -> list[BCRecord]:
     """Behaviour-cloning episodes of one cell (``specs``: ``grid.EpisodeSpec``s), their closed loops run as one
     batch (``run_policy``).  contexts: one ``TTContext`` for all or one per spec (the robots of a
     population); distractors: a bool or one per spec; view_cache: shared with trajectory transfer's AV cells;
-    max_steps: the policy steps of the loop (default the policy's time limit)."""
+    max_steps: the policy steps of the loop (default the policy's time limit); bc_yaw: the scenes' yaw range
+    (``scene_config``)."""
     specs = list(specs)
     ctxs = [contexts] * len(specs) if isinstance(contexts, TTContext) else list(contexts)
     dis = [bool(distractors)] * len(specs) if isinstance(distractors, (bool, np.bool_)) else [bool(d) for d in distractors]
@@ -197,7 +219,7 @@ def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipelin
     for s, c, d in zip(specs, ctxs, dis):
         t0 = time.perf_counter()
         prepared.append(_prepare(s, c, policy, distractors=d, pipeline_config=pipeline_config,
-                                 roles_method=roles_method, view_cache=view_cache, matcher=matcher))
+                                 roles_method=roles_method, view_cache=view_cache, matcher=matcher, bc_yaw=bc_yaw))
         prep_s.append(time.perf_counter() - t0)
     todo = [i for i, (_, job) in enumerate(prepared) if job is not None]
     t0 = time.perf_counter()
@@ -255,7 +277,8 @@ def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTCont
     def batch_fn(specs):
         recs = bc_episodes(specs, [robot_of(s) for s in specs], policy_of(specs[0].cell),
                            distractors=[config.distractors_in(s.episode) for s in specs],
-                           pipeline_config=config.pipeline_config, roles_method=config.roles, view_cache=cache)
+                           pipeline_config=config.pipeline_config, roles_method=config.roles, view_cache=cache,
+                           bc_yaw=config.bc_yaw)
         return [r.to_json() for r in recs]
 
     try:
@@ -266,4 +289,5 @@ def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTCont
                 c.close()
 
 
-__all__ = ["BCRecord", "CAMERA_MODES", "bc_episode", "bc_episodes", "load_policy", "policy_dir", "run_eval"]
+__all__ = ["BCRecord", "CAMERA_MODES", "bc_episode", "bc_episodes", "load_policy", "policy_dir", "run_eval",
+           "scene_config"]

@@ -13,6 +13,9 @@ OCCLUSION_NAMES: dict[str, bool] = {"off": False, "on": True}
 ROLE_METHODS = ("location", "match", "reach")  # as active.roles.TRAJECTORY_ROLE_METHODS (not imported: JAX)
 SENSOR_NOISE = ("off", "d405")  # sim.sensor.sensor_preset names
 DISTRACTOR_MODES = ("off", "half", "all")  # which episodes' scenes get the two distractors
+# BC scenes' object yaw: "paper" (static cells within 45 deg of the demo, AV cells the full range, as the paper
+# evaluates) or "static" (every cell within the static cells' range: AV and static BC on the same scenes)
+BC_YAW_MODES = ("paper", "static")
 # The evaluation protocol the episodes run under, named on every record and in run.json.  "fair-v1" (issue 21):
 # occluders placed without the demonstration, the tool arm drawn at random among the feasible ones, a
 # population of robots (calibration per episode), d405 sensor noise and distractors in half of the scenes.
@@ -47,7 +50,11 @@ class EvalConfig:
     keyframes), sensor_noise ("d405", the default, or "off"), robots (K: the
     population; episode i is robot i mod K, each with its own calibration error and demo; 1: one robot),
     distractors ("half", the default: the odd episodes of every cell; "off"; "all"), pipeline_config (an
-    ``active.pipeline.PipelineConfig`` for the AV cells; None: its defaults).
+    ``active.pipeline.PipelineConfig`` for the AV cells; None: its defaults), bc_yaw (BC scenes' object yaw:
+    "paper", the default, static cells within 45 deg of the demonstration and AV cells over the full range as
+    the paper evaluates, so the two share position and occluders but not the yaw; "static": AV cells too
+    within the static range, so both cells of an episode place the object alike: a paired comparison beside
+    the paper's).
     Where: out (folder of episodes.jsonl, table.md, success.png, summary.json, run.json); batch_size
     (episodes of one cell whose physics runs as one rollout; 1: one at a time); progress (a tqdm bar);
     paper (the paper's numbers in the table); report (run nothing: write the outputs from ``out``'s store);
@@ -80,6 +87,7 @@ class EvalConfig:
     pipeline_config: Any = None  # active.pipeline.PipelineConfig | None
     view_cache: str | None = "auto"  # the view cache's folder (evaluate.plan_cache); "auto": views/ beside out
     policy: str | None = None  # BC: the folder of trained policies, <task>_<camera>/ each (evaluate.bc)
+    bc_yaw: str = "paper"  # BC scenes' yaw range (BC_YAW_MODES)
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once here)
@@ -117,6 +125,8 @@ class EvalConfig:
             raise ValueError(f"policy must be None or a non-empty path string, got {self.policy!r}")
         if self.distractors not in DISTRACTOR_MODES:
             raise ValueError(f"distractors must be one of {DISTRACTOR_MODES}, got {self.distractors!r}")
+        if self.bc_yaw not in BC_YAW_MODES:
+            raise ValueError(f"bc_yaw must be one of {BC_YAW_MODES}, got {self.bc_yaw!r}")
 
     @property
     def view_cache_dir(self) -> str | None:
@@ -142,7 +152,7 @@ class EvalConfig:
                 "perfect_calibration": self.perfect_calibration, "reassign_actor": self.reassign_actor,
                 "roles": self.roles, "sensor_noise": self.sensor_noise, "robots": self.robots,
                 "distractors": self.distractors, "pipeline_config": repr(self.pipeline_config),
-                "policy": None if self.policy is None else os.path.abspath(self.policy)}
+                "policy": None if self.policy is None else os.path.abspath(self.policy), "bc_yaw": self.bc_yaw}
 
 
 # run.json's keys with the value a run.json from before the key existed ran with: the keys the fair protocol
@@ -151,4 +161,4 @@ class EvalConfig:
 RUN_SETTINGS: dict = {**EvalConfig().run_settings(), "protocol": "pre-fair", "robots": 1, "distractors": "off",
                       "sensor_noise": "off", "policy": None}
 
-__all__ = ["DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PROTOCOL", "RUN_SETTINGS"]
+__all__ = ["BC_YAW_MODES", "DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PROTOCOL", "RUN_SETTINGS"]
