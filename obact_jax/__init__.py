@@ -25,6 +25,7 @@ Subpackages:
     geometry   SO3/SE3/Sim3, pinhole cameras, Umeyama/Kabsch/RANSAC, ICP, host-side NumPy pose maths
     optim      pure-JAX optimisers (init/update pairs) and an SE(3) manifold step
     compilation  a persistent XLA compilation cache in the user's cache directory (``obact`` turns it on)
+    executor   where a long run's batches execute: this process or Ray workers (``--executor ray``)
     splat      3D Gaussian Splatting: tiled rasteriser, sparse-view RGB-D fit, .ply files
     vision     matchers, feature pyramids, masks, relative object pose from matches
     sim        MuJoCo ALOHA scene, tasks, kinematics, IK, motion planning, sensor and calibration noise
@@ -39,7 +40,7 @@ import importlib
 
 __version__ = "0.1.0"
 
-_SUBPACKAGES = ("geometry", "optim", "compilation", "splat", "vision", "sim", "robot", "active", "imitation",
+_SUBPACKAGES = ("geometry", "optim", "compilation", "executor", "splat", "vision", "sim", "robot", "active", "imitation",
                 "evaluate", "kernels")
 
 __all__ = ["__version__", *_SUBPACKAGES]

@@ -43,12 +43,54 @@ def _shard(text: str) -> tuple[int, int]:
     return i, n
 
 
+def add_executor_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``--executor serial|ray [--address ADDR] [--ray-workers N] [--ray-cpus-per-worker C]
+    [--ray-gpus-per-worker G]`` (``obact_jax.executor``), shared by ``obact eval`` and ``obact collect``."""
+    g = parser.add_argument_group("where the work runs")
+    g.add_argument("--executor", choices=("serial", "ray"), default="serial",
+                   help="'serial' (default: this process) or 'ray': batches as tasks on Ray workers, this process "
+                        "writing the one resumable output (pip install 'obact_jax[ray]')")
+    g.add_argument("--address", default=None,
+                   help="ray: the cluster to join ('auto', HOST:6379, ray://HOST:10001); default: a local Ray on "
+                        "this machine for the run")
+    g.add_argument("--ray-workers", type=int, default=None, metavar="N",
+                   help="ray: worker processes (default: as many as the cluster's CPUs/GPUs hold)")
+    g.add_argument("--ray-cpus-per-worker", type=float, default=1.0, metavar="C", help="ray: CPUs a worker declares")
+    g.add_argument("--ray-gpus-per-worker", type=float, default=0.0, metavar="G", help="ray: GPUs a worker declares")
+    return parser
+
+
+def executor_of(args: argparse.Namespace):
+    """The executor of parsed ``add_executor_arguments`` options; ValueError naming the option on a bad
+    value, a Ray option without ``--executor ray``, or ``--executor ray`` without Ray installed."""
+    from obact_jax.executor import RAY_HINT, RayExecutor, SerialExecutor
+
+    if args.executor == "serial":
+        given = [f for f, v, d in (("--address", args.address, None), ("--ray-workers", args.ray_workers, None),
+                                   ("--ray-cpus-per-worker", args.ray_cpus_per_worker, 1.0),
+                                   ("--ray-gpus-per-worker", args.ray_gpus_per_worker, 0.0)) if v != d]
+        if given:
+            raise ValueError(f"{', '.join(given)}: only with --executor ray")
+        return SerialExecutor()
+    import importlib.util
+    if importlib.util.find_spec("ray") is None:
+        raise ValueError(RAY_HINT)
+    try:
+        return RayExecutor(address=args.address, workers=args.ray_workers, cpus_per_worker=args.ray_cpus_per_worker,
+                           gpus_per_worker=args.ray_gpus_per_worker)
+    except ValueError as e:  # the dataclass names its field: name the option instead
+        field = str(e).split(" ", 1)[0]
+        flag = {"workers": "--ray-workers", "cpus_per_worker": "--ray-cpus-per-worker",
+                "gpus_per_worker": "--ray-gpus-per-worker", "address": "--address"}.get(field, field)
+        raise ValueError(f"{flag}: {e}") from None
+
+
 def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
     --method tt  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
     --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
     --reassign-actor  --roles location|match|reach  --sensor-noise d405|off  --robots 5  --distractors half|off|all
-    --first-episode F  --shard I/N  --view-cache DIR|none  --report.
+    --first-episode F  --shard I/N  --view-cache DIR|none  --report, and those of ``add_executor_arguments``.
     ``eval_config`` turns the parsed options into an ``EvalConfig``."""
     parser.add_argument("--method", type=_csv(EVAL_METHODS), default=["tt"],
                         help="tt (trajectory transfer) or bc (behaviour cloning: needs --policy); one per run")
@@ -99,8 +141,9 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
                         help="run only episodes I, I+N, ... of the grid (parallel processes, one --out each; "
                              "concatenate their episodes.jsonl into one folder and write the merged table "
-                             "with --report)")
-    return parser
+                             "with --report; for schedulers such as Slurm arrays; one machine or a Ray cluster: "
+                             "--executor ray)")
+    return add_executor_arguments(parser)
 
 
 def eval_config(args: argparse.Namespace) -> EvalConfig:
@@ -114,13 +157,13 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
         paper=not args.no_paper, report=args.report, perfect_calibration=args.perfect_calibration,
         reassign_actor=args.reassign_actor, roles=args.roles, sensor_noise=args.sensor_noise, robots=args.robots,
         distractors=args.distractors, view_cache=None if args.view_cache.lower() == "none" else args.view_cache,
-        policy=args.policy)
+        policy=args.policy, executor=executor_of(args))
 
 
 def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``obact collect`` options to ``parser`` and return it: --task --camera av|static --demos N
     --out DIR  --seed 0  --robots 5  --sensor-noise d405|off  --width 128 --height 96 --stride 5
-    --perfect-calibration  --no-progress (``imitation.collect.CollectConfig``)."""
+    --perfect-calibration  --no-progress, and those of ``add_executor_arguments`` (``imitation.collect.CollectConfig``)."""
     parser.add_argument("--task", required=True, choices=_paper.TASKS, help="task name")
     parser.add_argument("--camera", required=True, choices=("av", "static"),
                         help="'av': the observer at a demonstration view around v*_demo per demo; 'static': one "
@@ -135,7 +178,7 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     parser.add_argument("--stride", type=int, default=5, help="control steps per policy step (default 5: 10 Hz)")
     parser.add_argument("--perfect-calibration", action="store_true", help="no calibration error on any robot")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    return parser
+    return add_executor_arguments(parser)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -253,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
             config = _collect.CollectConfig(
                 out=args.out, task=args.task, camera=args.camera, demos=args.demos, seed=args.seed,
                 robots=args.robots, sensor_noise=args.sensor_noise, width=args.width, height=args.height,
-                stride=args.stride, perfect_calibration=args.perfect_calibration, progress=not args.no_progress)
+                stride=args.stride, perfect_calibration=args.perfect_calibration, progress=not args.no_progress,
+                executor=executor_of(args))
         except ValueError as e:
             parser.error(str(e))
         try:

@@ -5,10 +5,12 @@ Table I-shaped Markdown table and a bar chart).
 The call chain of ``obact eval --method tt ...``:
 
     cli.main -> cli.eval_config(args) -> EvalConfig                # the command line, parsed once
-      -> tt.run_eval(config)                                      # builds the run's TTContext (one robot)
-        -> grid.eval_main(config, episode_fn)                     # run.json, resume, outputs
-          -> grid.run_grid(...) -> episode_fn(spec)               # every (cell, episode) not yet stored
-            -> tt.tt_episode(spec, context).to_json()             # -> episodes.jsonl
+      -> tt.run_eval(config)                                      # the worker: partial(tt.TTWorker, config)
+        -> grid.eval_main(config, worker=...)                     # run.json, resume, outputs
+          -> grid.run_grid(...) -> config.executor.run(...)       # every (cell, episode) not yet stored, in
+                                                                  # batches, here or on Ray workers
+            -> TTWorker(specs): tt.tt_episode(spec, context).to_json()  # one TTContext a robot, kept
+                                                                  # -> episodes.jsonl (written here only)
                  context.demo(task): tt_demo.record_tt_demo        # one demonstration per task, kept
                  roles_stage -> view_stage -> pose_stage -> transfer_stage -> execution_job   # TTRecord
 

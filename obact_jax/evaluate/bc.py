@@ -21,6 +21,7 @@ the simulator's poses.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
 
@@ -30,7 +31,7 @@ from obact_jax import robot
 from obact_jax.evaluate.bc_loop import BCPolicy, PolicyJob, PolicyStage, run_policy
 from obact_jax.evaluate.config import PROTOCOL, EvalConfig
 from obact_jax.evaluate.plan_cache import ViewCache
-from obact_jax.evaluate.tt import EpisodeScene, scene_view
+from obact_jax.evaluate.tt import EpisodeScene, robot_context, scene_view
 from obact_jax.evaluate.tt_context import TTContext
 from obact_jax.evaluate.tt_record import RolesStage, ViewStage
 from obact_jax.sim import aloha
@@ -224,7 +225,7 @@ def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTCont
     policy from ``policy_dir(ROOT, task, camera)``; the robots, sensor noise, distractors and view cache as
     ``tt.run_eval``.  Returns the exit status."""
     from obact_jax.evaluate.grid import eval_main
-    from obact_jax.evaluate.tt import robot_context
+    from obact_jax.executor import SerialExecutor
 
     if not isinstance(config, EvalConfig):
         raise ValueError(f"config must be an EvalConfig, got {type(config).__name__}")
@@ -236,34 +237,47 @@ def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTCont
                if not os.path.exists(os.path.join(policy_dir(policy_root, t, c), POLICY_FILE))]
     if missing and not config.report:
         raise ValueError(f"policy: no trained policy at {missing} (train each with obact train --out there)")
-    policies: dict = {}
-    robots: dict[int, TTContext] = {} if context is None else {0: context}
-    cache = None if config.view_cache_dir is None else ViewCache(config.view_cache_dir)
+    if context is not None and not isinstance(config.executor, SerialExecutor):
+        raise ValueError("context: only with the serial executor (each worker process builds its own)")
+    worker = functools.partial(BCWorker, config.absolute(), os.path.abspath(policy_root), context)
+    return eval_main(config, worker=worker)
 
-    def robot_of(spec) -> TTContext:
-        r = config.robot_of(spec.episode)
-        if r not in robots:
-            robots[r] = robot_context(config, r)
-        return robots[r]
 
-    def policy_of(cell) -> BCPolicy:
+class BCWorker:
+    """The batch episode function of ``run_eval`` (``bc_episodes`` of one cell, ``BCRecord.to_json()`` each),
+    built once in each process that runs episodes: the robots' contexts (``tt.robot_context``) and the
+    cells' policies are made on first use and kept; ``close()`` releases the contexts made here."""
+
+    def __init__(self, config: EvalConfig, policy_root: str | os.PathLike, context: TTContext | None = None):
+        self.config, self.policy_root, self.given = config, policy_root, context
+        self.policies: dict = {}
+        self.robots: dict[int, TTContext] = {} if context is None else {0: context}
+        self.cache = None if config.view_cache_dir is None else ViewCache(config.view_cache_dir)
+
+    def robot_of(self, spec) -> TTContext:
+        r = self.config.robot_of(spec.episode)
+        if r not in self.robots:
+            self.robots[r] = robot_context(self.config, r)
+        return self.robots[r]
+
+    def policy_of(self, cell) -> BCPolicy:
         k = (cell.task, cell.camera)
-        if k not in policies:
-            policies[k] = load_policy(policy_dir(policy_root, *k))
-        return policies[k]
+        if k not in self.policies:
+            self.policies[k] = load_policy(policy_dir(self.policy_root, *k))
+        return self.policies[k]
 
-    def batch_fn(specs):
-        recs = bc_episodes(specs, [robot_of(s) for s in specs], policy_of(specs[0].cell),
+    def __call__(self, specs) -> list[dict]:
+        config = self.config
+        recs = bc_episodes(specs, [self.robot_of(s) for s in specs], self.policy_of(specs[0].cell),
                            distractors=[config.distractors_in(s.episode) for s in specs],
-                           pipeline_config=config.pipeline_config, roles_method=config.roles, view_cache=cache)
+                           pipeline_config=config.pipeline_config, roles_method=config.roles, view_cache=self.cache)
         return [r.to_json() for r in recs]
 
-    try:
-        return eval_main(config, batch_episode_fn=batch_fn)
-    finally:
-        for c in robots.values():
-            if c is not context:
+    def close(self) -> None:
+        for c in self.robots.values():
+            if c is not self.given:
                 c.close()
+        self.robots = {} if self.given is None else {0: self.given}
 
 
-__all__ = ["BCRecord", "CAMERA_MODES", "bc_episode", "bc_episodes", "load_policy", "policy_dir", "run_eval"]
+__all__ = ["BCRecord", "BCWorker", "CAMERA_MODES", "bc_episode", "bc_episodes", "load_policy", "policy_dir", "run_eval"]

@@ -8,6 +8,7 @@ import os
 from typing import Any
 
 from obact_jax.evaluate import paper as _paper
+from obact_jax.executor import SerialExecutor
 
 OCCLUSION_NAMES: dict[str, bool] = {"off": False, "on": True}
 ROLE_METHODS = ("location", "match", "reach")  # as active.roles.TRAJECTORY_ROLE_METHODS (not imported: JAX)
@@ -54,7 +55,9 @@ class EvalConfig:
     view_cache (a folder: stages 1-3 of every scene, shared by the TT and BC grids and the ablations,
     ``evaluate.plan_cache``; "auto", the default: ``views`` beside ``out``, so grids written side by side
     share it; None: none; not a run setting, since a hit continues exactly as a miss would); policy (BC:
-    the folder holding one ``obact train`` output per cell, ``<task>_<camera>/``; a run setting).
+    the folder holding one ``obact train`` output per cell, ``<task>_<camera>/``; a run setting); executor
+    (where the batches run: ``obact_jax.executor.SerialExecutor()``, the default, this process, or a
+    ``RayExecutor``; not a run setting: the records are the same).
     """
 
     out: str = "results/eval"
@@ -80,6 +83,7 @@ class EvalConfig:
     pipeline_config: Any = None  # active.pipeline.PipelineConfig | None
     view_cache: str | None = "auto"  # the view cache's folder (evaluate.plan_cache); "auto": views/ beside out
     policy: str | None = None  # BC: the folder of trained policies, <task>_<camera>/ each (evaluate.bc)
+    executor: Any = SerialExecutor()  # obact_jax.executor: SerialExecutor | RayExecutor
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once here)
@@ -117,6 +121,9 @@ class EvalConfig:
             raise ValueError(f"policy must be None or a non-empty path string, got {self.policy!r}")
         if self.distractors not in DISTRACTOR_MODES:
             raise ValueError(f"distractors must be one of {DISTRACTOR_MODES}, got {self.distractors!r}")
+        if not callable(getattr(self.executor, "run", None)):
+            raise ValueError(f"executor must be an obact_jax.executor executor (SerialExecutor, RayExecutor), "
+                             f"got {self.executor!r}")
 
     @property
     def view_cache_dir(self) -> str | None:
@@ -124,6 +131,12 @@ class EvalConfig:
         if self.view_cache == "auto":
             return os.path.join(os.path.dirname(os.path.normpath(self.out)), "views")
         return self.view_cache
+
+    def absolute(self) -> "EvalConfig":
+        """This config with its paths (out, the view cache, policy) absolute, for a worker process that may
+        start in another directory (the same run settings)."""
+        ab = lambda p: None if p is None else os.path.abspath(p)  # noqa: E731
+        return dataclasses.replace(self, out=ab(self.out), view_cache=ab(self.view_cache_dir), policy=ab(self.policy))
 
     def robot_of(self, episode: int) -> int:
         """The robot (0..robots-1) of episode ``episode`` of every cell: episode mod robots (paired cells

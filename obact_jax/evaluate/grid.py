@@ -7,6 +7,9 @@ An *episode function* runs one rollout: ``episode_fn(spec: EpisodeSpec) -> Mappi
 and arrays are converted to JSON).  A *batch episode function* does the same for a list of specs at once
 (``batch_episode_fn(specs: list[EpisodeSpec]) -> list[Mapping]``, same order), for vectorised rollouts;
 ``run_grid`` hands it up to ``batch_size`` episodes of one cell (each shard runs the same episodes either way).
+A *worker* builds the batch function where it runs, so that the batches can run on other processes: an
+``obact_jax.executor`` (``SerialExecutor``, this process; ``RayExecutor``, Ray actors) runs them, while this
+process alone writes the one resumable ``episodes.jsonl``.
 """
 
 from __future__ import annotations
@@ -24,7 +27,8 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 from obact_jax.evaluate import paper as _paper
 from obact_jax.evaluate.config import RUN_SETTINGS, EvalConfig
-from obact_jax.evaluate.results import REQUIRED_FIELDS, EpisodeStore, atomic_write_bytes, record_key
+from obact_jax.evaluate.results import REQUIRED_FIELDS, EpisodeStore, atomic_write_bytes, record_key, to_jsonable
+from obact_jax.executor import Executor, SerialExecutor
 from obact_jax.evaluate.stats import Z95, tally, wilson_interval
 
 SEED_BITS = 31  # per-episode seeds fit in int32: valid for jax.random.key without x64 and for numpy
@@ -168,7 +172,8 @@ def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequenc
              seed: int, store: EpisodeStore | str | os.PathLike, progress: bool = True, *,
              batch_episode_fn: Callable[[list[EpisodeSpec]], Sequence[Mapping]] | None = None,
              batch_size: int = 16, paired: bool = True, shard: tuple[int, int] = (0, 1),
-             first_episode: int = 0) -> list[dict]:
+             first_episode: int = 0, worker: Callable[[], Callable] | None = None,
+             executor: Executor | None = None) -> list[dict]:
     """Run every (cell, episode) not yet in ``store``, appending each record as it finishes.
 
     ``shard=(i, n)``: run only the grid's episodes i, i+n, i+2n, ... (in run order), so n processes with their
@@ -176,21 +181,30 @@ def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequenc
     on read).  ``first_episode``: run episodes first_episode .. episodes-1 only (their seeds are unchanged), so
     separate machines can take separate episode ranges of one grid.
 
-    ``batch_episode_fn`` is used when given (``episode_fn`` may then be None), else ``episode_fn``; a batch is
-    at most ``batch_size`` episodes of one cell, and the same shard runs the same episodes either way.  Episodes whose
+    What runs an episode, the first given of: ``worker``, a zero-argument callable building a batch episode
+    function in the process that runs it (once per process: a Ray worker's set-up, e.g. compiling, is paid
+    once; picklable for Ray, see ``obact_jax.executor``); ``batch_episode_fn``; ``episode_fn`` (one episode
+    at a time).  A batch is at most ``batch_size`` episodes of one cell (one for ``episode_fn``), and the
+    same shard runs the same episodes either way.  ``executor`` (``obact_jax.executor``; default
+    ``SerialExecutor()``, this process) runs the batches; this process alone writes ``store``, each
+    batch's records as the batch returns, an episode already stored never again.  Episodes whose
     key is in ``store.completed_keys()`` are skipped, so calling again after an interruption (an exception,
     Ctrl-C, a crash) resumes where it stopped; exceptions from the episode function propagate after the
     records already finished are safely on disk.  A record is the episode function's mapping plus
-    method, camera, occlusion, task, episode, seed, ``code`` (``code_version()``), ``machine`` (``machine()``) and ``wall_s`` (for a batch:
-    its wall time / its size).
+    method, camera, occlusion, task, episode, seed, ``code`` (``code_version()``), ``machine`` (``machine()``),
+    both of the process that ran it, and ``wall_s`` (for a batch: its wall time / its size).
     Returns the store's records of this grid (every cell x episodes), in grid order.  Raises ValueError if
     the store already holds one of these episodes under a different seed (another grid seed or pairing).
-    ``progress`` shows a tqdm bar over the whole grid (already-finished episodes counted as done).
+    ``progress`` shows a tqdm bar over the whole grid (already-finished episodes counted as done; with
+    several workers, the episodes done by all of them).
     """
-    if episode_fn is None and batch_episode_fn is None:
-        raise ValueError("episode_fn or batch_episode_fn must be given")
+    if episode_fn is None and batch_episode_fn is None and worker is None:
+        raise ValueError("episode_fn, batch_episode_fn or worker must be given")
     if isinstance(batch_size, bool) or int(batch_size) != batch_size or batch_size < 1:
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+    executor = SerialExecutor() if executor is None else executor
+    if not callable(getattr(executor, "run", None)):
+        raise ValueError(f"executor must have a run(worker, batches, on_result) method, got {executor!r}")
     i_shard, n_shard = shard
     if not (isinstance(i_shard, int) and isinstance(n_shard, int) and 0 <= i_shard < n_shard):
         raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {shard!r}")
@@ -209,51 +223,76 @@ def run_grid(episode_fn: Callable[[EpisodeSpec], Mapping] | None, cells: Sequenc
         raise ValueError(f"{store.path} holds {len(clash)} episode(s) of this grid with other seeds (e.g. "
                          f"{clash[0].key()}: stored {done[clash[0].key()]}, now {clash[0].seed}); it was written "
                          "with another seed or pairing: use another output folder")
+    if worker is None:
+        if batch_episode_fn is not None:
+            worker = functools.partial(_const, batch_episode_fn)
+        else:
+            worker, batch_size = functools.partial(_one_by_one, episode_fn), 1
     # Episode-major (episode 0 of every cell, then episode 1, ...): a run stopped early, or one shard of
     # a time-limited parallel run, leaves the cells balanced.  Shards split this order, batched or not.
     run = sorted(specs, key=lambda s: s.episode)  # stable: cells keep the grid order
     todo = [s for s in run[i_shard::n_shard] if s.key() not in done]
-    if batch_episode_fn is not None:
+    if batch_size > 1:
         # batches hold one cell: take batch_size rounds of the cells at a time and sort each such chunk by
         # cell, so the cells stay balanced to within one batch
         cell_index = {c: i for i, c in enumerate(dict.fromkeys(s.cell for s in specs))}
         chunk = int(batch_size) * len(cell_index)
         todo = [s for k in range(0, len(todo), chunk)
                 for s in sorted(todo[k:k + chunk], key=lambda s: cell_index[s.cell])]
+    batches = list(_batches(todo, int(batch_size)))
 
     from tqdm.auto import tqdm
     mine = len(run[i_shard::n_shard])
     bar = tqdm(total=mine, initial=mine - len(todo), disable=not progress, desc="obact eval",
                unit="ep", dynamic_ncols=True)
+    written = set(done)
+
+    def on_result(i: int, recs: list[dict]) -> None:
+        # one writer: this process; a key already written (a rerun batch) is never written twice
+        new = [r for r in recs if record_key(r) not in written]
+        store.extend(new)
+        written.update(record_key(r) for r in new)
+        c = batches[i][0].cell
+        bar.set_postfix_str(f"{c.method}/{c.camera}/{c.task}/{'occ' if c.occlusion else 'no occ'}", refresh=False)
+        bar.update(len(new))
+
     try:
-        if batch_episode_fn is None:
-            for spec in todo:
-                bar.set_postfix_str(f"{spec.cell.method}/{spec.cell.camera}/{spec.cell.task}"
-                                    f"/{'occ' if spec.cell.occlusion else 'no occ'}", refresh=False)
-                t0 = time.perf_counter()
-                res = episode_fn(spec)
-                rec = _make_record(spec, res, time.perf_counter() - t0)
-                store.append(rec)
-                bar.update(1)
-        else:
-            for batch in _batches(todo, int(batch_size)):
-                c = batch[0].cell
-                bar.set_postfix_str(f"{c.method}/{c.camera}/{c.task}/{'occ' if c.occlusion else 'no occ'}",
-                                    refresh=False)
-                t0 = time.perf_counter()
-                results = list(batch_episode_fn(list(batch)))
-                if len(results) != len(batch):
-                    raise ValueError(f"batch_episode_fn returned {len(results)} results for {len(batch)} episodes")
-                dt = (time.perf_counter() - t0) / len(batch)
-                recs = [_make_record(s, r, dt) for s, r in zip(batch, results)]
-                store.extend(recs)
-                bar.update(len(recs))
+        executor.run(functools.partial(_RecordWorker, worker), batches, on_result)
     finally:
         bar.close()
     keys = {s.key(): i for i, s in enumerate(specs)}
     recs = [r for r in store.records() if record_key(r) in keys]
     recs.sort(key=lambda r: keys[record_key(r)])
     return recs
+
+
+def _const(fn):
+    return fn
+
+
+def _one_by_one(episode_fn):
+    return lambda specs: [episode_fn(s) for s in specs]
+
+
+class _RecordWorker:
+    """Runs where the episodes run (this process or a Ray worker): the batch function built from ``worker``,
+    its results made into JSON records there (with that process's code and machine, and its wall time)."""
+
+    def __init__(self, worker: Callable[[], Callable]):
+        self.fn = worker()
+
+    def __call__(self, batch: list[EpisodeSpec]) -> list[dict]:
+        t0 = time.perf_counter()
+        results = list(self.fn(list(batch)))
+        if len(results) != len(batch):
+            raise ValueError(f"batch_episode_fn returned {len(results)} results for {len(batch)} episodes")
+        dt = (time.perf_counter() - t0) / len(batch)
+        return [to_jsonable(_make_record(s, r, dt)) for s, r in zip(batch, results)]
+
+    def close(self) -> None:
+        close = getattr(self.fn, "close", None)
+        if callable(close):
+            close()
 
 
 def _batches(specs: list[EpisodeSpec], size: int) -> Iterable[list[EpisodeSpec]]:
@@ -295,9 +334,10 @@ def check_run_settings(out: str, settings: Mapping, store: EpisodeStore) -> None
 
 
 def eval_main(config: EvalConfig, episode_fn: Callable[[EpisodeSpec], Mapping] | None = None, *,
-              batch_episode_fn: Callable[[list[EpisodeSpec]], Sequence[Mapping]] | None = None) -> int:
-    """Run the grid of ``config`` (an ``EvalConfig``) through ``episode_fn`` / ``batch_episode_fn`` (see
-    ``run_grid``); returns the exit status (0).
+              batch_episode_fn: Callable[[list[EpisodeSpec]], Sequence[Mapping]] | None = None,
+              worker: Callable[[], Callable] | None = None) -> int:
+    """Run the grid of ``config`` (an ``EvalConfig``) through ``worker`` / ``batch_episode_fn`` /
+    ``episode_fn`` (see ``run_grid``) on ``config.executor``; returns the exit status (0).
 
     Writes into ``config.out``: episodes.jsonl (every episode, appended as it finishes; a rerun resumes),
     table.md (Table I shape, Wilson 95 % intervals, paper values), success.png (grouped bar chart) and
@@ -323,7 +363,8 @@ def eval_main(config: EvalConfig, episode_fn: Callable[[EpisodeSpec], Mapping] |
         check_run_settings(out, config.run_settings(), store)
         recs = run_grid(episode_fn, cells, config.episodes, config.seed, store, progress=config.progress,
                         batch_episode_fn=batch_episode_fn, batch_size=config.batch_size, paired=config.paired,
-                        shard=config.shard, first_episode=config.first_episode)
+                        shard=config.shard, first_episode=config.first_episode, worker=worker,
+                        executor=config.executor)
     text = write_outputs(out, recs, methods=list(config.methods), cameras=list(config.cameras),
                          tasks=list(config.tasks), paper=_paper.PAPER_TABLE_I if config.paper else None)
     print(text)

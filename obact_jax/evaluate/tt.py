@@ -30,6 +30,7 @@ the true object motion.  Host-side numpy (4, 4) float64 poses, as ``sim.tasks``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
@@ -521,47 +522,65 @@ def run_eval(config: EvalConfig, context: TTContext | None = None) -> int:
     whose ``TTContext`` (built here on first use, ``robot_context``) holds its calibration
     (``run_calibration(config.seed, config.perfect_calibration, r)``), its sensor noise
     (``config.sensor_noise`` seeded by config.seed + r) and its demonstrations, recorded by that robot.
-    ``context`` (a caller reusing its demos) stands for robot 0 and must hold that robot.  Distractors in
+    ``context`` (a caller reusing its demos) stands for robot 0 and must hold that robot (serial executor
+    only: a context does not travel to other processes).  Distractors in
     the scenes ``config.distractors_in`` says.  ``config.batch_size`` > 1 runs batches of one cell through
     ``tt_episodes`` (the same records; the physics of a batch, robots mixed, in one rollout), 1 one
     episode at a time.  ``config.view_cache_dir``: the folder of the view cache shared with other grids
-    (``plan_cache``; None: none).
+    (``plan_cache``; None: none).  ``config.executor`` runs the batches: each of its processes builds one
+    ``TTWorker`` (its contexts and compiled functions live as long as the process).
     """
     from obact_jax.evaluate.grid import eval_main
+    from obact_jax.executor import SerialExecutor
 
     if not isinstance(config, EvalConfig):
         raise ValueError(f"config must be an EvalConfig, got {type(config).__name__}")
     if "bc" in config.methods:
         raise ValueError("methods: trajectory transfer's run_eval runs 'tt' only (BC: evaluate.bc.run_eval)")
-    robots: dict[int, TTContext] = {}
     if context is not None:
+        if not isinstance(config.executor, SerialExecutor):
+            raise ValueError("context: only with the serial executor (each worker process builds its own)")
         want = robot_context(config, 0)
         if not (_same_calibration(context.calib, want.calib) and context.sensor == want.sensor and context.robot == 0):
             raise ValueError("context holds another robot than config's robot 0 (calibration or sensor noise)")
-        robots[0] = context
-    kw = dict(pipeline_config=config.pipeline_config, reassign_actor=config.reassign_actor, roles_method=config.roles,
-              view_cache=None if config.view_cache_dir is None else ViewCache(config.view_cache_dir))
+    return eval_main(config, worker=functools.partial(TTWorker, config.absolute(), context))
 
-    def robot_of(spec) -> TTContext:
-        r = config.robot_of(spec.episode)
-        if r not in robots:
-            robots[r] = robot_context(config, r)
-        return robots[r]
 
-    def episode_fn(spec):
-        return tt_episode(spec, robot_of(spec), distractors=config.distractors_in(spec.episode), **kw).to_json()
+class TTWorker:
+    """The batch episode function of ``run_eval`` for ``config``, built once in each process that runs
+    episodes: ``worker(specs: list[EpisodeSpec]) -> list[dict]`` (``TTRecord.to_json()`` each), one
+    ``TTContext`` per robot made on first use and kept (its demos, scene handles), ``close()`` releases the
+    ones made here.  ``config.batch_size`` 1: ``tt_episode`` one by one; else ``tt_episodes``."""
 
-    def batch_fn(specs):
-        return [r.to_json() for r in tt_episodes(specs, [robot_of(s) for s in specs],
-                                                 distractors=[config.distractors_in(s.episode) for s in specs], **kw)]
+    def __init__(self, config: EvalConfig, context: TTContext | None = None):
+        self.config = config
+        self.given = context
+        self.robots: dict[int, TTContext] = {} if context is None else {0: context}
+        self.kw = dict(pipeline_config=config.pipeline_config, reassign_actor=config.reassign_actor,
+                       roles_method=config.roles,
+                       view_cache=None if config.view_cache_dir is None else ViewCache(config.view_cache_dir))
 
-    try:
-        # batch_size 1: one episode at a time; else each batch's open-loop executions run as one rollout
-        return eval_main(config, episode_fn, batch_episode_fn=batch_fn if config.batch_size > 1 else None)
-    finally:
-        for r, c in robots.items():
-            if c is not context:
+    def robot_of(self, spec) -> TTContext:
+        r = self.config.robot_of(spec.episode)
+        if r not in self.robots:
+            self.robots[r] = robot_context(self.config, r)
+        return self.robots[r]
+
+    def __call__(self, specs) -> list[dict]:
+        config = self.config
+        if config.batch_size == 1:  # one at a time
+            return [tt_episode(s, self.robot_of(s), distractors=config.distractors_in(s.episode), **self.kw).to_json()
+                    for s in specs]
+        # each batch's open-loop executions run as one rollout
+        return [r.to_json() for r in tt_episodes(specs, [self.robot_of(s) for s in specs],
+                                                 distractors=[config.distractors_in(s.episode) for s in specs],
+                                                 **self.kw)]
+
+    def close(self) -> None:
+        for c in self.robots.values():
+            if c is not self.given:
                 c.close()
+        self.robots = {} if self.given is None else {0: self.given}
 
 
 def robot_context(config: EvalConfig, robot: int) -> TTContext:
@@ -580,5 +599,5 @@ def _same_calibration(a: noise.Calibration, b: noise.Calibration) -> bool:
 
 
 __all__ = ["CAMERA_MODES", "INLIER_THRESHOLD", "EpisodeScene", "SceneView", "execution_job", "execution_stage",
-           "pose_stage", "robot_context", "roles_stage", "run_eval", "view_stage", "transfer_stage", "transferred_in_world", "true_delta_cam",
+           "pose_stage", "robot_context", "roles_stage", "run_eval", "TTWorker", "view_stage", "transfer_stage", "transferred_in_world", "true_delta_cam",
            "tt_episode", "tt_episodes", "scene_view", "view_key"]

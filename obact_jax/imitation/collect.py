@@ -63,7 +63,8 @@ Only successful oracle demos are kept: an unreachable view or a failed oracle mo
 **Files and resume.**  Every file is written atomically; a demo is done once its sidecar exists (the .npz
 is written first).  Rerunning with the same arguments skips the finished demos (nothing is rewritten when
 none is left); ``--demos`` may grow; any other difference from the stored dataset.json is a
-``DatasetMismatch`` naming the fields.
+``DatasetMismatch`` naming the fields.  The demos may be recorded elsewhere (``--executor ray``:
+``DemoWorker``s on Ray workers, ``obact_jax.executor``); this process alone writes the files.
 
 Host-side numpy (4, 4) float64 poses, as ``sim.tasks``; the kinematics in batched float32 JAX calls.  The one
 module of ``imitation`` that needs the simulator (MuJoCo): ``obact_jax.imitation`` does not import it, and
@@ -73,12 +74,14 @@ it imports ``evaluate`` (the robot population, the protocol name, the code versi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import glob
 import hashlib
 import json
 import math
 import os
 import time
+from typing import Any
 
 import jax.numpy as jnp
 import mujoco
@@ -86,6 +89,7 @@ import numpy as np
 
 from obact_jax import robot
 from obact_jax._io import atomic_write_bytes
+from obact_jax.executor import SerialExecutor
 from obact_jax.geometry import host
 from obact_jax.geometry.camera import gl_pose_to_cv_np
 from obact_jax.imitation.dataset import Episode, load_episode_npz, save_episode_npz
@@ -206,7 +210,9 @@ class CollectConfig:
     into ``out``.  seed: the run seed (demo scenes, the robot population); robots: K (demo d on robot
     d mod K); sensor_noise: 'd405' | 'off'; width x height: the policy image (default 128 x 96, 4:3);
     stride: control steps per policy step (5: 10 Hz); perfect_calibration: no calibration error (belief =
-    truth); max_tries: seeds tried per demo; progress: a tqdm bar."""
+    truth); max_tries: seeds tried per demo; progress: a tqdm bar; executor: where the demos are recorded
+    (``obact_jax.executor``: ``SerialExecutor()``, this process, or a ``RayExecutor``; not part of the
+    dataset's identity: the same files either way)."""
 
     out: str
     task: str
@@ -221,6 +227,7 @@ class CollectConfig:
     perfect_calibration: bool = False
     max_tries: int = MAX_TRIES
     progress: bool = True
+    executor: Any = SerialExecutor()
 
     def __post_init__(self):
         if not isinstance(self.out, (str, os.PathLike)) or not os.fspath(self.out):
@@ -244,6 +251,9 @@ class CollectConfig:
             object.__setattr__(self, name, bool(getattr(self, name)))
         if self.width > 1280 or self.height > 960:
             raise ValueError(f"width x height must be at most 1280 x 960, got {self.width} x {self.height}")
+        if not callable(getattr(self.executor, "run", None)):
+            raise ValueError(f"executor must be an obact_jax.executor executor (SerialExecutor, RayExecutor), "
+                             f"got {self.executor!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -579,14 +589,70 @@ def _open(config: CollectConfig) -> DatasetInfo:
     return info
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class DemoOutcome:
+    """What one demo index came to, as a worker returns it for ``collect`` to write: ``demo``; ``episode``
+    (the ``Episode`` to store, None when every try failed); ``record`` (the sidecar JSON of a kept demo, else
+    the failed_XXXX.json record)."""
+
+    demo: int
+    episode: Episode | None
+    record: dict
+
+
+class DemoWorker:
+    """Records demo indices of ``config``: ``worker(demos: list[int]) -> list[DemoOutcome]``, built once in
+    each process that records (the task's scene, one renderer per robot, kept; ``close()`` releases them).
+    It writes nothing: ``collect``, the one writer, stores what it returns."""
+
+    def __init__(self, config: CollectConfig):
+        from obact_jax.evaluate.grid import code_version
+        self.config = config
+        self.task = get_task(config.task)
+        self.cfg = task_config(config.camera)
+        self.ts = self.task.build(self.cfg)
+        self.code = code_version()
+        self.renderers: dict[int, SceneRenderer] = {}
+
+    def demo(self, d: int) -> DemoOutcome:
+        """Demo ``d``: up to ``max_tries`` seeds until the oracle succeeds (a ``DemoFailed`` try moves on)."""
+        from obact_jax.evaluate.tt_context import run_calibration
+
+        config, task, ts = self.config, self.task, self.ts
+        r = d % config.robots
+        calib = run_calibration(config.seed, config.perfect_calibration, robot=r)
+        if r not in self.renderers:
+            self.renderers[r] = SceneRenderer(ts.scene, sensor_preset(config.sensor_noise, seed=config.seed + r))
+        failed = []
+        for a in range(config.max_tries):
+            s = demo_seed(config.seed, config.task, config.camera, d, a)
+            state = task.randomise(s, self.cfg)
+            T_world_cam, view = _view_of(task, state, config.camera, s)
+            try:
+                rec = record_demo(task, ts, state, calib, T_world_cam, renderer=self.renderers[r], width=config.width,
+                                  height=config.height, stride=config.stride, ik_seed=s)
+            except DemoFailed as e:
+                failed.append(dict(attempt=a, seed=s, reason=str(e)))
+                continue
+            return DemoOutcome(d, rec.episode, _sidecar(rec, demo=d, seed=s, robot_index=r, tries=a, failed=failed,
+                                                        view=view, calib=calib, code=self.code))
+        return DemoOutcome(d, None, dict(demo=d, robot_seed=r, failed_tries=failed, code=self.code))
+
+    def __call__(self, demos: list[int]) -> list[DemoOutcome]:
+        return [self.demo(int(d)) for d in demos]
+
+    def close(self) -> None:
+        for rd in self.renderers.values():
+            rd.close()
+        self.renderers = {}
+
+
 def collect(config: CollectConfig) -> DatasetInfo:
     """Record ``config.demos`` demonstrations into ``config.out`` (resuming what is there) and return the
-    dataset's info as written to dataset.json.  Raises ``DatasetMismatch`` when ``out`` holds another
-    dataset (the message names the differing fields)."""
+    dataset's info as written to dataset.json.  The demos are recorded by ``DemoWorker``s on
+    ``config.executor`` (one demo a batch); this process writes every file, each demo's as it returns.
+    Raises ``DatasetMismatch`` when ``out`` holds another dataset (the message names the differing fields)."""
     from tqdm import tqdm
-
-    from obact_jax.evaluate.grid import code_version
-    from obact_jax.evaluate.tt_context import run_calibration
 
     if not isinstance(config, CollectConfig):
         raise ValueError(f"config must be a CollectConfig, got {type(config).__name__}")
@@ -595,43 +661,27 @@ def collect(config: CollectConfig) -> DatasetInfo:
     info_path = os.path.join(out, "dataset.json")
     todo = [d for d in range(config.demos)
             if not os.path.exists(_episode_path(out, d, "json")) and not os.path.exists(_failed_path(out, d))]
-    task = get_task(config.task)
-    cfg = task_config(config.camera)
-    ts = task.build(cfg)
-    code = code_version() if todo else ""
-    renderers: dict[int, SceneRenderer] = {}
     bar = tqdm(total=config.demos, initial=config.demos - len(todo), disable=not config.progress,
                desc=f"collect {config.task} {config.camera}", unit="demo")
-    try:
-        for d in todo:
-            r = d % config.robots
-            calib = run_calibration(config.seed, config.perfect_calibration, robot=r)
-            if r not in renderers:
-                renderers[r] = SceneRenderer(ts.scene, sensor_preset(config.sensor_noise, seed=config.seed + r))
-            failed = []
-            for a in range(config.max_tries):
-                s = demo_seed(config.seed, config.task, config.camera, d, a)
-                state = task.randomise(s, cfg)
-                T_world_cam, view = _view_of(task, state, config.camera, s)
-                try:
-                    rec = record_demo(task, ts, state, calib, T_world_cam, renderer=renderers[r], width=config.width,
-                                      height=config.height, stride=config.stride, ik_seed=s)
-                except DemoFailed as e:
-                    failed.append(dict(attempt=a, seed=s, reason=str(e)))
-                    continue
-                save_episode_npz(_episode_path(out, d, "npz"), rec.episode)
-                _write_json(_episode_path(out, d, "json"), _sidecar(
-                    rec, demo=d, seed=s, robot_index=r, tries=a, failed=failed, view=view, calib=calib, code=code))
-                break
+
+    def on_result(_, outcomes: list[DemoOutcome]) -> None:
+        nonlocal info
+        for o in outcomes:
+            if os.path.exists(_episode_path(out, o.demo, "json")) or os.path.exists(_failed_path(out, o.demo)):
+                continue  # stored already: a demo is never written twice
+            if o.episode is not None:
+                save_episode_npz(_episode_path(out, o.demo, "npz"), o.episode)  # the .npz first: done = sidecar
+                _write_json(_episode_path(out, o.demo, "json"), o.record)
             else:
-                _write_json(_failed_path(out, d), dict(demo=d, robot_seed=r, failed_tries=failed, code=code))
+                _write_json(_failed_path(out, o.demo), o.record)
             info = _with_results(info, out)
             _write_json(info_path, info.to_json())
             bar.update(1)
+
+    try:
+        config.executor.run(functools.partial(DemoWorker, config), [[d] for d in todo], on_result)
     finally:
         bar.close()
-        for rd in renderers.values():
-            rd.close()
     final = _with_results(info, out)
     if final.to_json() != _read_json(info_path, "dataset info"):  # e.g. grown demos, or an interrupted update
         _write_json(info_path, final.to_json())
@@ -669,6 +719,7 @@ def load_dataset(path: str | os.PathLike) -> tuple[DatasetInfo, list[Episode]]:
     return info, episodes
 
 
-__all__ = ["CAMERAS", "CollectConfig", "DatasetInfo", "DatasetMismatch", "DemoFailed", "DemoRecord", "FORMAT",
+__all__ = ["CAMERAS", "CollectConfig", "DatasetInfo", "DatasetMismatch", "DemoFailed", "DemoOutcome", "DemoRecord",
+           "DemoWorker", "FORMAT",
            "av_view", "collect", "demo_seed", "load_dataset", "record_demo", "setup_record", "static_camera",
            "summary", "task_config"]
