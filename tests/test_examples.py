@@ -29,15 +29,21 @@ EXPECTED = {
     "train_act_tiny.py": [r"recorded \d+ frames", r"training loss: \[", r"step 2: ensembled action xyz"],
     "trajectory_transfer.py": [r"RANSAC inliers \d+, pose valid True", r"Delta\^C error: " + NUM + " mm",
                                r"transferred trajectory error: " + NUM + " mm", r"success (True|False)"],
+    "evaluate_many_scenes.py": [r"8 scenes on 2 device\(s\); images \(8, 1, 48, 64, 3\), actions \(8, 8, 14\)",
+                                r"scene 0 on cpu:0: left gripper ends " + NUM + " cm from its target",
+                                r"scene 7 on cpu:1: left gripper ends " + NUM + " cm from its target"],
     "plan_view_pick_mug.py": [r"observer (left|right), actor (left|right); plan valid",
                               r"held-out PSNR of the 3DGS fit: " + NUM + " dB", r"eq. 7 loss " + NUM + " -> " + NUM,
                               r"stage seconds: \{"],
 }
+# examples run with extra environment: two CPU devices for the sharded one
+ENV = {"evaluate_many_scenes.py": {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}}
 SLOW = {"refine_view.py", "fit_rgbd_views.py", "train_act_tiny.py", "trajectory_transfer.py", "plan_view_pick_mug.py"}
 
 
-def _run(args, tmp_path, timeout=1800):
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), MUJOCO_GL="egl")
+def _run(args, tmp_path, timeout=1800, extra_env=None):
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), MUJOCO_GL="egl",
+               **(extra_env or {}))
     out = subprocess.run([sys.executable, *args], cwd=tmp_path, env=env, capture_output=True, text=True,
                          timeout=timeout)
     assert out.returncode == 0, f"exit {out.returncode}\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}"
@@ -58,7 +64,7 @@ def test_examples_are_short_and_have_main():
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in EXPECTED])
 def test_example_runs(name, tmp_path):
-    stdout = _run([os.path.join(EXAMPLES, name)], tmp_path)
+    stdout = _run([os.path.join(EXAMPLES, name)], tmp_path, extra_env=ENV.get(name))
     for pattern in EXPECTED[name]:
         assert re.search(pattern, stdout), f"{name}: no line matching {pattern!r} in\n{stdout}"
 
