@@ -40,8 +40,8 @@ import importlib
 
 __version__ = "0.1.0"
 
-_SUBPACKAGES = ("geometry", "optim", "compilation", "executor", "splat", "vision", "sim", "robot", "active", "imitation",
-                "evaluate", "kernels")
+_SUBPACKAGES = ("geometry", "optim", "compilation", "executor", "splat", "vision", "sim", "robot", "active",
+                "imitation", "evaluate", "kernels")
 
 __all__ = ["__version__", *_SUBPACKAGES]
 

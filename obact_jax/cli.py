@@ -14,6 +14,7 @@ from typing import Sequence
 import obact_jax
 from obact_jax.evaluate import paper as _paper
 from obact_jax.evaluate.config import DISTRACTOR_MODES, OCCLUSION_NAMES, ROLE_METHODS, SENSOR_NOISE, EvalConfig
+from obact_jax.executor import EXECUTORS
 
 EVAL_METHODS = ("tt", "bc")  # one per run: the two grids share the view cache, not a process
 
@@ -47,7 +48,7 @@ def add_executor_arguments(parser: argparse.ArgumentParser) -> argparse.Argument
     """``--executor serial|ray [--address ADDR] [--ray-workers N] [--ray-cpus-per-worker C]
     [--ray-gpus-per-worker G]`` (``obact_jax.executor``), shared by ``obact eval`` and ``obact collect``."""
     g = parser.add_argument_group("where the work runs")
-    g.add_argument("--executor", choices=("serial", "ray"), default="serial",
+    g.add_argument("--executor", choices=EXECUTORS, default="serial",
                    help="'serial' (default: this process) or 'ray': batches as tasks on Ray workers, this process "
                         "writing the one resumable output (pip install 'obact_jax[ray]')")
     g.add_argument("--address", default=None,
@@ -163,7 +164,8 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
 def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``obact collect`` options to ``parser`` and return it: --task --camera av|static --demos N
     --out DIR  --seed 0  --robots 5  --sensor-noise d405|off  --width 128 --height 96 --stride 5
-    --perfect-calibration  --no-progress, and those of ``add_executor_arguments`` (``imitation.collect.CollectConfig``)."""
+    --perfect-calibration  --no-progress, and those of ``add_executor_arguments``
+    (``imitation.collect.CollectConfig``)."""
     parser.add_argument("--task", required=True, choices=_paper.TASKS, help="task name")
     parser.add_argument("--camera", required=True, choices=("av", "static"),
                         help="'av': the observer at a demonstration view around v*_demo per demo; 'static': one "

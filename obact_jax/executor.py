@@ -45,7 +45,8 @@ class Executor(Protocol):
         as it finishes.  Raises what the batch function raises."""
 
 
-def _close(fn) -> None:
+def close_worker(fn) -> None:
+    """``fn.close()`` where a built batch function has one."""
     close = getattr(fn, "close", None)
     if callable(close):
         close()
@@ -70,7 +71,7 @@ class SerialExecutor:
             for i, items in enumerate(batches):
                 on_result(i, _checked(fn(list(items)), list(items)))
         finally:
-            _close(fn)
+            close_worker(fn)
 
 
 class _Actor:
@@ -221,7 +222,7 @@ class RayExecutor:
             if error is not None:
                 raise error
         finally:
-            for a in actors:
+            for a in actors:  # a Ray worker's batch function is not closed: its process ends here
                 try:
                     ray.kill(a, no_restart=True)
                 except Exception:  # already gone
@@ -233,4 +234,5 @@ class RayExecutor:
 
 EXECUTORS = ("serial", "ray")
 
-__all__ = ["EXECUTORS", "Executor", "FORWARD_ENV", "RAY_HINT", "RayExecutor", "SerialExecutor", "import_ray"]
+__all__ = ["EXECUTORS", "Executor", "FORWARD_ENV", "RAY_HINT", "RayExecutor", "SerialExecutor", "close_worker",
+           "import_ray"]

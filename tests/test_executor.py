@@ -11,6 +11,7 @@ import random
 import sys
 import tempfile
 import time
+import warnings
 
 import pytest
 import ray
@@ -74,7 +75,9 @@ def make(fn, *args):
 def cluster():
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     temp = tempfile.mkdtemp(prefix="obact-ray-test-")
-    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=temp, log_to_driver=False)
+    with warnings.catch_warnings():  # JAX warns on any fork; Ray's is an exec of its own processes
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
+        ray.init(num_cpus=2, include_dashboard=False, _temp_dir=temp, log_to_driver=False)
     yield
     ray.shutdown()
     ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])

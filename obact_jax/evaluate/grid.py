@@ -28,7 +28,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 from obact_jax.evaluate import paper as _paper
 from obact_jax.evaluate.config import RUN_SETTINGS, EvalConfig
 from obact_jax.evaluate.results import REQUIRED_FIELDS, EpisodeStore, atomic_write_bytes, record_key, to_jsonable
-from obact_jax.executor import Executor, SerialExecutor
+from obact_jax.executor import Executor, SerialExecutor, close_worker
 from obact_jax.evaluate.stats import Z95, tally, wilson_interval
 
 SEED_BITS = 31  # per-episode seeds fit in int32: valid for jax.random.key without x64 and for numpy
@@ -290,9 +290,7 @@ class _RecordWorker:
         return [to_jsonable(_make_record(s, r, dt)) for s, r in zip(batch, results)]
 
     def close(self) -> None:
-        close = getattr(self.fn, "close", None)
-        if callable(close):
-            close()
+        close_worker(self.fn)
 
 
 def _batches(specs: list[EpisodeSpec], size: int) -> Iterable[list[EpisodeSpec]]:
