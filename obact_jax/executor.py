@@ -104,7 +104,8 @@ class RayExecutor:
     address ("auto", "host:6379", "ray://host:10001"; every node needs obact_jax installed).  When Ray is
     already initialised in this process (e.g. by a caller), it is used as it is and left running.
     workers: actors (None: as many as the cluster's CPUs, and GPUs when ``gpus_per_worker`` > 0, hold, at
-    most one per batch); cpus_per_worker / gpus_per_worker: each actor's ``num_cpus`` / ``num_gpus``;
+    most one per batch); cpus_per_worker / gpus_per_worker: each actor's ``num_cpus`` / ``num_gpus`` (Ray's
+    scheduling units: a GPU worker sees only its GPUs, but a worker's XLA and MuJoCo threads are not capped);
     max_attempts: tries of one batch whose workers keep dying before the run gives up (RuntimeError);
     xla_cache: each worker turns on the persistent XLA cache (``compilation.enable_cache``, its
     ``OBACT_JAX_CACHE``), as the ``obact`` command does in this process."""
