@@ -215,6 +215,8 @@ def _jsonl(path):
         return [json.loads(x) for x in f]
 
 
+@pytest.mark.slow  # ~80 s cold, most of it the TT episode's compile in three processes; the seam is the fast
+# tests' (run_grid through RayExecutor) and TTWorker is test_tt_eval's (the serial path runs it too)
 def test_obact_eval_tt_through_ray_gives_the_serial_records(cluster, tmp_path, monkeypatch):
     from obact_jax.cli import main
 
