@@ -32,6 +32,7 @@ Subpackages:
     active     the active-vision method: exploration, roles, candidates, scoring, refinement, plan_view
     imitation  the actor: trajectory transfer and ACT behaviour cloning
     evaluate   Table I episodes, the evaluation grid, statistics, tables and charts
+    viewer     see a run: its on-disk viewer data (views.json, scene.ply) and ``obact view``, a viser browser viewer
     kernels    accelerator kernels behind the splat backend switch (installed as ``obact_jax.kernels``)
 """
 
@@ -40,7 +41,7 @@ import importlib
 __version__ = "0.1.0"
 
 _SUBPACKAGES = ("geometry", "optim", "compilation", "splat", "vision", "sim", "robot", "active", "imitation",
-                "evaluate", "kernels")
+                "evaluate", "viewer", "kernels")
 
 __all__ = ["__version__", *_SUBPACKAGES]
 

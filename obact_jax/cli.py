@@ -157,6 +157,14 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "cloning)"))
     add_collect_arguments(sub.add_parser("collect", help="record oracle demonstrations for behaviour cloning"))
     add_train_arguments(sub.add_parser("train", help="train an ACT policy on an obact collect dataset"))
+    v = sub.add_parser("view", help="serve a browser viewer (viser) of a stored run: the Gaussians, the cameras, "
+                                    "the robot")
+    v.add_argument("run_dir", metavar="RUN_DIR",
+                   help="a folder holding viewer data (views.json) at or below it: an obact demo --out, or an "
+                        "obact eval --out run with --save-views")
+    v.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
+    v.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 for every interface)")
     return p
 
 
@@ -264,6 +272,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "train":
         return run_train(parser, args)
+    if args.command == "view":
+        from obact_jax.viewer.server import serve
+        if not 0 < args.port < 65536:
+            parser.error(f"--port must be in 1..65535, got {args.port}")
+        try:
+            serve(args.run_dir, host=args.host, port=args.port, stream=sys.stderr)
+        except FileNotFoundError as e:
+            parser.error(str(e))
+        return 0
     parser.error(f"unknown command {args.command!r}")
     return 2
 
