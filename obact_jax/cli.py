@@ -48,7 +48,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     --method tt  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
     --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
     --reassign-actor  --roles location|match|reach  --sensor-noise d405|off  --robots 5  --distractors half|off|all
-    --first-episode F  --shard I/N  --view-cache DIR|none  --report.
+    --first-episode F  --shard I/N  --view-cache DIR|none  --report  --video  --save-views.
     ``eval_config`` turns the parsed options into an ``EvalConfig``."""
     parser.add_argument("--method", type=_csv(EVAL_METHODS), default=["tt"],
                         help="tt (trajectory transfer) or bc (behaviour cloning: needs --policy); one per run")
@@ -96,6 +96,14 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
                              "share it")
     parser.add_argument("--report", action="store_true",
                         help="run nothing: write the table, chart and summary from the episodes already in --out")
+    parser.add_argument("--video", action="store_true",
+                        help="write an MP4 of each episode's execution from the observer's wrist camera into "
+                             "OUT/videos/<cell>/<episode>.mp4 (linked from table.md; about 2 s an episode; needs "
+                             "pip install -e '.[video]')")
+    parser.add_argument("--save-views", action="store_true",
+                        help="write the viewer data of every AV plan computed in this run into "
+                             "OUT/viewer/<cell>/<episode>/ (obact view OUT serves it; about 1 MB an episode; a view "
+                             "cache hit has no plan: use --view-cache none to recompute)")
     parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
                         help="run only episodes I, I+N, ... of the grid (parallel processes, one --out each; "
                              "concatenate their episodes.jsonl into one folder and write the merged table "
@@ -114,13 +122,13 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
         paper=not args.no_paper, report=args.report, perfect_calibration=args.perfect_calibration,
         reassign_actor=args.reassign_actor, roles=args.roles, sensor_noise=args.sensor_noise, robots=args.robots,
         distractors=args.distractors, view_cache=None if args.view_cache.lower() == "none" else args.view_cache,
-        policy=args.policy)
+        policy=args.policy, video=args.video, save_views=args.save_views)
 
 
 def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``obact collect`` options to ``parser`` and return it: --task --camera av|static --demos N
     --out DIR  --seed 0  --robots 5  --sensor-noise d405|off  --width 128 --height 96 --stride 5
-    --perfect-calibration  --no-progress (``imitation.collect.CollectConfig``)."""
+    --perfect-calibration  --no-progress  --video (``imitation.collect.CollectConfig``)."""
     parser.add_argument("--task", required=True, choices=_paper.TASKS, help="task name")
     parser.add_argument("--camera", required=True, choices=("av", "static"),
                         help="'av': the observer at a demonstration view around v*_demo per demo; 'static': one "
@@ -135,6 +143,9 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     parser.add_argument("--stride", type=int, default=5, help="control steps per policy step (default 5: 10 Hz)")
     parser.add_argument("--perfect-calibration", action="store_true", help="no calibration error on any robot")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--video", action="store_true",
+                        help="also write DIR/videos/episode_XXXX.mp4 per demo: the observer's wrist camera at 320 x "
+                             "240 (needs pip install -e '.[video]')")
     return parser
 
 
@@ -153,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--fast", action="store_true", help="a cheaper pipeline preset (fewer Gaussians and steps)")
     d.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="d405",
                    help="wrist-camera noise: 'd405' (default; sim.sensor) or 'off' (exact renders)")
+    d.add_argument("--video", action="store_true",
+                   help="also write OUT/videos/demo.mp4: the observer's wrist camera through the robot's moves "
+                        "(needs pip install -e '.[video]')"),
     add_eval_arguments(sub.add_parser("eval", help="run the Table I evaluation grid (trajectory transfer or behaviour "
                                                    "cloning)"))
     add_collect_arguments(sub.add_parser("collect", help="record oracle demonstrations for behaviour cloning"))
@@ -234,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--task must be one of {sorted(TASKS)}, got {args.task!r}")
         run_demo(args.out, task_name=args.task, seed=args.seed, occluders=not args.no_occluder,
                  config=PipelineConfig.fast() if args.fast else PipelineConfig(),
-                 sensor=sensor_preset(args.sensor_noise, seed=args.seed))
+                 sensor=sensor_preset(args.sensor_noise, seed=args.seed), video=args.video)
         return 0
     if args.command == "eval":
         try:
@@ -261,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
             config = _collect.CollectConfig(
                 out=args.out, task=args.task, camera=args.camera, demos=args.demos, seed=args.seed,
                 robots=args.robots, sensor_noise=args.sensor_noise, width=args.width, height=args.height,
-                stride=args.stride, perfect_calibration=args.perfect_calibration, progress=not args.no_progress)
+                stride=args.stride, perfect_calibration=args.perfect_calibration, progress=not args.no_progress,
+                video=args.video)
         except ValueError as e:
             parser.error(str(e))
         try:

@@ -5,6 +5,11 @@ occluders), runs ``active.pipeline.plan_view`` (stages 1-8) on the occluded test
 per stage, writes PNGs of every stage and a ``summary.json`` into the output folder, and prints the
 stage timing table next to the paper's Table III and the key-part visibility at the best exploration
 view versus at the reached view.
+
+It also writes the run's viewer data into ``OUT/viewer/`` (``viewer.data``: the Gaussians as an Inria .ply,
+every camera's pose, intrinsics and score, the robot's final joints; ``obact view OUT`` serves it) and,
+with ``video``, ``OUT/videos/demo.mp4``: the observer's wrist camera through the robot's moves
+(exploration, then the move to the reached view), held a second at the reached view.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from obact_jax._io import atomic_write_bytes
 from obact_jax import robot
 from obact_jax.active.pipeline import PAPER_TABLE_III, STAGES, PipelineConfig, ViewPlan, plan_view
 from obact_jax.evaluate.tt_demo import DEMO_SEED, record_tt_demo
-from obact_jax.sim import aloha, noise
+from obact_jax.sim import aloha, noise, video as _video
 from obact_jax.sim.sensor import SensorNoiseConfig
 from obact_jax.sim.tasks import get_task
 from obact_jax.sim.tasks.base import TaskConfig
@@ -86,11 +91,32 @@ def timing_table(plan: ViewPlan) -> str:
     return "\n".join(rows)
 
 
+VIEWER_DIR = "viewer"
+VIDEO_PATH = os.path.join("videos", "demo.mp4")
+
+
+def where_to_look(out: str, pictures: list[str], video: bool) -> str:
+    """The lines ``obact demo`` ends with: where its pictures, viewer data and video are, and how to open
+    them."""
+    o = os.path.abspath(out)
+    lines = [f"pictures: {len(pictures)} PNGs in {o} (e.g. {os.path.join(o, 'reached.png')}; open with any image viewer)",
+             f"3D viewer: obact view {out}   then open http://127.0.0.1:8080 in a browser (the Gaussians, every "
+             f"camera coloured by role and score, the robot; click a camera for its image and render; needs "
+             f"pip install -e '.[viewer]')"]
+    if video:
+        lines.append(f"video: {os.path.join(o, VIDEO_PATH)} (the observer's wrist camera through the moves; any "
+                     f"video player or browser)")
+    else:
+        lines.append("video: rerun with --video for the observer's view of the robot's moves as an MP4")
+    return "\n".join(lines)
+
+
 def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: int = DEFAULT_SEED,
              occluders: bool = True, config: PipelineConfig = PipelineConfig(), stream=sys.stderr,
-             sensor: SensorNoiseConfig | None = None) -> dict:
+             sensor: SensorNoiseConfig | None = None, video: bool = False) -> dict:
     """Run the demo and write its outputs into ``out``; returns the summary dict (also summary.json).
-    sensor: the wrist cameras' noise (``sim.sensor``; None = exact renders)."""
+    sensor: the wrist cameras' noise (``sim.sensor``; None = exact renders); video: also write
+    ``out``/videos/demo.mp4 (module docstring)."""
     t_start = time.perf_counter()
 
     def say(msg):
@@ -111,10 +137,25 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
     say("recording the demonstration at v*_demo in another scene of the task")
     demo = record_tt_demo(task, calib, seed=DEMO_SEED + seed, camera=camera, verify=False, sensor=sensor).obs
     data = task.reset(ts, state)
+    trace = _video.StateTrace(round(aloha.CONTROL_HZ / _video.FILM_HZ)) if video else None
+    if trace is not None:
+        trace.mark(data)
     plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=tools.checker, seed=seed,
-                     progress=say)
-    say("writing pictures")
+                     progress=say, on_step=trace)
+    say("writing pictures and the viewer data")
     pictures = write_pictures(out, demo, plan)
+    from obact_jax.viewer.plan import robot_pose, save_plan_views
+    save_plan_views(os.path.join(out, VIEWER_DIR), plan, demo,
+                    title=f"obact demo: {task_name}, seed {seed}, occluders {'on' if occluders else 'off'}",
+                    robot=robot_pose(ts.scene, data.qpos),
+                    demo_truth=state.T_world_obj @ task.demo_view(state.demo_mirror))
+    if trace is not None:
+        say("filming the observer's moves")
+        t0 = time.perf_counter()
+        trace.states += [np.array(data.qpos)] * int(_video.FILM_HZ)  # a second at the reached view
+        frames = _video.film(ts.renderer, trace.states, f"{plan.observer}/wrist", width=CAPTURE[0], height=CAPTURE[1])
+        _video.write_mp4(os.path.join(out, VIDEO_PATH), frames, _video.FILM_HZ)
+        say(f"wrote {len(frames)} frames in {time.perf_counter() - t0:.1f} s")
     best = plan.best_exploration_view()
     vis_best = plan.exploration.views[best].key_visibility
     vis_max = max(plan.exploration.views[i].key_visibility for i in plan.exploration.of_arm(plan.observer))
@@ -137,7 +178,8 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
         "render_overflow": dict(plan.render_overflow), "key_visibility": {
             "best_exploration_view": {"index": best, "visibility": vis_best, "key_pixels": px_best},
             "max_over_observer_views": vis_max, "reached_view": vis_reached, "reached_key_pixels": px_reached},
-        "pictures": pictures, "wall_s": time.perf_counter() - t_start,
+        "pictures": pictures, "viewer": os.path.join(VIEWER_DIR, "views.json"),
+        "video": VIDEO_PATH if video else None, "wall_s": time.perf_counter() - t_start,
     }
     atomic_write_bytes(os.path.join(out, "summary.json"),
                        json.dumps(summary, indent=2, default=lambda o: o.item() if hasattr(o, "item") else str(o))
@@ -151,6 +193,7 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
           f"(128 x 96) {px_best} -> {px_reached}")
     print(f"held-out PSNR {plan.heldout_psnr:.1f} dB after test-time pose alignment ({plan.heldout_psnr_reported:.1f} dB "
           f"at the reported pose); outputs in {os.path.abspath(out)}")
+    print(where_to_look(out, pictures, video))
     if plan.max_render_overflow > 0:
         print(f"WARNING: truncated renders (tile overflow by stage {plan.render_overflow}); raise "
               f"PipelineConfig.render.tile_capacity (now {config.render.tile_capacity})", file=stream)

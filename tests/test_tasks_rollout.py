@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from obact_jax.sim.tasks import TaskConfig, get_task
-from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many
+from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many, execute_many_traced
 
 CFG = TaskConfig(occluders=True)
 
@@ -105,3 +105,39 @@ def test_bad_jobs_are_refused():
     (res, d_out), = execute_many([ExecutionJob(task, ts, st, task.oracle(ts, st), d)], nthread=2)
     assert d_out is d and res.stable and res.success
 
+
+def test_traced_rollout_films_what_execute_steps_through():
+    """The trace of a batched execution (qpos every 5th control step and at the end, what a video films)
+    equals the states ``Task.execute`` passes through, also for an episode the rollout stops on a warning
+    (run again one by one)."""
+    task = get_task("pick_mug")
+    ts = task.build(CFG)
+    st = task.randomise(0, CFG)
+    jobs, twins = [], []
+    for blow_up in (False, True):
+        d = task.reset(ts, st)
+        if blow_up:
+            d.qvel[:] = 1e30
+        jobs.append(ExecutionJob(task, ts, st, task.oracle(ts, st), d))
+        twins.append(copy.copy(d))
+    every = 5
+    one = []
+    for j, d in zip(jobs, twins):
+        trace = []
+
+        def before(i, t, data, action, trace=trace):
+            if i % every == 0:
+                trace.append(data.qpos.copy())
+        res, d_out = task.execute(ts, st, j.traj, data=d, before_step=before)
+        one.append((res, np.stack(trace + [d_out.qpos.copy()])))
+    many, traces = execute_many_traced(jobs, nthread=0, every=every)
+    for (r1, t1), (r2, _), t2 in zip(one, many, traces):
+        assert (r2.success, r2.stable) == (r1.success, r1.stable)
+        assert t2.shape == t1.shape and t2.shape[1] == ts.model.nq
+        np.testing.assert_allclose(t2, t1, rtol=0, atol=1e-9)
+    steps = task.plan_execution(ts, jobs[0].state, jobs[0].traj, task.reset(ts, jobs[0].state)).num_steps
+    assert len(traces[0]) == len(range(0, steps, 5)) + 1
+    # the arm moved: the frames differ
+    assert np.abs(traces[0][-1] - traces[0][0]).max() > 0.1
+    with pytest.raises(ValueError, match="every"):
+        execute_many_traced(jobs, every=0)

@@ -68,13 +68,14 @@ def _empty(arm: str, camera: Camera, T_target: np.ndarray) -> robot.Observation:
 def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibration, camera: Camera, *,
             renderer: SceneRenderer | None = None, checker: motion.CollisionChecker | None = None,
             seed: int = 0, planner_world: str = "perceived",
-            map_config: robot.MapConfig = robot.MapConfig()) -> Exploration:
+            map_config: robot.MapConfig = robot.MapConfig(), on_step=None) -> Exploration:
     """Visit the six exploration poses (``data`` is advanced in place; the arms end at views 2 and 5).
 
     camera: wrist intrinsics of the captures (``sim.aloha.wrist_camera()``); seed: IK seeds;
     planner_world: 'perceived' (default: the robot's model, the table and the map of the views so far) or
     'truth' (``checker``, the simulator's state); checker: the truth checker, and the motion settings of both
-    (default: this scene's own); map_config: the occupancy map's settings.
+    (default: this scene's own); map_config: the occupancy map's settings; on_step: ``robot.drive``'s
+    (called with ``data`` after every control step of the moves).
     """
     t0 = time.perf_counter()
     if planner_world not in robot.PLANNER_WORLDS:
@@ -105,7 +106,7 @@ def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibra
         plans = robot.plan_moves(planner, data, goals) if goals else {}
         go = {a: p.path for a, p in plans.items() if p.valid}
         if go:
-            sim_s += robot.drive(task, ts, data, go)
+            sim_s += robot.drive(task, ts, data, go, on_step=on_step)
         for v in pair:
             if arms[v] in go:
                 views[v] = robot.capture(renderer, task, ts, data, calib, arms[v], camera)

@@ -546,10 +546,10 @@ def goal_views(init: Initialisation, refinement: Refinement, cands: Candidates) 
 
 def move_observer(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibration, observer: str,
                   goals: list, renderer: SceneRenderer, checker: motion.CollisionChecker, camera: Camera,
-                  seed: int = 0) -> Reached | None:
+                  seed: int = 0, on_step=None) -> Reached | None:
     """Stage 8: drive ``observer`` to the first of ``goals`` ([(source, T_world_cam (4, 4))]) with a
     collision-free path in ``checker``'s world (``planner``; ``data`` advanced) and capture there with
-    ``camera``; None if none is reachable."""
+    ``camera``; None if none is reachable.  on_step: ``robot.drive``'s."""
     # the IK starts at the encoder readings (the joints as the robot knows them)
     q_now = np.asarray(noise.measured_joints(calib, observer, data.qpos[ts.scene.arm_qpos_adr[observer]]), np.float64)
     for source, T_goal in goals:
@@ -567,7 +567,7 @@ def move_observer(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.C
                 break
         if plan is None:
             continue
-        robot.drive(task, ts, data, {observer: plan.path})
+        robot.drive(task, ts, data, {observer: plan.path}, on_step=on_step)
         return Reached(T_goal, source, robot.capture(renderer, task, ts, data, calib, observer, camera))
     return None
 
@@ -584,12 +584,15 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
               exploration: Exploration | None = None, roles: RoleAssignment | None = None,
               force_actor: str | None = None, config: PipelineConfig = PipelineConfig(),
               renderer: SceneRenderer | None = None, checker: motion.CollisionChecker | None = None, seed: int = 0,
-              progress: Callable[[str], None] | None = None) -> ViewPlan:
+              progress: Callable[[str], None] | None = None,
+              on_step: Callable[[mujoco.MjData], None] | None = None) -> ViewPlan:
     """Stages 1-8 for the current scene in ``data`` (advanced in place by the robot's motions).
 
     demo: the demonstration capture at v*_demo (its rgb, obj_mask and camera are used);
     exploration / roles: reuse stages 1-2 when given; force_actor: fix the actor (tasks whose tool is
-    already in one gripper); progress: called with a short message as each stage starts.
+    already in one gripper); progress: called with a short message as each stage starts; on_step: called
+    with ``data`` after every control step of the robot's moves (exploration and stage 8; e.g. to film them,
+    ``sim.video.StateTrace``; it must not change the physics).
     Degenerate cases (nothing seen, no matches, no feasible candidate, unreachable goal) give
     ``valid=False`` with a reason; nothing raises for them and no pose is NaN.
     """
@@ -602,7 +605,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
         if exploration is None:
             say("exploring: six views, two at a time")
             exploration = explore(task, ts, data, calib, demo.camera, renderer=renderer, checker=checker, seed=seed,
-                                  planner_world=config.planner_world)
+                                  planner_world=config.planner_world, on_step=on_step)
     say("assigning observer and actor")
     with _timed(timings, "roles"):
         roles = choose_roles(jax.random.fold_in(key, 2), demo, exploration, config, roles, force_actor)
@@ -650,7 +653,7 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     say("moving the observer")
     with _timed(timings, "move"):
         reached = move_observer(task, ts, data, calib, roles.observer, goal_views(init, refinement, cands), renderer,
-                                world, demo.camera, seed)
+                                world, demo.camera, seed, on_step)
     plan = dataclasses.replace(plan, move=reached)
     if reached is None:
         return dataclasses.replace(plan, reason="no refined or candidate view could be reached without collision")

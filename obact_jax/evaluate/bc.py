@@ -29,6 +29,7 @@ import numpy as np
 from obact_jax import robot
 from obact_jax.evaluate.bc_loop import BCPolicy, PolicyJob, PolicyStage, run_policy
 from obact_jax.evaluate.config import PROTOCOL, EvalConfig
+from obact_jax.evaluate.media import Media, video_path, viewer_path, write_video
 from obact_jax.evaluate.plan_cache import ViewCache
 from obact_jax.evaluate.tt import EpisodeScene, scene_view
 from obact_jax.evaluate.tt_context import TTContext
@@ -95,6 +96,8 @@ class BCRecord:
     view_cached: bool = False
     times: dict = dataclasses.field(default_factory=dict)
     total_s: float = 0.0
+    video: str = ""  # the episode's video relative to the evaluation's folder ('' if none; ``evaluate.media``)
+    viewer: str = ""  # its viewer folder, likewise
 
     @property
     def success(self) -> bool:
@@ -126,6 +129,9 @@ class BCRecord:
             out["static_ik_ok"] = self.static_ik_ok
         if self.view_cached:
             out["view_cached"] = True
+        for k in ("video", "viewer"):
+            if getattr(self, k):
+                out[k] = getattr(self, k)
         out.update(times=dict(self.times), total_s=self.total_s, failure=self.failure)
         return out
 
@@ -136,7 +142,7 @@ def _other(arm: str) -> str:
 
 
 def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipeline_config, roles_method: str,
-             view_cache: ViewCache | None, matcher=None) -> tuple[dict, PolicyJob | None]:
+             view_cache: ViewCache | None, matcher=None, media: Media | None = None) -> tuple[dict, PolicyJob | None]:
     """The episode up to the closed loop: (the record's fields so far, the job or None when no view was
     reached)."""
     from obact_jax.active.pipeline import PipelineConfig
@@ -169,13 +175,23 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
         return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, _other(observer), observer)
     demo = ctx.demo(task)
     scene = EpisodeScene(task, ts, tools, state, data, int(spec.seed))
+    saved = {}
+    on_plan = None
+    if media is not None and media.views:
+        from obact_jax.evaluate.tt import save_views
+
+        def on_plan(plan):
+            t0 = time.perf_counter()
+            saved["viewer"] = viewer_path(spec)
+            save_views(os.path.join(media.out, saved["viewer"]), plan, scene, demo, spec)
+            times["viewer"] = time.perf_counter() - t0
     view = scene_view(ctx, scene, demo, "av", roles_method=roles_method, matcher=matcher,
-                      pipeline_config=pipeline_config, cache=view_cache)
+                      pipeline_config=pipeline_config, cache=view_cache, on_plan=on_plan)
     times.update(view.times)
     roles = view.roles
     actor, observer = roles.actor, roles.observer
     fields = dict(head, actor=actor, observer=observer, roles=roles, view=view.view, view_cached=view.cached,
-                  times=times)
+                  times=times, **saved)
     if view.view is None or not view.view.test_view_ok:
         return fields, None
     return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, actor, observer)
@@ -183,11 +199,13 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
 
 def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipeline_config=None,
                 roles_method: str = "location", view_cache: ViewCache | None = None, matcher=None,
-                max_steps: int | None = None) -> list[BCRecord]:
+                max_steps: int | None = None, media: Media | None = None) -> list[BCRecord]:
     """Behaviour-cloning episodes of one cell (``specs``: ``grid.EpisodeSpec``s), their closed loops run as one
     batch (``run_policy``).  contexts: one ``TTContext`` for all or one per spec (the robots of a
     population); distractors: a bool or one per spec; view_cache: shared with trajectory transfer's AV cells;
-    max_steps: the policy steps of the loop (default the policy's time limit)."""
+    max_steps: the policy steps of the loop (default the policy's time limit); media: what to write beside
+    the records (``evaluate.media``: a video of each closed loop from the observer's camera at the policy
+    rate, the AV plans' viewer data)."""
     specs = list(specs)
     ctxs = [contexts] * len(specs) if isinstance(contexts, TTContext) else list(contexts)
     dis = [bool(distractors)] * len(specs) if isinstance(distractors, (bool, np.bool_)) else [bool(d) for d in distractors]
@@ -197,11 +215,14 @@ def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipelin
     for s, c, d in zip(specs, ctxs, dis):
         t0 = time.perf_counter()
         prepared.append(_prepare(s, c, policy, distractors=d, pipeline_config=pipeline_config,
-                                 roles_method=roles_method, view_cache=view_cache, matcher=matcher))
+                                 roles_method=roles_method, view_cache=view_cache, matcher=matcher, media=media))
         prep_s.append(time.perf_counter() - t0)
     todo = [i for i, (_, job) in enumerate(prepared) if job is not None]
+    filming = media is not None and media.video
+    traces: list[list] = [[] for _ in todo]
     t0 = time.perf_counter()
-    stages = run_policy([prepared[i][1] for i in todo], policy, max_steps=max_steps)
+    stages = run_policy([prepared[i][1] for i in todo], policy, max_steps=max_steps,
+                        on_step=(lambda k, d: traces[k].append(np.array(d.qpos, np.float64))) if filming else None)
     share = (time.perf_counter() - t0) / max(len(todo), 1)
     out = []
     for i, (fields, job) in enumerate(prepared):
@@ -209,6 +230,11 @@ def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipelin
         if job is not None:
             fields["policy"] = stages[todo.index(i)]
             fields["times"] = {**fields["times"], "policy": share}
+            if filming:
+                fields["video"] = video_path(specs[i])
+                fields["times"]["video"] = write_video(media.out, fields["video"], job.ts.renderer,
+                                                       traces[todo.index(i)], job.observer,
+                                                       fps=aloha.CONTROL_HZ / policy.stride)
         out.append(BCRecord(**fields, total_s=prep_s[i] + (share if job is not None else 0.0)))
     return out
 
@@ -255,7 +281,8 @@ def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTCont
     def batch_fn(specs):
         recs = bc_episodes(specs, [robot_of(s) for s in specs], policy_of(specs[0].cell),
                            distractors=[config.distractors_in(s.episode) for s in specs],
-                           pipeline_config=config.pipeline_config, roles_method=config.roles, view_cache=cache)
+                           pipeline_config=config.pipeline_config, roles_method=config.roles, view_cache=cache,
+                           media=config.media)
         return [r.to_json() for r in recs]
 
     try:

@@ -157,10 +157,12 @@ def _stable(data: mujoco.MjData) -> bool:
 
 
 def run_policy(jobs: list[PolicyJob], policy: BCPolicy, *, max_steps: int | None = None,
-               ensemble_k: float = ENSEMBLE_K) -> list[PolicyStage]:
+               ensemble_k: float = ENSEMBLE_K, on_step=None) -> list[PolicyStage]:
     """Run ``policy`` on every job together (module docstring) for at most ``max_steps`` policy steps
     (default ``policy.max_steps``); each job's ``data`` is advanced.  Returns one PolicyStage per job.
-    The batch's result equals running each job alone (the policy and IK are per row)."""
+    The batch's result equals running each job alone (the policy and IK are per row).  on_step: called
+    with (job index, data) before the first policy step and after each policy step of a live job (e.g. to
+    film it at the policy rate; it must not change the physics)."""
     if not jobs:
         return []
     steps = policy.max_steps if max_steps is None else int(max_steps)
@@ -191,6 +193,9 @@ def run_policy(jobs: list[PolicyJob], policy: BCPolicy, *, max_steps: int | None
     images = np.zeros((b, policy.height, policy.width, 3), np.uint8)
     q_read = q_cmd.copy()
     opening = np.zeros(b)
+    if on_step is not None:
+        for i, j in enumerate(jobs):
+            on_step(i, j.data)
     for _ in range(steps):
         live = np.nonzero(~done)[0]
         if live.size == 0:
@@ -225,6 +230,8 @@ def run_policy(jobs: list[PolicyJob], policy: BCPolicy, *, max_steps: int | None
                     released[i] = True
                 control.control_step(s, j.data, ctrl)
             q_cmd[i], g_cmd[i] = q_to, g_to
+            if on_step is not None:
+                on_step(int(i), j.data)
             max_prog[i] = max(max_prog[i], float(j.task.progress(j.ts, j.data)))
             stable[i] = _stable(j.data)
             if not stable[i]:

@@ -55,6 +55,10 @@ class EvalConfig:
     ``evaluate.plan_cache``; "auto", the default: ``views`` beside ``out``, so grids written side by side
     share it; None: none; not a run setting, since a hit continues exactly as a miss would); policy (BC:
     the folder holding one ``obact train`` output per cell, ``<task>_<camera>/``; a run setting).
+    Media (``evaluate.media``, not run settings): video (an MP4 of each episode's execution from the
+    observer's wrist camera, OUT/videos/<cell>/<episode>.mp4, linked from table.md), save_views (the viewer
+    data of each AV plan this run computes, OUT/viewer/<cell>/<episode>/, for ``obact view OUT``; a view
+    cache hit has no plan to save).
     """
 
     out: str = "results/eval"
@@ -80,6 +84,10 @@ class EvalConfig:
     pipeline_config: Any = None  # active.pipeline.PipelineConfig | None
     view_cache: str | None = "auto"  # the view cache's folder (evaluate.plan_cache); "auto": views/ beside out
     policy: str | None = None  # BC: the folder of trained policies, <task>_<camera>/ each (evaluate.bc)
+    # media beside the records (``evaluate.media``; not run settings: they change nothing an episode does):
+    # an MP4 per episode of the execution from the observer's camera; the AV plans' viewer data
+    video: bool = False
+    save_views: bool = False
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once here)
@@ -103,7 +111,8 @@ class EvalConfig:
                 or not 0 <= shard[0] < shard[1]):
             raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {self.shard!r}")
         set_("shard", shard)
-        for k in ("paired", "progress", "paper", "report", "perfect_calibration", "reassign_actor"):
+        for k in ("paired", "progress", "paper", "report", "perfect_calibration", "reassign_actor", "video",
+                  "save_views"):
             if not isinstance(getattr(self, k), bool):
                 raise ValueError(f"{k} must be a bool, got {getattr(self, k)!r}")
         if self.roles not in ROLE_METHODS:
@@ -117,6 +126,14 @@ class EvalConfig:
             raise ValueError(f"policy must be None or a non-empty path string, got {self.policy!r}")
         if self.distractors not in DISTRACTOR_MODES:
             raise ValueError(f"distractors must be one of {DISTRACTOR_MODES}, got {self.distractors!r}")
+
+    @property
+    def media(self):
+        """The ``evaluate.media.Media`` of ``video`` and ``save_views`` (None when both are off)."""
+        if not (self.video or self.save_views):
+            return None
+        from obact_jax.evaluate.media import Media
+        return Media(self.out, video=self.video, views=self.save_views)
 
     @property
     def view_cache_dir(self) -> str | None:

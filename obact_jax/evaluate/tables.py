@@ -1,6 +1,7 @@
 """Table I-shaped Markdown of evaluation results: rows = method x camera, columns = task x {no occ, occ} + Sum,
 cells "k/n [lo-hi %]" with Wilson 95 % intervals, the paper's values in a row under each of ours; below it the
-paired comparison of AV and static on the same scenes (AV-only / static-only successes, exact McNemar p)."""
+paired comparison of AV and static on the same scenes (AV-only / static-only successes, exact McNemar p)
+and, where the records name videos (``obact eval --video``), links to a few of each cell's."""
 
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ ROW_LABELS: dict[tuple[str, str], str] = {
     ("bc", "av"): "BC AV",
 }
 ABSENT_MARK = "†"  # our cell has no counterpart in the paper's table
+VIDEOS_PER_CELL = 3  # videos linked a cell: successes and failures alike where both exist
 EMPTY = "—"        # no episodes
 # The occluded sum is also given without this task: most of the occluded gain of the v6 grid was its (issue 21)
 SUM_EXCLUDED = "retrieve_pack"
@@ -138,6 +140,43 @@ def table_markdown(records: Sequence[Mapping], *, methods: Sequence[str] | None 
                 lines.append(f"| ↳ paper | {pg[0]} | {pg[1]} |")
         lines += ["", paired_markdown(records, methods=methods, tasks=tasks,
                                       has=has).rstrip("\n")]
+    links = video_links(records, methods=methods, cameras=cameras, tasks=tasks)
+    if links:
+        lines += ["", links.rstrip("\n")]
+    return "\n".join(lines) + "\n"
+
+
+def video_links(records: Sequence[Mapping], *, methods: Sequence[str] | None = None,
+                cameras: Sequence[str] | None = None, tasks: Sequence[str] | None = None,
+                per_cell: int = VIDEOS_PER_CELL) -> str:
+    """Markdown linking up to ``per_cell`` videos of each cell (records' ``video``: a path relative to the
+    table's folder), the first failures and successes by episode taken in turn so both are seen; '' when no
+    record names a video.  Rows in the table's order."""
+    with_video = [r for r in records if r.get("video")]
+    if not with_video:
+        return ""
+    cells: dict = {}
+    for r in sorted(with_video, key=lambda r: int(r["episode"])):
+        cells.setdefault((r["method"], r["camera"], bool(r["occlusion"]), r["task"]), []).append(r)
+    order_m = list(methods) if methods is not None else _ordered({k[0] for k in cells}, _paper.METHODS)
+    order_c = list(cameras) if cameras is not None else _ordered({k[1] for k in cells}, _paper.CAMERAS)
+    order_t = list(tasks) if tasks is not None else _ordered({k[3] for k in cells}, _paper.TASKS)
+    lines = ["| Videos (observer's view of the execution) | episodes |", "|:---|:---|"]
+    for m in order_m:
+        for c in order_c:
+            for t in order_t:
+                for o in (False, True):
+                    recs = cells.get((m, c, o, t))
+                    if not recs:
+                        continue
+                    ok = [r for r in recs if r["success"]]
+                    bad = [r for r in recs if not r["success"]]
+                    pick = [x for pair in zip(bad, ok) for x in pair] + bad[len(ok):] + ok[len(bad):]
+                    pick = sorted(pick[:per_cell], key=lambda r: int(r["episode"]))
+                    links = ", ".join(f"[{int(r['episode'])} {'✓' if r['success'] else '✗'}]({r['video']})" for r in pick)
+                    lines.append(f"| {row_label(m, c)}, {column_label(t, o)} | {links} ({len(recs)} filmed) |")
+    lines += ["", "Videos: episode number, ✓ success / ✗ failure; each MP4 is the observer's wrist camera at 10 "
+              "frames per second while the actor executes."]
     return "\n".join(lines) + "\n"
 
 

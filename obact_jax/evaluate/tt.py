@@ -30,6 +30,7 @@ the true object motion.  Host-side numpy (4, 4) float64 poses, as ``sim.tasks``.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import jax
@@ -40,6 +41,7 @@ from obact_jax import robot
 from obact_jax.active.explore import Exploration, explore
 from obact_jax.active.roles import RoleAssignment, exploration_roles
 from obact_jax.evaluate.config import PROTOCOL, EvalConfig
+from obact_jax.evaluate.media import Media, film_every, video_path, viewer_path, write_video
 from obact_jax.evaluate.plan_cache import (
     CachedView, ViewCache, ViewKey, observation_digest, physics_state, restore_physics, robot_digest,
 )
@@ -55,7 +57,7 @@ from obact_jax.sim import aloha, noise
 from obact_jax.sim.sensor import SensorNoiseConfig, sensor_preset
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, TaskState, Trajectory, get_task
 from obact_jax.sim.tasks.base import keyframes_feasible
-from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many
+from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many, execute_many_traced
 from obact_jax.vision import SiftMatcher, relative_object_pose
 
 INLIER_THRESHOLD = 0.005  # m, the paper's Procrustes-RANSAC setting (issue 7)
@@ -159,12 +161,13 @@ def _move_static(context: TTContext, scene: EpisodeScene, observer: str, actor: 
 
 
 def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Exploration, roles: RoleAssignment,
-                    static_view: int, *, checker, camera_mode: str = "static", pipeline_config=None
-                    ) -> tuple[ViewStage, robot.Observation, np.ndarray]:
+                    static_view: int, *, checker, camera_mode: str = "static", pipeline_config=None,
+                    on_plan=None) -> tuple[ViewStage, robot.Observation, np.ndarray]:
     """Stage 3: the test image (``data`` advanced): the AV view (``plan_view``; the static view when its plan
     is invalid) or exploration view ``static_view``.  checker: the episode's planning world after the
     exploration (``active.pipeline.planner``), for the static and home moves.  Returns (record, the test
-    Observation, the true object pose (4, 4) at it: truth, for scoring only)."""
+    Observation, the true object pose (4, 4) at it: truth, for scoring only).  on_plan: called with the AV
+    ``ViewPlan`` once it is computed (e.g. to save its viewer data)."""
     if camera_mode not in CAMERA_MODES:
         raise ValueError(f"camera_mode must be 'static' or 'av', got {camera_mode!r}")
     from obact_jax.active.pipeline import PipelineConfig, plan_view
@@ -177,6 +180,8 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
         plan = plan_view(task, ts, data, context.calib, demo.obs, exploration=expl, roles=roles,
                          force_actor=state.actor if task.welded else None, config=pipeline_config,
                          renderer=tools.renderer, checker=tools.checker, seed=scene.seed)
+        if on_plan is not None:
+            on_plan(plan)
         av_valid, av_reason = bool(plan.valid), str(plan.reason)
         av_timings, av_goal = {k: float(v) for k, v in plan.timings.items()}, plan.goal_source
         av_overflow = {k: int(v) for k, v in plan.render_overflow.items()}
@@ -309,11 +314,12 @@ def view_key(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mode:
 
 def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mode: str, *,
                roles_method: str = "location", matcher=None, pipeline_config=None,
-               cache: ViewCache | None = None) -> SceneView:
+               cache: ViewCache | None = None, on_plan=None) -> SceneView:
     """Stages 1-3 (``roles_stage``, then ``view_stage`` in ``camera_mode``) on the freshly reset ``scene``
     (``data`` advanced).  With ``cache``: a hit restores the stored physics state into ``scene.data`` and the
     records and test capture with it (the episode then continues exactly as the run that stored it did); a
-    miss computes and stores them.  Episodes whose roles were not valid are not stored."""
+    miss computes and stores them.  Episodes whose roles were not valid are not stored.  on_plan:
+    ``view_stage``'s (called only where the AV plan is computed, not on a cache hit)."""
     from obact_jax.active.pipeline import PipelineConfig, planner
     pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
     times: dict[str, float] = {}
@@ -341,7 +347,7 @@ def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mod
     t0 = time.perf_counter()
     view_rec, test, T_world_obj = view_stage(context, scene, demo, expl, roles, roles_rec.static_view,
                                              checker=checker, camera_mode=camera_mode,
-                                             pipeline_config=pipeline_config)
+                                             pipeline_config=pipeline_config, on_plan=on_plan)
     times["view"] = time.perf_counter() - t0
     if cache is not None:
         from obact_jax.evaluate.grid import code_version
@@ -371,7 +377,7 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
                camera_mode: str | None = None, occlusion: bool | None = None, demo: TTDemo | None = None,
                pipeline_config=None, num_hypotheses: int = 256, matcher=None, reassign_actor: bool = False,
                roles_method: str = "location", distractors: bool = False,
-               view_cache: ViewCache | None = None) -> TTRecord:
+               view_cache: ViewCache | None = None, media: Media | None = None) -> TTRecord:
     """One trajectory-transfer rollout for ``spec`` (a ``grid.EpisodeSpec``); ``.to_json()`` is its
     episodes.jsonl record.
 
@@ -387,19 +393,33 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
     (window-sized renders, a different job): to plug one model in everywhere, set both.  distractors: the
     test scene has the two distractors (``TaskConfig.distractors``).  view_cache: a
     ``plan_cache.ViewCache`` holding stages 1-3 of scenes already run (by TT or BC): a hit continues from
-    the stored physics, a miss computes and stores them (``scene_view``).
+    the stored physics, a miss computes and stores them (``scene_view``).  media: what to write beside the
+    records (``evaluate.media``: the execution's video, the AV plan's viewer data; None: nothing).
     """
     ctx, own = _context(context, calib, camera, sensor)
     try:
         rec, job = _prepare(spec, ctx, camera_mode=camera_mode, occlusion=occlusion, demo=demo,
                             pipeline_config=pipeline_config, num_hypotheses=num_hypotheses, matcher=matcher,
                             reassign_actor=reassign_actor, roles_method=roles_method, distractors=distractors,
-                            view_cache=view_cache)
+                            view_cache=view_cache, media=media)
         if job is None:
             return rec
+        filming = media is not None and media.video
+        trace: list = []
+        before = None
+        if filming:
+            every = film_every()
+
+            def before(i, t, data, action):
+                if i % every == 0:
+                    trace.append(np.array(data.qpos, np.float64))
         t0 = time.perf_counter()
-        res, _ = job.task.execute(job.ts, job.state, job.traj, data=job.data, encoder_offset=job.encoder_offset)
-        return _finish(rec, res, time.perf_counter() - t0)
+        res, d = job.task.execute(job.ts, job.state, job.traj, data=job.data, encoder_offset=job.encoder_offset,
+                                  before_step=before)
+        rec = _finish(rec, res, time.perf_counter() - t0)
+        if filming:
+            rec = _with_video(rec, media, spec, job, trace + [np.array(d.qpos, np.float64)])
+        return rec
     finally:
         if own:
             ctx.close()
@@ -412,7 +432,7 @@ def tt_episodes(specs, context=None, *, nthread: int | None = None, calib=None, 
     may use), with the same records as one by one.  times["execute"] is each episode's share of the batch's
     execution time.  context: one ``TTContext`` for all, or a sequence of one per spec (a batch may mix the
     robots of a population: each job carries its robot's encoder error); distractors: a bool for all, or
-    one per spec."""
+    one per spec; media (keyword): as ``tt_episode``'s, the batch's states traced by the rollout."""
     specs = list(specs)
     many = context is not None and not isinstance(context, TTContext)
     if many:
@@ -430,12 +450,20 @@ def tt_episodes(specs, context=None, *, nthread: int | None = None, calib=None, 
     try:
         prepared = [_prepare(spec, c, distractors=d, **kwargs) for spec, c, d in zip(specs, ctxs, dis)]
         todo = [i for i, (_, job) in enumerate(prepared) if job is not None]
+        media = kwargs.get("media")
+        filming = media is not None and media.video
         t0 = time.perf_counter()
-        results = execute_many([prepared[i][1] for i in todo], nthread=nthread)
+        jobs = [prepared[i][1] for i in todo]
+        if filming:
+            results, traces = execute_many_traced(jobs, nthread=nthread, every=film_every())
+        else:
+            results, traces = execute_many(jobs, nthread=nthread), [None] * len(jobs)
         share = (time.perf_counter() - t0) / max(1, len(todo))
         out = [rec for rec, _ in prepared]
-        for i, (res, _) in zip(todo, results):
+        for i, (res, _), trace in zip(todo, results, traces):
             out[i] = _finish(out[i], res, share)
+            if filming:
+                out[i] = _with_video(out[i], media, specs[i], prepared[i][1], trace)
         return out
     finally:
         if own:
@@ -445,7 +473,8 @@ def tt_episodes(specs, context=None, *, nthread: int | None = None, calib=None, 
 def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion: bool | None = None,
              demo: TTDemo | None = None, pipeline_config=None, num_hypotheses: int = 256, matcher=None,
              reassign_actor: bool = False, roles_method: str = "location",
-             distractors: bool = False, view_cache: ViewCache | None = None) -> tuple[TTRecord, ExecutionJob | None]:
+             distractors: bool = False, view_cache: ViewCache | None = None,
+             media: Media | None = None) -> tuple[TTRecord, ExecutionJob | None]:
     """``tt_episode`` up to the execution: (the record so far, the execution job), or (the finished record,
     None) when the episode ended before it (no roles, no pose).  ``view_cache``: stages 1-3 from it where
     it holds this scene's (``scene_view``), else computed and stored."""
@@ -482,8 +511,16 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
                 planner_world=pipeline_config.planner_world)
 
     # 1-3. exploration, roles and the test view (from the view cache where it holds them)
+    on_plan = None
+    if media is not None and media.views and mode == "av":
+        def on_plan(plan):
+            t0 = time.perf_counter()
+            rel = viewer_path(spec)
+            save_views(os.path.join(media.out, rel), plan, scene, demo, spec)
+            head["viewer"] = rel
+            times["viewer"] = time.perf_counter() - t0
     view = scene_view(ctx, scene, demo, mode, roles_method=roles_method, matcher=matcher,
-                      pipeline_config=pipeline_config, cache=view_cache)
+                      pipeline_config=pipeline_config, cache=view_cache, on_plan=on_plan)
     times.update(view.times)
 
     def ended(**stages) -> TTRecord:
@@ -506,6 +543,25 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
     # (tt_episode one by one, tt_episodes as a batch)
     job = execution_job(ctx, scene, demo, transfer_rec, T_base_EE)
     return ended(roles=roles_rec, view=view_rec, pose=pose_rec, transfer=transfer_rec), job
+
+
+def save_views(folder: str, plan, scene: EpisodeScene, demo: TTDemo, spec) -> str:
+    """Write the viewer data of an episode's AV ``plan`` into ``folder`` (``viewer.plan.save_plan_views``:
+    the robot as the plan left it, v*_demo relative to the test object as truth); returns its views.json."""
+    from obact_jax.viewer.plan import robot_pose, save_plan_views
+    c, st = spec.cell, scene.state
+    return save_plan_views(
+        folder, plan, demo.obs, robot=robot_pose(scene.ts.scene, scene.data.qpos),
+        demo_truth=st.T_world_obj @ scene.task.demo_view(st.demo_mirror),
+        title=f"{c.method} {c.camera} {c.task} {'occluded' if c.occlusion else 'unoccluded'}, episode {spec.episode} "
+              f"(seed {spec.seed})", info={"episode": int(spec.episode), "seed": int(spec.seed)})
+
+
+def _with_video(rec: TTRecord, media: Media, spec, job: ExecutionJob, states) -> TTRecord:
+    """``rec`` with its execution filmed from the observer's (the non-executing arm's) wrist camera."""
+    rel = video_path(spec)
+    s = write_video(media.out, rel, job.ts.renderer, states, job.state.observer)
+    return dataclasses.replace(rec, video=rel, times={**rec.times, "video": s})
 
 
 def _finish(rec: TTRecord, res, execute_s: float) -> TTRecord:
@@ -540,7 +596,8 @@ def run_eval(config: EvalConfig, context: TTContext | None = None) -> int:
             raise ValueError("context holds another robot than config's robot 0 (calibration or sensor noise)")
         robots[0] = context
     kw = dict(pipeline_config=config.pipeline_config, reassign_actor=config.reassign_actor, roles_method=config.roles,
-              view_cache=None if config.view_cache_dir is None else ViewCache(config.view_cache_dir))
+              view_cache=None if config.view_cache_dir is None else ViewCache(config.view_cache_dir),
+              media=config.media)
 
     def robot_of(spec) -> TTContext:
         r = config.robot_of(spec.episode)

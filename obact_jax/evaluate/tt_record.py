@@ -172,6 +172,10 @@ class TTRecord:
     # stages 1-3 came from the view cache (``evaluate.plan_cache``): their times are those of the run that
     # computed them; written as ``view_cached`` only when True
     view_cached: bool = False
+    # the episode's media (``evaluate.media``), relative to the evaluation's folder: its video and its viewer
+    # folder ('' when not written); written only when set
+    video: str = ""
+    viewer: str = ""
 
     @property
     def success(self) -> bool:
@@ -207,6 +211,9 @@ class TTRecord:
             out["view_cached"] = True
         if ex is not None:
             out["ik_ok"] = ex.ik_ok
+        for k in ("video", "viewer"):
+            if getattr(self, k):
+                out[k] = getattr(self, k)
         out["failure"] = self.failure
         return out
 

@@ -11,6 +11,8 @@ dataset directory (the format of ``/work/bc_contract/CONTRACT.md``, read back by
                            (T, 10), action (T, 10), camera_pose (T, 9) float32; camera name "observer"
     DIR/episode_0000.json  the demo's sidecar: seeds, roles, view, key-part counts; truth only as truth_*
     DIR/failed_0000.json   a demo index whose every try failed (no episode; rare)
+    DIR/videos/episode_0000.mp4  with ``video``: the observer's wrist camera (exact, 320 x 240) at every
+                           frame of the demo (``sim.video``), named in the sidecar as ``video``
 
 **Cameras.**  ``av``: per demo the observer's camera goes to a demonstration view drawn uniformly around
 the task's v*_demo (the state's demo view, mirror side included, in the object frame): azimuth about the
@@ -221,6 +223,7 @@ class CollectConfig:
     perfect_calibration: bool = False
     max_tries: int = MAX_TRIES
     progress: bool = True
+    video: bool = False  # also an MP4 of each demo from the observer's camera (DIR/videos/; not part of the dataset)
 
     def __post_init__(self):
         if not isinstance(self.out, (str, os.PathLike)) or not os.fspath(self.out):
@@ -238,7 +241,7 @@ class CollectConfig:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
             object.__setattr__(self, name, int(v))
-        for name in ("perfect_calibration", "progress"):
+        for name in ("perfect_calibration", "progress", "video"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
             object.__setattr__(self, name, bool(getattr(self, name)))
@@ -339,7 +342,8 @@ class DemoRecord:
     gripper_command: (T,); key_hidden: (T,) bool; key_visibility: (T,) float (truth: key-part masks);
     actor_gripper_pixels: (T,) int (the actor's gripper in the segmentation); progress: the task's at the
     end; truth_T_world_cam: (T, 4, 4) the camera's true pose; truth_T_world_ee: (T, 4, 4) the actor's true
-    end-effector (ee site); truth_T_world_obj: (4, 4) the object at the reset; wall_s: recording time."""
+    end-effector (ee site); truth_T_world_obj: (4, 4) the object at the reset; wall_s: recording time;
+    truth_qpos: (T, nq) the physics' positions at each frame (what a video films)."""
 
     episode: Episode
     actor: str
@@ -358,6 +362,7 @@ class DemoRecord:
     truth_T_world_ee: np.ndarray
     truth_T_world_obj: np.ndarray
     wall_s: float
+    truth_qpos: np.ndarray | None = None
 
     @property
     def key_hidden_fraction(self) -> float:
@@ -399,7 +404,7 @@ def record_demo(task: Task, ts: TaskScene, state: TaskState, calib: noise.Calibr
     actor_labels = np.array([sc.label_id(f"{actor}/{p}") for p in ("arm", "gripper", "camera")])
     grip_label = sc.label_id(f"{actor}/gripper")
     rec: dict[str, list] = {k: [] for k in ("steps", "rgb", "q_actor", "q_observer", "finger", "hidden", "vis",
-                                            "grip_px", "T_cam", "T_ee")}
+                                            "grip_px", "T_cam", "T_ee", "qpos")}
 
     def observe(i: int, t: float, data: mujoco.MjData, action: np.ndarray) -> None:
         if i % stride:
@@ -415,6 +420,7 @@ def record_demo(task: Task, ts: TaskScene, state: TaskState, calib: noise.Calibr
         shown = np.isin(full.geom, key_ids) & key
         by_actor = key & np.isin(full.seg, actor_labels)
         rec["steps"].append(i)
+        rec["qpos"].append(data.qpos.copy())
         rec["rgb"].append(full.rgb)
         rec["q_actor"].append(data.qpos[sc.arm_qpos_adr[actor]].copy())
         rec["q_observer"].append(data.qpos[sc.arm_qpos_adr[observer]].copy())
@@ -454,7 +460,7 @@ def record_demo(task: Task, ts: TaskScene, state: TaskState, calib: noise.Calibr
         gripper_command=np.asarray(g_command, np.float64), key_hidden=np.asarray(rec["hidden"], bool),
         key_visibility=np.asarray(rec["vis"], np.float64), actor_gripper_pixels=np.asarray(rec["grip_px"], np.int64),
         progress=float(res.progress), truth_T_world_cam=np.stack(rec["T_cam"]), truth_T_world_ee=np.stack(rec["T_ee"]),
-        truth_T_world_obj=T_world_obj0, wall_s=time.perf_counter() - t_start)
+        truth_T_world_obj=T_world_obj0, wall_s=time.perf_counter() - t_start, truth_qpos=np.stack(rec["qpos"]))
 
 
 def _view_of(task: Task, state: TaskState, camera: str, seed: int) -> tuple[np.ndarray, dict]:
@@ -502,6 +508,11 @@ def _sidecar(rec: DemoRecord, *, demo: int, seed: int, robot_index: int, tries: 
 # ------------------------------------------------------------------------------------------ the dataset
 def _episode_path(out: str, demo: int, ext: str) -> str:
     return os.path.join(out, f"episode_{demo:04d}.{ext}")
+
+
+def video_path(demo: int) -> str:
+    """A demo's video relative to the dataset folder: videos/episode_XXXX.mp4."""
+    return os.path.join("videos", f"episode_{demo:04d}.mp4")
 
 
 def _failed_path(out: str, demo: int) -> str:
@@ -620,8 +631,14 @@ def collect(config: CollectConfig) -> DatasetInfo:
                     failed.append(dict(attempt=a, seed=s, reason=str(e)))
                     continue
                 save_episode_npz(_episode_path(out, d, "npz"), rec.episode)
-                _write_json(_episode_path(out, d, "json"), _sidecar(
-                    rec, demo=d, seed=s, robot_index=r, tries=a, failed=failed, view=view, calib=calib, code=code))
+                side = _sidecar(rec, demo=d, seed=s, robot_index=r, tries=a, failed=failed, view=view, calib=calib,
+                                code=code)
+                if config.video:
+                    from obact_jax.evaluate.media import write_video
+                    side["video"] = video_path(d)
+                    side["video_s"] = write_video(out, side["video"], ts.renderer, rec.truth_qpos, rec.observer,
+                                                  fps=aloha.CONTROL_HZ / config.stride)
+                _write_json(_episode_path(out, d, "json"), side)
                 break
             else:
                 _write_json(_failed_path(out, d), dict(demo=d, robot_seed=r, failed_tries=failed, code=code))

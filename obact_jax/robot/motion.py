@@ -63,11 +63,12 @@ def plan_moves(checker, data: mujoco.MjData, goals: dict) -> dict:
 
 
 def drive(task: Task, ts: TaskScene, data: mujoco.MjData, paths: dict, *, max_joint_speed: float = 1.0,
-          settle_steps: int = 15) -> float:
+          settle_steps: int = 15, on_step=None) -> float:
     """Move arms along joint paths {arm: (T, 6) true joints} at once through the physics (position
     targets at 50 Hz, retimed so no joint exceeds ``max_joint_speed`` rad/s), then settle.
 
-    Other joints hold their targets.  Returns the simulated seconds it took.
+    Other joints hold their targets.  on_step: called with ``data`` after every control step (e.g. to film
+    the motion; it must not change the physics).  Returns the simulated seconds it took.
     """
     sc = ts.scene
     dt = 1.0 / aloha.CONTROL_HZ
@@ -85,4 +86,6 @@ def drive(task: Task, ts: TaskScene, data: mujoco.MjData, paths: dict, *, max_jo
         for arm, tr in retimed.items():
             ctrl[sc.arm_ctrl_adr[arm][:6]] = tr[min(i, len(tr) - 1)]
         control.control_step(sc, data, ctrl)
+        if on_step is not None:
+            on_step(data)
     return steps * dt

@@ -79,6 +79,27 @@ def read_mp4(path: str | os.PathLike) -> tuple[np.ndarray, float]:
     return np.stack(frames), fps
 
 
+class StateTrace:
+    """Keeps the physics' qpos every ``every``-th call (a callback for ``robot.drive``'s ``on_step`` and the
+    like: ``every`` = 5 films a 50 Hz control loop at ``FILM_HZ``); ``states`` is the list kept.  ``mark(data)``
+    keeps one state now (the first and last frame of a motion)."""
+
+    def __init__(self, every: int = 5):
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be an int >= 1, got {every!r}")
+        self.every = every
+        self.states: list[np.ndarray] = []
+        self._n = 0
+
+    def __call__(self, data) -> None:
+        self._n += 1
+        if self._n % self.every == 0:
+            self.states.append(np.array(data.qpos, np.float64))
+
+    def mark(self, data) -> None:
+        self.states.append(np.array(data.qpos, np.float64))
+
+
 def film(renderer, states: Sequence[np.ndarray], camera: str, *, width: int = 320, height: int = 240) -> np.ndarray:
     """Render ``camera`` (a wrist camera name, e.g. 'left/wrist') at each of ``states`` (each a qpos (nq,))
     with ``renderer`` (a ``sim.render.SceneRenderer``; its sensor noise applies, so pass an exact one for
@@ -92,4 +113,4 @@ def film(renderer, states: Sequence[np.ndarray], camera: str, *, width: int = 32
     return out
 
 
-__all__ = ["CODEC", "FILM_HZ", "film", "read_mp4", "write_mp4"]
+__all__ = ["CODEC", "FILM_HZ", "StateTrace", "film", "read_mp4", "write_mp4"]

@@ -25,10 +25,15 @@ from obact_jax.viewer.scene import camera_colour, robot_meshes, score_range, spl
 DEFAULT_PORT = 8080
 TABLE_CENTRE = (0.0, 0.5, 0.0)  # sim.aloha's table top: z = 0, 1.8 x 0.9 m around (0, 0.5)
 TABLE_SIZE = (1.8, 0.9)
-FRUSTUM_SCALE = {"candidate": 0.02}  # metres; every other role FRUSTUM_SCALE_DEFAULT
-FRUSTUM_SCALE_DEFAULT = 0.045
+FRUSTUM_SCALE = {"candidate": 0.015}  # metres; every other role FRUSTUM_SCALE_DEFAULT
+FRUSTUM_SCALE_DEFAULT = 0.035
 THUMB_WIDTH = 160  # images on the frustums are shrunk to this width (a small first message)
 PANEL_WIDTH = 320  # images in the panel
+# what the panel's checkboxes show and hide, and whether it is shown at first (the infeasible candidates,
+# most of the hemisphere, would hide the rest)
+LAYERS = {"Gaussians": True, "robot": True, "exploration views": True, "feasible candidates": True,
+          "infeasible candidates": False, "initial, refined, reached, demo views": True}
+EYE_OFFSET = (0.3, -0.7, 0.5)  # the first view: from the front (-y), above, looking at look_at
 
 
 def _viser():
@@ -60,6 +65,15 @@ def _wxyz(R: np.ndarray) -> np.ndarray:
     return np.asarray(mat_to_quat(R), np.float64).reshape(4)
 
 
+def _layer(cam) -> str:
+    """The ``LAYERS`` entry a camera's frustum belongs to."""
+    if cam.role == "exploration":
+        return "exploration views"
+    if cam.role == "candidate":
+        return "feasible candidates" if cam.feasible else "infeasible candidates"
+    return "initial, refined, reached, demo views"
+
+
 class RunViewer:
     """The viewer of the runs below ``run_dir`` on a viser server at ``host``:``port`` (``serve`` makes one).
     ``folders``: the viewer folders found; ``current``: the one shown; ``server``: the ``viser.ViserServer``."""
@@ -86,6 +100,12 @@ class RunViewer:
             pick = gui.add_dropdown("run", tuple(labels), initial_value=labels[0])
             pick.on_update(lambda _: self.show(self.folders[labels.index(pick.value)]))
         self._render_box = gui.add_checkbox("render clicked views (3DGS)", initial_value=render_on_click)
+        self._layers: dict[str, list] = {k: [] for k in LAYERS}
+        self._shown = {}
+        for name, on in LAYERS.items():
+            box = gui.add_checkbox(name, initial_value=on)
+            self._shown[name] = box
+            box.on_update(lambda _, n=name: self._set_visible(n))
         self._info = gui.add_markdown("")
         self._selected = gui.add_markdown("*Click a camera to see its image and render.*")
         blank = np.full((60, 80, 3), 255, np.uint8)
@@ -101,17 +121,19 @@ class RunViewer:
             self._data, self._gaussians, self.current = data, gaussians, folder
         sc = self.server.scene
         sc.reset()
+        layers = {k: [] for k in LAYERS}
         sc.add_grid("/table", width=TABLE_SIZE[0], height=TABLE_SIZE[1], position=TABLE_CENTRE, cell_size=0.1,
                     section_size=0.3)
         if gaussians is not None and gaussians.num_gaussians:
             s = splat_arrays(gaussians)
             T = data.T_world_recon
-            sc.add_gaussian_splats("/gaussians", centers=s.centres, covariances=s.covariances, rgbs=s.rgb,
-                                   opacities=s.opacity, wxyz=T[:4] / np.linalg.norm(T[:4]), position=T[4:7],
-                                   scale=float(T[7]))
+            layers["Gaussians"].append(sc.add_gaussian_splats(
+                "/gaussians", centers=s.centres, covariances=s.covariances, rgbs=s.rgb, opacities=s.opacity,
+                wxyz=T[:4] / np.linalg.norm(T[:4]), position=T[4:7], scale=float(T[7])))
         if data.robot is not None:
             for link in robot_meshes(data.robot):
-                sc.add_mesh_simple(f"/robot/{link.name}", link.vertices, link.faces, color=link.rgb)
+                layers["robot"].append(sc.add_mesh_simple(f"/robot/{link.name}", link.vertices, link.faces,
+                                                          color=link.rgb))
         lo_hi = score_range(data.cameras)
         observer = str(data.info.get("observer", ""))
         for cam in data.cameras:
@@ -123,9 +145,14 @@ class RunViewer:
                 f"/cameras/{cam.role}/{cam.name}", fov=k.fovy, aspect=k.width / k.height,
                 scale=FRUSTUM_SCALE.get(cam.role, FRUSTUM_SCALE_DEFAULT), color=camera_colour(cam, lo_hi, observer),
                 image=img, wxyz=_wxyz(cam.T_world_cam[:3, :3]), position=cam.T_world_cam[:3, 3],
-                thickness=0.002 if cam.role == "candidate" else 0.003)
+                thickness=0.0015 if cam.role == "candidate" else 0.003)
             h.on_click(lambda event, c=cam: self.select(c.name))
-        eye = data.look_at + np.array([0.0, -0.75, 0.55])
+            layers[_layer(cam)].append(h)
+        with self._lock:
+            self._layers = layers
+        for name in LAYERS:
+            self._set_visible(name)
+        eye = data.look_at + np.array(EYE_OFFSET)
         self.server.initial_camera.position = tuple(eye)
         self.server.initial_camera.look_at = tuple(data.look_at)
         for client in self.server.get_clients().values():
@@ -138,6 +165,11 @@ class RunViewer:
                               "candidates (dark to bright: match score; grey: infeasible). Blue/orange: observer's / "
                               "actor's exploration views; yellow initial, magenta refined, green reached, red located "
                               "demo camera, dark red v*_demo (truth).")
+
+    def _set_visible(self, layer: str) -> None:
+        on = bool(self._shown[layer].value)
+        for h in self._layers.get(layer, ()):
+            h.visible = on
 
     # -- clicks ----------------------------------------------------------------------------------------
     def select(self, name: str) -> None:

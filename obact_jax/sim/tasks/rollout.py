@@ -78,11 +78,34 @@ def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None) -> li
     encoder_offset=job.encoder_offset)`` would, the physics batched; returns [(RolloutResult, MjData)] in
     job order.  nthread: rollout threads (default: the cores this process may use; 0 or 1 runs on the calling
     thread)."""
+    return _execute(jobs, nthread, 0)[0]
+
+
+def execute_many_traced(jobs: Sequence[ExecutionJob], nthread: int | None = None, *, every: int = 5
+                        ) -> tuple[list[tuple[RolloutResult, mujoco.MjData]], list[np.ndarray]]:
+    """``execute_many`` that also returns each job's trace: (F, nq) qpos before control steps 0, every,
+    2 every, ... and after the last one (the states a video films; the rollout computes them anyway).  The
+    results are ``execute_many``'s."""
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ValueError(f"every must be an int >= 1, got {every!r}")
+    return _execute(jobs, nthread, every)
+
+
+def _trace_step(every: int, trace: list):
+    """A ``Task.step_plan`` before_step keeping qpos every ``every`` control steps into ``trace``."""
+    def before(i, t, data, action):
+        if i % every == 0:
+            trace.append(np.array(data.qpos, np.float64))
+    return before
+
+
+def _execute(jobs, nthread, every: int):
     jobs = list(jobs)
     for i, job in enumerate(jobs):
         _check_job(i, job)
+    traces: list = [[] for _ in jobs]
     if not jobs:
-        return []
+        return [], []
     # the cores this process may run on (a shard pinned to one core gets one thread), not the machine's
     nthread = len(os.sched_getaffinity(0)) if nthread is None else int(nthread)
     plans = [j.task.plan_execution(j.ts, j.state, j.traj, j.data, j.encoder_offset) for j in jobs]
@@ -117,9 +140,14 @@ def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None) -> li
             t_end = d.time + n * m.opt.timestep
             # a rollout stopped by a warning holds its state from then on: its time falls short
             if not np.isclose(states[r, n - 1, 0], t_end, rtol=0.0, atol=0.25 * m.opt.timestep):
-                job.task.step_plan(job.ts, plan, d)  # one by one from the untouched data, the plan reused
+                # one by one from the untouched data, the plan reused
+                job.task.step_plan(job.ts, plan, d, _trace_step(every, traces[i]) if every else None)
                 out[i] = (job.task.finish_execution(job.ts, plan, d), d)
+                if every:
+                    traces[i].append(np.array(d.qpos, np.float64))
                 continue
+            if every:
+                traces[i] = _rollout_trace(m, state0[r], states[r], plan.num_steps, n_sub, every)
             # execute's loop leaves the last control applied and mj_step's derived quantities from the start
             # of the last step: put that pre-step state in, mj_forward, then the end state
             mujoco.mj_setState(m, d, control[r, n - 1], CONTROL_SPEC)
@@ -130,7 +158,19 @@ def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None) -> li
             mujoco.mj_forward(m, d)
             mujoco.mj_setState(m, d, states[r, n - 1], FULL)
             out[i] = (job.task.finish_execution(job.ts, plan, d), d)
+    return out, [np.stack(t) if len(t) else np.zeros((0, j.ts.model.nq)) for t, j in zip(traces, jobs)]
+
+
+def _rollout_trace(m: mujoco.MjModel, state0: np.ndarray, states: np.ndarray, steps: int, n_sub: int,
+                   every: int) -> list[np.ndarray]:
+    """qpos before control steps 0, every, ... (< steps) and after the last, from a rollout's full states
+    (row k n_sub - 1: after control step k)."""
+    d = mujoco.MjData(m)
+    out = []
+    for k in list(range(0, steps, every)) + [steps]:
+        mujoco.mj_setState(m, d, state0 if k == 0 else states[k * n_sub - 1], FULL)
+        out.append(d.qpos.copy())
     return out
 
 
-__all__ = ["ExecutionJob", "execute_many", "CONTROL_SPEC"]
+__all__ = ["ExecutionJob", "execute_many", "execute_many_traced", "CONTROL_SPEC"]
