@@ -99,7 +99,7 @@ def where_to_look(out: str, pictures: list[str], video: bool) -> str:
     """The lines ``obact demo`` ends with: where its pictures, viewer data and video are, and how to open
     them."""
     o = os.path.abspath(out)
-    lines = [f"pictures: {len(pictures)} PNGs in {o} (e.g. {os.path.join(o, 'reached.png')}; open with any image viewer)",
+    lines = [f"pictures: {len(pictures)} PNGs in {o} (e.g. {os.path.join(o, 'reached.png')}; any image viewer)",
              f"3D viewer: obact view {out}   then open http://127.0.0.1:8080 in a browser (the Gaussians, every "
              f"camera coloured by role and score, the robot; click a camera for its image and render; needs "
              f"pip install -e '.[viewer]')"]
@@ -137,7 +137,7 @@ def run_demo(out: str = "obact_demo", *, task_name: str = DEFAULT_TASK, seed: in
     say("recording the demonstration at v*_demo in another scene of the task")
     demo = record_tt_demo(task, calib, seed=DEMO_SEED + seed, camera=camera, verify=False, sensor=sensor).obs
     data = task.reset(ts, state)
-    trace = _video.StateTrace(round(aloha.CONTROL_HZ / _video.FILM_HZ)) if video else None
+    trace = _video.StateTrace(_video.film_every()) if video else None
     if trace is not None:
         trace.mark(data)
     plan = plan_view(task, ts, data, calib, demo, config=config, renderer=renderer, checker=tools.checker, seed=seed,

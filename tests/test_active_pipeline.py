@@ -336,3 +336,31 @@ def test_demo_view_is_recorded_only_where_the_observer_reaches_it():
     assert demo.key_visibility > 0.8 and 0 < demo.key_pixels < 128 * 96
     with pytest.raises(ValueError, match="cannot reach v\\*_demo"):
         record_demo_view(task, ts, states[flags.index(False)], calib, renderer, aloha.wrist_camera(64, 48))
+
+
+def test_viewer_data_of_a_plan(mug, mug_plan, tmp_path):
+    """The viewer folder of a real plan (``viewer.plan``): every stage's cameras, written and read back, and
+    the stored Gaussians placed by the stored alignment render the refined view as the pipeline did."""
+    from obact_jax.viewer import load_viewer_data
+    from obact_jax.viewer.plan import robot_pose, save_plan_views
+    from obact_jax.viewer.scene import render_camera
+
+    task, ts, _, _ = mug
+    demo, state, _, plan = mug_plan
+    save_plan_views(tmp_path, plan, demo, title="mug", robot=robot_pose(ts.scene, ts.scene.home_qpos()),
+                    demo_truth=state.T_world_obj @ task.demo_view(state.demo_mirror))
+    data, g = load_viewer_data(tmp_path)
+    roles = [c.role for c in data.cameras]
+    assert roles.count("exploration") == 6 and roles.count("candidate") == plan.candidates.count
+    assert {"initial", "refined", "reached", "demo_truth"} <= set(roles)
+    cands = data.of_role("candidate")
+    assert sum(c.feasible for c in cands) == plan.candidates.num_feasible
+    assert all((c.score is not None) == c.feasible for c in cands)
+    reached = data.of_role("reached")[0]
+    np.testing.assert_allclose(reached.T_world_cam, plan.reached.T_world_cam_reported, atol=1e-9)
+    assert g.num_gaussians == plan.fit.gaussians.num_gaussians
+    refined = data.of_role("refined")[0]
+    ours = render_camera(data, g, refined)
+    theirs = plan.refinement.renders["refined"][0]
+    assert ours.shape == theirs.shape
+    assert float(np.abs(ours - theirs).mean()) < 0.01

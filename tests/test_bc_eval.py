@@ -69,6 +69,23 @@ def test_static_episode_through_the_cli_records_and_resumes(trained, capsys):
         main(argv[:4] + [str(root / "policies2")] + argv[5:])
 
 
+def test_video_of_a_bc_episode(trained):
+    """``obact eval --method bc --video``: the closed loop filmed from the observer's camera, one frame
+    before the loop and one a policy step; the record and table.md name it."""
+    from obact_jax.sim.video import read_mp4
+
+    root, policies, _ = trained
+    out = root / "eval_video"
+    assert main(["eval", "--method", "bc", "--policy", str(policies), "--camera", "static", "--occlusion", "off",
+                 "--tasks", TASK, "--episodes", "1", "--robots", "1", "--out", str(out), "--no-progress",
+                 "--video"]) == 0
+    r = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])
+    assert r["video"] == "videos/bc_static_pick_mug_noocc/0000.mp4" and r["times"]["video"] > 0
+    frames, fps = read_mp4(out / r["video"])
+    assert frames.shape == (r["policy_steps"] + 1, 240, 320, 3) and fps == pytest.approx(50 / 10)
+    assert f"]({r['video']})" in (out / "table.md").read_text()
+
+
 def test_static_camera_is_where_the_recordings_put_it(trained):
     """The static BC episode's camera pose (truth, from the physics) is the recordings' (their sidecars'
     truth_T_world_cam at the first frame), to the IK's tolerance."""

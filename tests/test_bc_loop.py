@@ -134,3 +134,26 @@ def test_batched_rollout_equals_one_at_a_time(scene):
     # the arm moved: the policy's command reached the physics
     q0 = task.reset(ts, task.randomise(3, ts.config)).qpos
     assert not np.array_equal(q0, together[0].data.qpos)
+
+
+def test_on_step_sees_each_policy_step_and_changes_nothing(scene):
+    """run_policy's on_step (what --video films) is called before the loop and after every policy step of a
+    live job, with the job's data, and leaves the records and the physics as without it."""
+    task, ts, renderer = scene
+    policy = _policy()
+    calib = tt.run_calibration(0, robot=2)
+
+    def job():
+        state = task.randomise(3, ts.config)
+        return PolicyJob(task, ts, task.reset(ts, state), renderer, calib, state.actor, state.observer)
+
+    seen = []
+    a, b = job(), job()
+    rec_a = run_policy([a], policy, max_steps=3, on_step=lambda i, d: seen.append((i, d.qpos.copy())))
+    rec_b = run_policy([b], policy, max_steps=3)
+    assert [i for i, _ in seen] == [0] * 4
+    np.testing.assert_array_equal(seen[-1][1], a.data.qpos)
+    assert not np.array_equal(seen[0][1], seen[-1][1])
+    strip = lambda r: {k: v for k, v in r.to_json().items() if k != "policy_wall_s"}  # noqa: E731
+    assert strip(rec_a[0]) == strip(rec_b[0])
+    np.testing.assert_array_equal(a.data.qpos, b.data.qpos)

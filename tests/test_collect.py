@@ -256,6 +256,23 @@ def test_resume_records_only_what_is_missing(av, tmp_path):
             == {k: v for k, v in _sidecar(av[0], 1).items() if k not in drop})
 
 
+def test_video_of_a_demo(av, tmp_path):
+    """``video=True`` films each newly recorded demo from the observer's camera (320 x 240, one frame a
+    policy step); the dataset itself is the same as without it."""
+    from obact_jax.sim.video import read_mp4
+
+    out = str(tmp_path / "ds")
+    shutil.copytree(av[0], out)
+    for ext in ("npz", "json"):
+        os.remove(os.path.join(out, f"episode_0001.{ext}"))
+    col.collect(_config(out, video=True))
+    side = _sidecar(out, 1)
+    assert side["video"] == "videos/episode_0001.mp4" and "video" not in _sidecar(out, 0)
+    frames, fps = read_mp4(os.path.join(out, side["video"]))
+    assert frames.shape == (side["n_frames"], 240, 320, 3) and fps == pytest.approx(50 / SMALL["stride"])
+    np.testing.assert_array_equal(col.load_dataset(out)[1][1].images, col.load_dataset(av[0])[1][1].images)
+
+
 def test_other_arguments_are_refused(av, tmp_path):
     out = av[0]
     before = _snapshot(out)

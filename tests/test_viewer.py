@@ -164,14 +164,14 @@ class Browser:
              f"--window-size={size[0]},{size[1]}", "--remote-debugging-address=127.0.0.1",
              f"--remote-debugging-port={port}", f"--user-data-dir={profile}", url],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        end, tabs = time.monotonic() + 30, None
+        end, tabs = time.monotonic() + 90, None
         while tabs is None:
             try:
                 tabs = _json.load(urllib.request.urlopen(f"http://127.0.0.1:{port}/json", timeout=2))
             except OSError:
                 if time.monotonic() > end or self.proc.poll() is not None:
                     self.close()
-                    raise TimeoutError("headless Chromium did not open its DevTools port within 30 s")
+                    raise TimeoutError("headless Chromium did not open its DevTools port within 90 s")
                 time.sleep(0.2)
         self.ws_url = next(t for t in tabs if t["type"] == "page")["webSocketDebuggerUrl"]
 
@@ -209,16 +209,17 @@ def blob_pixels(img: np.ndarray) -> int:
 
 def test_obact_view_draws_the_scene(tmp_path):
     """``obact view`` serves the page; Chromium draws the Gaussians, the robot and the frustums on a canvas
-    (polled for at most 60 s: software WebGL and the splat sorter take a few seconds)."""
+    (polled for at most 120 s: software WebGL and the splat sorter take a few seconds, more on a loaded
+    machine; each wait is bounded)."""
     tiny_run(tmp_path / "run")
     port = _free_port()
     proc = subprocess.Popen([sys.executable, "-m", "obact_jax.cli", "view", str(tmp_path), "--port", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=dict(os.environ, OBACT_JAX_CACHE="off"))
     browser = None
     try:
-        _wait_port(port, proc, timeout=60)
+        _wait_port(port, proc, timeout=180)  # the server imports JAX, MuJoCo and viser first
         browser = Browser(f"http://127.0.0.1:{port}", str(tmp_path / "profile"))
-        end = time.monotonic() + 60
+        end = time.monotonic() + 120
         img = browser.shot()
         while blob_pixels(img) < 300 and time.monotonic() < end:
             time.sleep(1.0)
@@ -245,7 +246,7 @@ def test_click_shows_image_and_render(tmp_path):
     from obact_jax.viewer.server import RunViewer
 
     tiny_run(tmp_path / "run")
-    v = RunViewer(tmp_path, port=_free_port(), render_on_click=False)
+    v = RunViewer(tmp_path, port=_free_port())
     try:
         v.select("explore_0")
         assert "exploration 0" in v._selected.content
@@ -255,7 +256,32 @@ def test_click_shows_image_and_render(tmp_path):
         img = v.render("candidate_1")  # looks at the Gaussians: their colour fills the middle
         assert img.shape == (48, 64, 3)
         assert blob_pixels(np.pad(img, ((0, 0), (0, 64), (0, 0)))) > 100
+        v.select("candidate_1")  # no stored render: rendered on a thread, which close() waits for
         with pytest.raises(ValueError, match="no camera"):
             v.select("nonsense")
     finally:
         v.close()
+    shown = np.asarray(v._render.image)  # as the panel holds it (JPEG-coded for the browser)
+    assert shown.shape == img.shape and np.abs(shown.astype(int) - img.astype(int)).mean() < 5
+
+
+@pytest.mark.slow
+def test_demo_leaves_viewer_data_a_video_and_says_where(tmp_path, capsys):
+    """``obact demo --video`` (fast preset): the viewer folder loads with every stage's cameras, the video
+    films the observer's moves, and the last lines say where everything is and how to open it."""
+    import io
+
+    from obact_jax.active.pipeline import PipelineConfig
+    from obact_jax.demo import run_demo
+    from obact_jax.sim.video import read_mp4
+
+    out = tmp_path / "demo"
+    summary = run_demo(str(out), config=PipelineConfig.fast(), video=True, stream=io.StringIO())
+    data, g = vd.load_viewer_data(out / "viewer")
+    roles = {c.role for c in data.cameras}
+    assert {"exploration", "candidate", "reached", "demo_truth"} <= roles and g.num_gaussians > 0
+    assert summary["viewer"] == "viewer/views.json" and summary["video"] == "videos/demo.mp4"
+    frames, fps = read_mp4(out / summary["video"])
+    assert frames.shape[1:] == (240, 320, 3) and len(frames) > 30 and fps == pytest.approx(10.0)
+    said = capsys.readouterr().out
+    assert f"obact view {out}" in said and "http://127.0.0.1:8080" in said and "demo.mp4" in said

@@ -176,17 +176,16 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
     demo = ctx.demo(task)
     scene = EpisodeScene(task, ts, tools, state, data, int(spec.seed))
     saved = {}
-    on_plan = None
-    if media is not None and media.views:
-        from obact_jax.evaluate.tt import save_views
 
-        def on_plan(plan):
-            t0 = time.perf_counter()
-            saved["viewer"] = viewer_path(spec)
-            save_views(os.path.join(media.out, saved["viewer"]), plan, scene, demo, spec)
-            times["viewer"] = time.perf_counter() - t0
+    def keep_views(plan):
+        from obact_jax.evaluate.tt import save_views
+        t0 = time.perf_counter()
+        saved["viewer"] = viewer_path(spec)
+        save_views(os.path.join(media.out, saved["viewer"]), plan, scene, demo, spec)
+        times["viewer"] = time.perf_counter() - t0
     view = scene_view(ctx, scene, demo, "av", roles_method=roles_method, matcher=matcher,
-                      pipeline_config=pipeline_config, cache=view_cache, on_plan=on_plan)
+                      pipeline_config=pipeline_config, cache=view_cache,
+                      on_plan=keep_views if media is not None and media.views else None)
     times.update(view.times)
     roles = view.roles
     actor, observer = roles.actor, roles.observer

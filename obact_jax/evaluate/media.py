@@ -66,11 +66,4 @@ def write_video(out: str, rel: str, renderer, states, observer: str, fps: float 
     return time.perf_counter() - t0
 
 
-def film_every() -> int:
-    """Control steps per video frame (50 Hz control filmed at ``FILM_HZ``)."""
-    from obact_jax.sim import aloha
-    from obact_jax.sim.video import FILM_HZ
-    return max(1, int(round(aloha.CONTROL_HZ / FILM_HZ)))
-
-
-__all__ = ["Media", "VIDEO_DIR", "VIEWER_DIR", "cell_name", "film_every", "video_path", "viewer_path", "write_video"]
+__all__ = ["Media", "VIDEO_DIR", "VIEWER_DIR", "cell_name", "video_path", "viewer_path", "write_video"]

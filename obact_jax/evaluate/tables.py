@@ -173,10 +173,11 @@ def video_links(records: Sequence[Mapping], *, methods: Sequence[str] | None = N
                     bad = [r for r in recs if not r["success"]]
                     pick = [x for pair in zip(bad, ok) for x in pair] + bad[len(ok):] + ok[len(bad):]
                     pick = sorted(pick[:per_cell], key=lambda r: int(r["episode"]))
-                    links = ", ".join(f"[{int(r['episode'])} {'✓' if r['success'] else '✗'}]({r['video']})" for r in pick)
+                    links = ", ".join(f"[{int(r['episode'])} {'✓' if r['success'] else '✗'}]({r['video']})"
+                                      for r in pick)
                     lines.append(f"| {row_label(m, c)}, {column_label(t, o)} | {links} ({len(recs)} filmed) |")
-    lines += ["", "Videos: episode number, ✓ success / ✗ failure; each MP4 is the observer's wrist camera at 10 "
-              "frames per second while the actor executes."]
+    lines += ["", "Videos: episode number, ✓ success / ✗ failure; each MP4 is the observer's wrist camera while the "
+              "actor executes (TT: 10 frames per second; BC: a frame a policy step)."]
     return "\n".join(lines) + "\n"
 
 

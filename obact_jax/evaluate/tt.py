@@ -41,7 +41,7 @@ from obact_jax import robot
 from obact_jax.active.explore import Exploration, explore
 from obact_jax.active.roles import RoleAssignment, exploration_roles
 from obact_jax.evaluate.config import PROTOCOL, EvalConfig
-from obact_jax.evaluate.media import Media, film_every, video_path, viewer_path, write_video
+from obact_jax.evaluate.media import Media, video_path, viewer_path, write_video
 from obact_jax.evaluate.plan_cache import (
     CachedView, ViewCache, ViewKey, observation_digest, physics_state, restore_physics, robot_digest,
 )
@@ -58,6 +58,7 @@ from obact_jax.sim.sensor import SensorNoiseConfig, sensor_preset
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, TaskState, Trajectory, get_task
 from obact_jax.sim.tasks.base import keyframes_feasible
 from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many, execute_many_traced
+from obact_jax.sim.video import film_every
 from obact_jax.vision import SiftMatcher, relative_object_pose
 
 INLIER_THRESHOLD = 0.005  # m, the paper's Procrustes-RANSAC setting (issue 7)
@@ -406,16 +407,14 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
             return rec
         filming = media is not None and media.video
         trace: list = []
-        before = None
-        if filming:
-            every = film_every()
+        every = film_every()
 
-            def before(i, t, data, action):
-                if i % every == 0:
-                    trace.append(np.array(data.qpos, np.float64))
+        def keep(i, t, data, action):  # the states a video films, as execute_many_traced keeps them
+            if i % every == 0:
+                trace.append(np.array(data.qpos, np.float64))
         t0 = time.perf_counter()
         res, d = job.task.execute(job.ts, job.state, job.traj, data=job.data, encoder_offset=job.encoder_offset,
-                                  before_step=before)
+                                  before_step=keep if filming else None)
         rec = _finish(rec, res, time.perf_counter() - t0)
         if filming:
             rec = _with_video(rec, media, spec, job, trace + [np.array(d.qpos, np.float64)])
@@ -511,16 +510,15 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
                 planner_world=pipeline_config.planner_world)
 
     # 1-3. exploration, roles and the test view (from the view cache where it holds them)
-    on_plan = None
-    if media is not None and media.views and mode == "av":
-        def on_plan(plan):
-            t0 = time.perf_counter()
-            rel = viewer_path(spec)
-            save_views(os.path.join(media.out, rel), plan, scene, demo, spec)
-            head["viewer"] = rel
-            times["viewer"] = time.perf_counter() - t0
+    def keep_views(plan):
+        t0 = time.perf_counter()
+        rel = viewer_path(spec)
+        save_views(os.path.join(media.out, rel), plan, scene, demo, spec)
+        head["viewer"] = rel
+        times["viewer"] = time.perf_counter() - t0
+    saving = media is not None and media.views and mode == "av"
     view = scene_view(ctx, scene, demo, mode, roles_method=roles_method, matcher=matcher,
-                      pipeline_config=pipeline_config, cache=view_cache, on_plan=on_plan)
+                      pipeline_config=pipeline_config, cache=view_cache, on_plan=keep_views if saving else None)
     times.update(view.times)
 
     def ended(**stages) -> TTRecord:

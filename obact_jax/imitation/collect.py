@@ -223,7 +223,7 @@ class CollectConfig:
     perfect_calibration: bool = False
     max_tries: int = MAX_TRIES
     progress: bool = True
-    video: bool = False  # also an MP4 of each demo from the observer's camera (DIR/videos/; not part of the dataset)
+    video: bool = False  # an MP4 of each demo recorded in this run, from the observer's camera (DIR/videos/; not data)
 
     def __post_init__(self):
         if not isinstance(self.out, (str, os.PathLike)) or not os.fspath(self.out):

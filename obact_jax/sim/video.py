@@ -79,6 +79,12 @@ def read_mp4(path: str | os.PathLike) -> tuple[np.ndarray, float]:
     return np.stack(frames), fps
 
 
+def film_every() -> int:
+    """Control steps per video frame: the 50 Hz control loop (``aloha.CONTROL_HZ``) filmed at ``FILM_HZ``."""
+    from obact_jax.sim import aloha
+    return max(1, int(round(aloha.CONTROL_HZ / FILM_HZ)))
+
+
 class StateTrace:
     """Keeps the physics' qpos every ``every``-th call (a callback for ``robot.drive``'s ``on_step`` and the
     like: ``every`` = 5 films a 50 Hz control loop at ``FILM_HZ``); ``states`` is the list kept.  ``mark(data)``
@@ -113,4 +119,4 @@ def film(renderer, states: Sequence[np.ndarray], camera: str, *, width: int = 32
     return out
 
 
-__all__ = ["CODEC", "FILM_HZ", "StateTrace", "film", "read_mp4", "write_mp4"]
+__all__ = ["CODEC", "FILM_HZ", "StateTrace", "film", "film_every", "read_mp4", "write_mp4"]

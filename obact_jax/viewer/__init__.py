@@ -6,3 +6,6 @@ from obact_jax.viewer.data import (  # noqa: F401
     DATA_FILE, FORMAT, Intrinsics, RobotPose, ViewerCamera, ViewerData, find_viewer_folders, load_viewer_data,
     write_viewer_data,
 )
+
+__all__ = ["DATA_FILE", "FORMAT", "Intrinsics", "RobotPose", "ViewerCamera", "ViewerData", "find_viewer_folders",
+           "load_viewer_data", "write_viewer_data"]

@@ -286,7 +286,8 @@ def load_viewer_data(folder: str | os.PathLike):
         data = ViewerData.from_json(raw)
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: malformed viewer data ({type(e).__name__}: {e})") from e
-    missing = [p for c in data.cameras for p in (c.image, c.render) if p and not os.path.exists(os.path.join(folder, p))]
+    missing = [p for c in data.cameras for p in (c.image, c.render)
+               if p and not os.path.exists(os.path.join(folder, p))]
     if missing:
         raise ValueError(f"{path}: names images that are missing: {missing[:5]}")
     gaussians = None

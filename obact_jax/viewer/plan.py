@@ -81,7 +81,8 @@ def plan_views(plan, demo, *, title: str, robot: RobotPose | None = None, demo_t
     if demo_truth is not None:
         cams.append(ViewerCamera("demo_truth", "demo_truth", demo_truth, Intrinsics.of(demo.camera),
                                  image="images/demo.png",
-                                 note="v*_demo relative to the test object (simulator truth); image: the demonstration"))
+                                 note="v*_demo relative to the test object (simulator truth); image: the "
+                                      "demonstration"))
     fit = plan.fit
     gaussians = None if fit is None else fit.gaussians
     T_recon = (np.array([1.0, 0, 0, 0, 0, 0, 0, 1.0]) if fit is None

@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from obact_jax.viewer.data import find_viewer_folders, load_viewer_data
-from obact_jax.viewer.scene import camera_colour, robot_meshes, score_range, splat_arrays
+from obact_jax.viewer.scene import camera_colour, render_camera, robot_meshes, score_range, splat_arrays
 
 DEFAULT_PORT = 8080
 TABLE_CENTRE = (0.0, 0.5, 0.0)  # sim.aloha's table top: z = 0, 1.8 x 0.9 m around (0, 0.5)
@@ -83,13 +83,13 @@ class RunViewer:
         viser = _viser()
         self.folders = find_viewer_folders(run_dir)
         if not self.folders:
-            raise FileNotFoundError(f"no viewer data (views.json) at or below {os.fspath(run_dir)!r}: obact demo writes "
-                                    f"it, obact eval --save-views writes it for AV episodes")
+            raise FileNotFoundError(f"no viewer data (views.json) at or below {os.fspath(run_dir)!r}: obact demo "
+                                    f"writes it, obact eval --save-views writes it for AV episodes")
         self.run_dir = os.fspath(run_dir)
         self.server = viser.ViserServer(host=host, port=int(port), verbose=False)
         self.server.scene.set_up_direction("+z")
         self._lock = threading.Lock()
-        self._render_fn = None
+        self._renders: list[threading.Thread] = []  # on-demand renders in flight (joined by close)
         self._gaussians = None
         self._data = None
         self.current = ""
@@ -189,33 +189,33 @@ class RunViewer:
             self._render.image = _resize(_read_png(os.path.join(folder, cam.render)), PANEL_WIDTH)
         elif self._render_box.value and self._gaussians is not None:
             self._render.image = blank
-            threading.Thread(target=self._render_later, args=(cam, folder), daemon=True).start()
+            t = threading.Thread(target=self._render_later, args=(cam, folder), daemon=True)
+            with self._lock:
+                self._renders = [r for r in self._renders if r.is_alive()] + [t]
+            t.start()
         else:
             self._render.image = blank
 
     def render(self, name: str) -> np.ndarray:
-        """(H, W, 3) uint8: the current run's Gaussians rendered at camera ``name`` (``splat.render``)."""
-        from obact_jax import splat
-        from obact_jax.geometry import host
-        from obact_jax.geometry.se3 import Sim3
-
+        """(H, W, 3) uint8: the current run's Gaussians rendered at camera ``name`` (``scene.render_camera``)."""
         with self._lock:
             data, g = self._data, self._gaussians
         if g is None:
             raise ValueError("the current run has no Gaussians")
         cam = next(c for c in data.cameras if c.name == name)
-        T_world_recon = Sim3(np.asarray(data.T_world_recon, np.float32))
-        T_recon_cam = T_world_recon.inverse().transform_pose(host.to_se3(cam.T_world_cam))
-        out = splat.render(g, cam.intrinsics.camera(), T_recon_cam.inverse(),
-                           config=splat.RenderConfig(tile_capacity=1024))
-        return (np.clip(np.asarray(out.rgb), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        return (render_camera(data, g, cam) * 255.0 + 0.5).astype(np.uint8)
 
     def _render_later(self, cam, folder: str) -> None:
         img = self.render(cam.name)
         if self.current == folder:  # the user may have moved on to another run
             self._render.image = _resize(img, PANEL_WIDTH)
 
-    def close(self) -> None:
+    def close(self, timeout: float = 120.0) -> None:
+        """Stop serving, after the renders in flight (JAX must not be torn down under them at exit)."""
+        with self._lock:
+            renders = list(self._renders)
+        for t in renders:
+            t.join(timeout)
         self.server.stop()
 
 
