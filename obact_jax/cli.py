@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wrist-camera noise: 'd405' (default; sim.sensor) or 'off' (exact renders)")
     d.add_argument("--video", action="store_true",
                    help="also write OUT/videos/demo.mp4: the observer's wrist camera through the robot's moves "
-                        "(needs pip install -e '.[video]')"),
+                        "(needs pip install -e '.[video]')")
     add_eval_arguments(sub.add_parser("eval", help="run the Table I evaluation grid (trajectory transfer or behaviour "
                                                    "cloning)"))
     add_collect_arguments(sub.add_parser("collect", help="record oracle demonstrations for behaviour cloning"))

@@ -13,9 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import time
-
-import numpy as np
 
 VIDEO_DIR = "videos"
 VIEWER_DIR = "viewer"
@@ -56,14 +53,8 @@ def viewer_path(spec) -> str:
 def write_video(out: str, rel: str, renderer, states, observer: str, fps: float | None = None) -> float:
     """Film ``states`` (F, nq) from ``observer``'s wrist camera with ``renderer`` (the scene's exact one)
     into OUT/``rel`` at ``fps`` (default ``FILM_HZ``); returns the wall seconds it took (render, encode)."""
-    from obact_jax.sim import aloha
-    from obact_jax.sim.video import FILM_HZ, film, write_mp4
-
-    t0 = time.perf_counter()
-    w, h = aloha.CAPTURE_SIZE
-    frames = film(renderer, np.asarray(states), f"{observer}/wrist", width=w, height=h)
-    write_mp4(os.path.join(out, rel), frames, FILM_HZ if fps is None else fps)
-    return time.perf_counter() - t0
+    from obact_jax.sim.video import FILM_HZ, film_to_mp4
+    return film_to_mp4(os.path.join(out, rel), renderer, states, observer, fps=FILM_HZ if fps is None else fps)
 
 
 __all__ = ["Media", "VIDEO_DIR", "VIEWER_DIR", "cell_name", "video_path", "viewer_path", "write_video"]

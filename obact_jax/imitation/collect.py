@@ -634,10 +634,10 @@ def collect(config: CollectConfig) -> DatasetInfo:
                 side = _sidecar(rec, demo=d, seed=s, robot_index=r, tries=a, failed=failed, view=view, calib=calib,
                                 code=code)
                 if config.video:
-                    from obact_jax.evaluate.media import write_video
+                    from obact_jax.sim.video import film_to_mp4
                     side["video"] = video_path(d)
-                    side["video_s"] = write_video(out, side["video"], ts.renderer, rec.truth_qpos, rec.observer,
-                                                  fps=aloha.CONTROL_HZ / config.stride)
+                    side["video_s"] = film_to_mp4(os.path.join(out, side["video"]), ts.renderer, rec.truth_qpos,
+                                                  rec.observer, fps=aloha.CONTROL_HZ / config.stride)
                 _write_json(_episode_path(out, d, "json"), side)
                 break
             else:

@@ -79,6 +79,18 @@ def read_mp4(path: str | os.PathLike) -> tuple[np.ndarray, float]:
     return np.stack(frames), fps
 
 
+def film_to_mp4(path: str | os.PathLike, renderer, states, arm: str, *, fps: float = FILM_HZ) -> float:
+    """Film ``states`` (F, nq) from ``arm``'s wrist camera at the capture size (``aloha.CAPTURE_SIZE``) with
+    ``renderer`` and write them to ``path`` at ``fps``; returns the wall seconds it took (render, encode)."""
+    import time
+
+    from obact_jax.sim import aloha
+    t0 = time.perf_counter()
+    w, h = aloha.CAPTURE_SIZE
+    write_mp4(path, film(renderer, np.asarray(states), f"{arm}/wrist", width=w, height=h), fps)
+    return time.perf_counter() - t0
+
+
 def film_every() -> int:
     """Control steps per video frame: the 50 Hz control loop (``aloha.CONTROL_HZ``) filmed at ``FILM_HZ``."""
     from obact_jax.sim import aloha
@@ -119,4 +131,4 @@ def film(renderer, states: Sequence[np.ndarray], camera: str, *, width: int = 32
     return out
 
 
-__all__ = ["CODEC", "FILM_HZ", "StateTrace", "film", "film_every", "read_mp4", "write_mp4"]
+__all__ = ["CODEC", "FILM_HZ", "StateTrace", "film", "film_every", "film_to_mp4", "read_mp4", "write_mp4"]
