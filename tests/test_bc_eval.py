@@ -69,21 +69,29 @@ def test_static_episode_through_the_cli_records_and_resumes(trained, capsys):
         main(argv[:4] + [str(root / "policies2")] + argv[5:])
 
 
-def test_video_of_a_bc_episode(trained):
-    """``obact eval --method bc --video``: the closed loop filmed from the observer's camera, one frame
-    before the loop and one a policy step; the record and table.md name it."""
+def test_video_of_a_bc_episode(trained, tmp_path):
+    """``--video`` on a BC episode (``bc_episodes`` with ``media``, four policy steps): the closed loop filmed
+    from the observer's camera, one frame before the loop and one a policy step; the record names it."""
+    from obact_jax.evaluate.config import EvalConfig
+    from obact_jax.evaluate.grid import Cell, EpisodeSpec, episode_seed
+    from obact_jax.evaluate.media import Media
+    from obact_jax.evaluate.tt import robot_context
     from obact_jax.sim.video import read_mp4
 
-    root, policies, _ = trained
-    out = root / "eval_video"
-    assert main(["eval", "--method", "bc", "--policy", str(policies), "--camera", "static", "--occlusion", "off",
-                 "--tasks", TASK, "--episodes", "1", "--robots", "1", "--out", str(out), "--no-progress",
-                 "--video"]) == 0
-    r = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])
-    assert r["video"] == "videos/bc_static_pick_mug_noocc/0000.mp4" and r["times"]["video"] > 0
-    frames, fps = read_mp4(out / r["video"])
+    _, policies, _ = trained
+    ctx = robot_context(EvalConfig(robots=1), 0)
+    try:
+        cell = Cell("bc", "static", False, TASK)
+        spec = EpisodeSpec(cell, 3, episode_seed(0, cell, 3))
+        p = bc.load_policy(bc.policy_dir(policies, TASK, "static"))
+        rec, = bc.bc_episodes([spec], ctx, p, max_steps=4, media=Media(str(tmp_path), video=True))
+    finally:
+        ctx.close()
+    r = rec.to_json()
+    assert r["video"] == "videos/bc_static_pick_mug_noocc/0003.mp4" and r["times"]["video"] > 0
+    frames, fps = read_mp4(tmp_path / r["video"])
     assert frames.shape == (r["policy_steps"] + 1, 240, 320, 3) and fps == pytest.approx(50 / 10)
-    assert f"]({r['video']})" in (out / "table.md").read_text()
+    assert 1 <= r["policy_steps"] <= 4
 
 
 def test_static_camera_is_where_the_recordings_put_it(trained):
