@@ -102,7 +102,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
                              "pip install -e '.[video]')")
     parser.add_argument("--save-views", action="store_true",
                         help="write the viewer data of every AV plan computed in this run into "
-                             "OUT/viewer/<cell>/<episode>/ (obact view OUT serves it; about 1 MB an episode; a view "
+                             "OUT/viewer/<cell>/<episode>/ (obact view OUT serves it; about 1.5 MB an episode; a view "
                              "cache hit has no plan: use --view-cache none to recompute)")
     parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
                         help="run only episodes I, I+N, ... of the grid (parallel processes, one --out each; "
