@@ -69,6 +69,31 @@ def test_static_episode_through_the_cli_records_and_resumes(trained, capsys):
         main(argv[:4] + [str(root / "policies2")] + argv[5:])
 
 
+def test_video_of_a_bc_episode(trained, tmp_path):
+    """``--video`` on a BC episode (``bc_episodes`` with ``media``, four policy steps): the closed loop filmed
+    from the observer's camera, one frame before the loop and one a policy step; the record names it."""
+    from obact_jax.evaluate.config import EvalConfig
+    from obact_jax.evaluate.grid import Cell, EpisodeSpec, episode_seed
+    from obact_jax.evaluate.media import Media
+    from obact_jax.evaluate.tt import robot_context
+    from obact_jax.sim.video import read_mp4
+
+    _, policies, _ = trained
+    ctx = robot_context(EvalConfig(robots=1), 0)
+    try:
+        cell = Cell("bc", "static", False, TASK)
+        spec = EpisodeSpec(cell, 3, episode_seed(0, cell, 3))
+        p = bc.load_policy(bc.policy_dir(policies, TASK, "static"))
+        rec, = bc.bc_episodes([spec], ctx, p, max_steps=4, media=Media(str(tmp_path), video=True))
+    finally:
+        ctx.close()
+    r = rec.to_json()
+    assert r["video"] == "videos/bc_static_pick_mug_noocc/0003.mp4" and r["times"]["video"] > 0
+    frames, fps = read_mp4(tmp_path / r["video"])
+    assert frames.shape == (r["policy_steps"] + 1, 240, 320, 3) and fps == pytest.approx(50 / 10)
+    assert 1 <= r["policy_steps"] <= 4
+
+
 def test_static_camera_is_where_the_recordings_put_it(trained):
     """The static BC episode's camera pose (truth, from the physics) is the recordings' (their sidecars'
     truth_T_world_cam at the first frame), to the IK's tolerance."""

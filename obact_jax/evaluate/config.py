@@ -65,6 +65,10 @@ class EvalConfig:
     the folder holding one ``obact train`` output per cell, ``<task>_<camera>/``; a run setting); executor
     (where the batches run: ``obact_jax.executor.SerialExecutor()``, the default, this process, or a
     ``RayExecutor``; not a run setting: the records are the same).
+    Media (``evaluate.media``, not run settings): video (an MP4 of each episode's execution from the
+    observer's wrist camera, OUT/videos/<cell>/<episode>.mp4, linked from table.md), save_views (the viewer
+    data of each AV plan this run computes, OUT/viewer/<cell>/<episode>/, for ``obact view OUT``; a view
+    cache hit has no plan to save).
     """
 
     out: str = "results/eval"
@@ -92,6 +96,10 @@ class EvalConfig:
     policy: str | None = None  # BC: the folder of trained policies, <task>_<camera>/ each (evaluate.bc)
     bc_yaw: str = "paper"  # BC scenes' yaw range (BC_YAW_MODES)
     executor: Any = SerialExecutor()  # obact_jax.executor: SerialExecutor | RayExecutor
+    # media beside the records (``evaluate.media``; not run settings: they change nothing an episode does):
+    # an MP4 per episode of the execution from the observer's camera; the AV plans' viewer data
+    video: bool = False
+    save_views: bool = False
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once here)
@@ -115,7 +123,8 @@ class EvalConfig:
                 or not 0 <= shard[0] < shard[1]):
             raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {self.shard!r}")
         set_("shard", shard)
-        for k in ("paired", "progress", "paper", "report", "perfect_calibration", "reassign_actor"):
+        for k in ("paired", "progress", "paper", "report", "perfect_calibration", "reassign_actor", "video",
+                  "save_views"):
             if not isinstance(getattr(self, k), bool):
                 raise ValueError(f"{k} must be a bool, got {getattr(self, k)!r}")
         if self.roles not in ROLE_METHODS:
@@ -134,6 +143,14 @@ class EvalConfig:
         if not callable(getattr(self.executor, "run", None)):
             raise ValueError(f"executor must be an obact_jax.executor executor (SerialExecutor, RayExecutor), "
                              f"got {self.executor!r}")
+
+    @property
+    def media(self):
+        """The ``evaluate.media.Media`` of ``video`` and ``save_views`` (None when both are off)."""
+        if not (self.video or self.save_views):
+            return None
+        from obact_jax.evaluate.media import Media
+        return Media(self.out, video=self.video, views=self.save_views)
 
     @property
     def view_cache_dir(self) -> str | None:
