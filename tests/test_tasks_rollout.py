@@ -66,17 +66,24 @@ def test_batched_matches_one_by_one(runs):
     assert any(outcomes) and not all(outcomes)
 
 
-def test_an_episode_stopped_by_a_warning_is_run_one_by_one(monkeypatch):
+def _sound_and_blown_up_jobs():
+    """Two Pick Mug oracle jobs of one scene, the second with a velocity MuJoCo rejects (it warns and resets
+    the state, and a rollout stops there), and a copy of each job's data: (task, ts, st, jobs, twins)."""
     task = get_task("pick_mug")
     ts = task.build(CFG)
     st = task.randomise(0, CFG)
     jobs, twins = [], []
     for blow_up in (False, True):
         d = task.reset(ts, st)
-        if blow_up:  # a velocity MuJoCo rejects: it warns and resets the state, and the rollout stops there
+        if blow_up:
             d.qvel[:] = 1e30
         jobs.append(ExecutionJob(task, ts, st, task.oracle(ts, st), d))
         twins.append(copy.copy(d))
+    return task, ts, st, jobs, twins
+
+
+def test_an_episode_stopped_by_a_warning_is_run_one_by_one(monkeypatch):
+    task, ts, st, jobs, twins = _sound_and_blown_up_jobs()
     one = [task.execute(ts, st, j.traj, data=t) for j, t in zip(jobs, twins)]
     calls = []
     run_one = task.step_plan
@@ -110,16 +117,7 @@ def test_traced_rollout_films_what_execute_steps_through():
     """The trace of a batched execution (qpos every 5th control step and at the end, what a video films)
     equals the states ``Task.execute`` passes through, also for an episode the rollout stops on a warning
     (run again one by one)."""
-    task = get_task("pick_mug")
-    ts = task.build(CFG)
-    st = task.randomise(0, CFG)
-    jobs, twins = [], []
-    for blow_up in (False, True):
-        d = task.reset(ts, st)
-        if blow_up:
-            d.qvel[:] = 1e30
-        jobs.append(ExecutionJob(task, ts, st, task.oracle(ts, st), d))
-        twins.append(copy.copy(d))
+    task, ts, st, jobs, twins = _sound_and_blown_up_jobs()
     every = 5
     one = []
     for j, d in zip(jobs, twins):
