@@ -243,7 +243,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     [--batch-size B] [--seed S] [--val-fraction F] [--backbone-weights NPZ] [--no-progress]``."""
     parser.add_argument("--data", required=True, help="dataset directory written by obact collect")
     parser.add_argument("--out", required=True,
-                        help="checkpoint directory: best.npz, last.npz, train.json, curves.png")
+                        help="checkpoint directory: best.npz, last.npz, train.json, curves.png (an interrupted "
+                        "run leaves resume.npz there: rerun with the same arguments to continue it)")
     # The names are imitation.presets.PRESETS and imitation.frames.FRAMES (not imported here: parsing stays
     # free of JAX); tests/test_train_cli.py checks that they agree.
     parser.add_argument("--config", choices=("default", "small"), default="small",
@@ -277,7 +278,8 @@ def run_train(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     val = f", val L1 {last['val_l1_z0']:.4f} acting (z = 0)" if "val_l1_z0" in last else ""
     print(f"trained {rec.config_name} ({rec.frame} frame) for {rec.train_config['num_steps']} steps on "
           f"{len(rec.train_episodes)} episodes: train L1 {last['train_l1']:.4f}{val}; best step {rec.best_step}; "
-          f"{rec.steps_per_s:.2f} steps/s on {len(rec.devices)} device(s); wrote {args.out}")
+          f"{rec.steps_per_s:.2f} steps/s on {len(rec.devices)} device(s)"
+          f"{f', continued from step {rec.resumed_from}' if rec.resumed_from else ''}; wrote {args.out}")
     return 0
 
 

@@ -162,3 +162,60 @@ def test_train_loop_validates_and_keeps_best(episodes, tmp_path):
     assert ev["l1_z0"] == pytest.approx(float((err * valid).sum() / (valid.sum() * CFG.action_dim)), rel=1e-4)
     if CFG.use_cvae:  # the posterior sees the targets: another pass (close here, 30 steps in)
         assert ev["l1_z0"] != ev["l1"]
+
+
+def test_an_interrupted_train_run_resumes_to_the_uninterrupted_result(episodes, tmp_path, monkeypatch):
+    train_eps, val_eps = D.split_episodes(episodes, 0.25, seed=0)
+    tr = D.ChunkDataset(train_eps, CFG.chunk_size)
+    va = D.ChunkDataset(val_eps, CFG.chunk_size, stats=tr.stats)
+    tcfg = dataclasses.replace(TCFG, num_steps=24, eval_every=8)
+    whole = T.train_act(CFG, tcfg, tr, va, out_dir=tmp_path / "whole", progress=False)
+    assert not (tmp_path / "whole" / T.RESUME_FILE).exists()  # removed once last.npz is written
+
+    # the same run, killed at step 19 (after the evaluations of steps 8 and 16), then run again
+    batches = D.ChunkDataset.batches
+
+    def dies_at_19(self, batch_size, seed, start=0):
+        for i, b in enumerate(batches(self, batch_size, seed, start)):
+            if start + i == 18:
+                raise KeyboardInterrupt
+            yield b
+
+    monkeypatch.setattr(D.ChunkDataset, "batches", dies_at_19)
+    with pytest.raises(KeyboardInterrupt):
+        T.train_act(CFG, tcfg, tr, va, out_dir=tmp_path / "cut", progress=False)
+    monkeypatch.setattr(D.ChunkDataset, "batches", batches)
+    assert (tmp_path / "cut" / T.RESUME_FILE).exists()
+    again = T.train_act(CFG, tcfg, tr, va, out_dir=tmp_path / "cut", progress=False)
+    assert again.resumed_from == 16 and whole.resumed_from == 0
+    assert again.history == whole.history
+    assert (again.best_step, again.best_loss) == (whole.best_step, whole.best_loss)
+    for a, b in zip(jax.tree_util.tree_leaves(again.params), jax.tree_util.tree_leaves(whole.params)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree_util.tree_leaves(again.best_params), jax.tree_util.tree_leaves(whole.best_params)):
+        np.testing.assert_array_equal(a, b)
+    assert not (tmp_path / "cut" / T.RESUME_FILE).exists()
+
+    # another train config, or other data, in a folder with an interrupted run: an error, nothing overwritten
+    monkeypatch.setattr(D.ChunkDataset, "batches", dies_at_19)
+    with pytest.raises(KeyboardInterrupt):
+        T.train_act(CFG, tcfg, tr, va, out_dir=tmp_path / "other", progress=False)
+    monkeypatch.setattr(D.ChunkDataset, "batches", batches)
+    with pytest.raises(T.ResumeMismatchError, match="interrupted run"):
+        T.train_act(CFG, dataclasses.replace(tcfg, lr=2e-3), tr, va, out_dir=tmp_path / "other", progress=False)
+    tr_less = D.ChunkDataset(train_eps[1:], CFG.chunk_size)
+    with pytest.raises(T.ResumeMismatchError, match="dataset"):
+        T.train_act(CFG, tcfg, tr_less, va, out_dir=tmp_path / "other", progress=False)
+
+
+def test_batches_from_a_start_continue_the_stream():
+    ds = D.ChunkDataset(D.moving_square_episodes(3, 12, seed=1), CFG.chunk_size)
+    it = ds.batches(5, seed=3)
+    stream = [next(it)["actions"] for _ in range(12)]  # several epochs (len(ds) // 5 batches each)
+    assert len(ds) // 5 < 12
+    for start in (0, 1, len(ds) // 5, 7):
+        later = ds.batches(5, seed=3, start=start)
+        for i in range(start, 12):
+            np.testing.assert_array_equal(next(later)["actions"], stream[i])
+    with pytest.raises(ValueError, match="start"):
+        next(ds.batches(5, seed=3, start=-1))

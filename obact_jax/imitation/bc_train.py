@@ -12,6 +12,8 @@ trains a preset (:mod:`~obact_jax.imitation.presets`) with :func:`~obact_jax.imi
     CKPT/last.npz (+ last.json)   the final parameters, same metadata
     CKPT/train.json               TrainRecord (below)
     CKPT/curves.png               train / validation L1 against step
+    CKPT/resume.npz               while training: the whole train state at the last validation; running the
+                                  same command again continues from it (``train.RESUME_FILE``)
 
 :func:`load_dataset_dir` is the one place here that knows the dataset layout.
 """
@@ -34,7 +36,7 @@ from obact_jax.imitation import presets
 from obact_jax.imitation.act import act_init, param_count
 from obact_jax.imitation.dataset import ChunkDataset, Episode, load_episode_npz, split_episodes
 from obact_jax.imitation.frames import FRAMES, episode_in_frame
-from obact_jax.imitation.train import data_mesh, train_act
+from obact_jax.imitation.train import ResumeMismatchError, data_mesh, train_act
 
 DATASET_FORMAT = "obact-bc-v1"
 RECORD_FORMAT = "obact-bc-train-v1"
@@ -153,6 +155,7 @@ class TrainRecord:
     backend: str
     backbone_weights: str | None = None
     code: str | None = None
+    resumed_from: int = 0  # the step an interrupted run went on from (timings are of the part after it)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -298,8 +301,11 @@ def train_bc(data: str | os.PathLike, out: str | os.PathLike, config_name: str =
 
     info_extra = {"preset": config_name, "frame": frame, "dataset_dir": os.path.abspath(ds.root),
                   "dataset": ds.info}
-    res = train_act(cfg, tcfg, train_ds, val_ds, out_dir=out, params=params, progress=progress,
-                    devices=list(mesh.devices.flat), checkpoint_extra=info_extra)
+    try:
+        res = train_act(cfg, tcfg, train_ds, val_ds, out_dir=out, params=params, progress=progress,
+                        devices=list(mesh.devices.flat), checkpoint_extra=info_extra)
+    except ResumeMismatchError as e:
+        raise TrainInputError("out", str(e)) from e
     record = TrainRecord(
         format=RECORD_FORMAT, data=os.path.abspath(ds.root), dataset=ds.info,
         train_episodes=tuple(ds.files[i] for i in tr_idx), val_episodes=tuple(ds.files[i] for i in va_idx),
@@ -311,7 +317,7 @@ def train_bc(data: str | os.PathLike, out: str | os.PathLike, config_name: str =
         eval_s=float(res.timing.eval_s), wall_s=time.perf_counter() - t_start, devices=tuple(res.timing.devices),
         backend=jax.default_backend(),
         backbone_weights=None if backbone_weights is None else os.path.abspath(os.fspath(backbone_weights)),
-        code=code)
+        code=code, resumed_from=int(res.resumed_from))
     plot_curves(res.history, os.path.join(out, "curves.png"),
                 title=f"{config_name} / {frame} frame, {len(tr_idx)} train + {len(va_idx)} val episodes")
     atomic_write_bytes(os.path.join(out, "train.json"),

@@ -98,3 +98,50 @@ def load_checkpoint(path: str | os.PathLike):
     stat_items = {k[len("stats/"):]: v for k, v in data.items() if k.startswith("stats/")}
     stats = NormStats.from_dict(stat_items) if stat_items else None
     return params, config, stats, meta.get("extra", {})
+
+
+# --------------------------------------------------------------------------- resumable train state
+def save_train_state(path: str | os.PathLike, state, meta: dict) -> None:
+    """Write a training run's whole state (any pytree of arrays: parameters, optimiser state, PRNG key,
+    step) and its JSON ``meta`` to ``path`` (.npz) atomically, so an interrupted run can continue
+    (:func:`load_train_state`).  Leaves are stored in ``jax.tree_util`` order; the tree's structure is not
+    stored: the loader rebuilds it from a freshly initialised state of the same config."""
+    path = os.fspath(path)
+    if not path.endswith(".npz"):
+        raise ValueError(f"path must end with .npz, got {path!r}")
+    leaves = jax.tree_util.tree_leaves(jax.device_get(state))
+    arrays = {f"leaf/{i}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays["__meta__"] = np.frombuffer(json.dumps({"format": FORMAT, **meta}).encode("utf-8"), np.uint8)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_train_state(path: str | os.PathLike, like):
+    """Read :func:`save_train_state`'s file -> (state with ``like``'s structure, meta).
+
+    like: a state of the run's config (e.g. just initialised); its leaves' shapes and dtypes must match the
+    file's.  Raises ValueError naming the path when the file is truncated, of another format, or of
+    another structure."""
+    path = os.fspath(path)
+    data = load_npz(path, "train state")
+    if "__meta__" not in data:
+        raise ValueError(f"train state {path!r} has no __meta__ entry")
+    try:
+        meta = json.loads(data.pop("__meta__").tobytes().decode("utf-8"))
+    except ValueError as e:
+        raise ValueError(f"train state {path!r} has unreadable metadata: {e}") from e
+    if meta.pop("format", None) != FORMAT:
+        raise ValueError(f"train state {path!r} is not of format {FORMAT}")
+    want, treedef = jax.tree_util.tree_flatten(like)
+    if len(data) != len(want):
+        raise ValueError(f"train state {path!r} has {len(data)} arrays, this run's state has {len(want)}")
+    leaves = []
+    for i, w in enumerate(want):
+        got = data.get(f"leaf/{i}")
+        if got is None or got.shape != np.shape(w) or got.dtype != np.asarray(w).dtype:
+            raise ValueError(f"train state {path!r}: array {i} is "
+                             f"{None if got is None else (got.shape, str(got.dtype))}, this run's state has "
+                             f"{(np.shape(w), str(np.asarray(w).dtype))}")
+        leaves.append(got)
+    return jax.tree_util.tree_unflatten(treedef, leaves), meta

@@ -182,17 +182,21 @@ class ChunkDataset:
         """A permutation of the samples that depends only on (seed, epoch)."""
         return np.random.default_rng([seed, epoch]).permutation(len(self))
 
-    def batches(self, batch_size: int, seed: int, start_epoch: int = 0) -> Iterator[dict[str, np.ndarray]]:
+    def batches(self, batch_size: int, seed: int, start: int = 0) -> Iterator[dict[str, np.ndarray]]:
         """Endless seeded stream of full batches (the last partial batch of an epoch is dropped,
-        so every batch has one shape and the train step compiles once)."""
+        so every batch has one shape and the train step compiles once), from the stream's batch ``start``
+        on (0-based; a resumed run continues where it stopped without reading the batches before)."""
         if batch_size > len(self):
             raise ValueError(f"batch_size {batch_size} exceeds the {len(self)} samples")
-        epoch = start_epoch
+        if not (isinstance(start, (int, np.integer)) and start >= 0):
+            raise ValueError(f"start must be an int >= 0, got {start!r}")
+        per_epoch = len(self) // batch_size
+        epoch, i0 = divmod(int(start), per_epoch)
         while True:
             order = self.epoch_order(seed, epoch)
-            for i in range(len(order) // batch_size):
+            for i in range(i0, per_epoch):
                 yield self.get_batch(order[i * batch_size:(i + 1) * batch_size])
-            epoch += 1
+            epoch, i0 = epoch + 1, 0
 
 
 def split_episodes(episodes: Sequence[Episode], val_fraction: float, seed: int) -> tuple[list, list]:

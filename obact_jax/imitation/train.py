@@ -22,6 +22,7 @@ import collections
 import concurrent.futures
 import dataclasses
 import functools
+import hashlib
 import math
 import os
 import time
@@ -33,10 +34,15 @@ import numpy as np
 
 from obact_jax import optim
 from obact_jax.imitation.act import ACTConfig, act_apply, act_init, act_loss, backbone_labels
-from obact_jax.imitation.checkpoint import save_checkpoint
+from obact_jax.imitation.checkpoint import load_checkpoint, load_train_state, save_checkpoint, save_train_state
 from obact_jax.imitation.dataset import ChunkDataset
 
 DATA_AXIS = "data"
+RESUME_FILE = "resume.npz"  # in out_dir: the whole train state at the last evaluation (removed when done)
+
+
+class ResumeMismatchError(ValueError):
+    """``out_dir`` holds an interrupted run of other settings or data than this call's."""
 MAX_IN_FLIGHT = 2  # train steps dispatched ahead of the device before the loop waits for the oldest
 
 
@@ -248,7 +254,8 @@ class TrainResult(NamedTuple):
     best_loss: float  # that score: val_l1_z0, or train_loss without a validation set
     history: list  # [{'step', 'train_loss', 'train_l1', 'train_kl'[, 'val_loss', 'val_l1', 'val_kl', 'val_l1_z0']}]
     best_step: int = 0  # the step of best_params (an entry of history)
-    timing: TrainTiming | None = None
+    timing: TrainTiming | None = None  # of this process's part of the run (from resumed_from on)
+    resumed_from: int = 0  # the step an interrupted run was continued from (0: it ran from the start)
 
 
 def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds: ChunkDataset | None = None,
@@ -263,6 +270,11 @@ def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds:
     each with the training set's normalisation statistics and ``checkpoint_extra`` (JSON-serialisable)
     in its metadata.  Without ``val_ds`` the mean training loss since the last evaluation selects the
     best.  Returns a :class:`TrainResult` whose ``timing`` separates compile, train and eval time.
+
+    **Resume.** With ``out_dir``, every evaluation also writes ``RESUME_FILE`` (parameters, optimiser state,
+    PRNG key, step, history); a later call with the same ``out_dir``, configs and data continues from it
+    (the batch stream from the same batch on), and ends exactly where an uninterrupted run ends.  Another
+    config or other data there raise ResumeMismatchError; the file is removed once ``last.npz`` is written.
     """
     if train_ds.chunk_size != cfg.chunk_size:
         raise ValueError(f"train_ds.chunk_size {train_ds.chunk_size} != cfg.chunk_size {cfg.chunk_size}")
@@ -270,7 +282,23 @@ def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds:
 
     mesh = data_mesh(devices)
     check_batch_divisible(tcfg.batch_size, mesh)
-    state = jax.device_put(init_train_state(jax.random.PRNGKey(tcfg.seed), cfg, tcfg, params), replicated(mesh))
+    state = init_train_state(jax.random.PRNGKey(tcfg.seed), cfg, tcfg, params)
+    resume_path = None if out_dir is None else os.path.join(os.fspath(out_dir), RESUME_FILE)
+    fingerprint = _data_fingerprint(train_ds, val_ds)
+    start, history, best_loss, best_params, best_step = 0, [], math.inf, None, 0
+    if resume_path is not None and os.path.exists(resume_path):
+        state, meta = load_train_state(resume_path, jax.device_get(state))
+        theirs = (meta.get("act_config"), meta.get("train_config"), meta.get("data"))
+        if theirs != (cfg.to_dict(), dataclasses.asdict(tcfg), fingerprint):
+            raise ResumeMismatchError(f"out_dir {os.fspath(out_dir)!r} holds an interrupted run ({RESUME_FILE}) of another "
+                             "model config, train config or dataset; continue it with the same settings, or "
+                             "train into another out_dir")
+        start, history = int(meta["step"]), list(meta["history"])
+        if meta["best_step"]:
+            best_params, _, _, extra_best = load_checkpoint(os.path.join(os.fspath(out_dir), "best.npz"))
+            best_params = jax.device_get(best_params)
+            best_loss, best_step = float(extra_best["loss"]), int(extra_best["step"])
+    state = jax.device_put(state, replicated(mesh))
     step_fn = make_train_step(cfg, tcfg, mesh)
     eval_fn = None
     if val_ds is not None:  # compile the eval step in a thread while the first train step compiles
@@ -283,17 +311,18 @@ def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds:
         pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-compile")
         eval_compiling = pool.submit(lowered.compile)
         pool.shutdown(wait=False)
-    batches = train_ds.batches(tcfg.batch_size, tcfg.seed)
+    batches = train_ds.batches(tcfg.batch_size, tcfg.seed, start=start)
     extra = dict(checkpoint_extra or {})
-    best_loss, best_params, best_step, history, window = math.inf, None, 0, [], []
+    window = []
     in_flight: collections.deque = collections.deque()
     first_step_s = train_s = eval_s = 0.0
-    bar = tqdm(range(1, tcfg.num_steps + 1), disable=not progress, desc="ACT train", dynamic_ncols=True)
+    bar = tqdm(range(start + 1, tcfg.num_steps + 1), disable=not progress, desc="ACT train", dynamic_ncols=True,
+               initial=start, total=tcfg.num_steps)
     t0 = time.perf_counter()
     for it in bar:
         state, m = step_fn(state, shard_batch(next(batches), mesh))
         window.append(m)
-        if it == 1:  # the compile, timed apart
+        if it == start + 1:  # the compile, timed apart
             jax.block_until_ready(m)
             first_step_s, t0 = time.perf_counter() - t0, time.perf_counter()
         in_flight.append(m["loss"])
@@ -321,6 +350,10 @@ def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds:
                     save_checkpoint(os.path.join(out_dir, "best.npz"), best_params, cfg, train_ds.stats,
                                     {**extra, "step": it, "loss": score, "train_config": dataclasses.asdict(tcfg)})
             bar.set_postfix(loss=f"{rec['train_loss']:.4f}", **({"val": f"{rec['val_l1_z0']:.4f}"} if "val_l1_z0" in rec else {}))
+            if resume_path is not None:  # after best.npz: a resumed run finds the best of its history there
+                save_train_state(resume_path, state, {
+                    "step": it, "history": history, "best_step": best_step, "act_config": cfg.to_dict(),
+                    "train_config": dataclasses.asdict(tcfg), "data": fingerprint})
             eval_s += time.perf_counter() - t_eval
             t0 = time.perf_counter()
     final = jax.device_get(state.params)
@@ -328,7 +361,19 @@ def train_act(cfg: ACTConfig, tcfg: TrainConfig, train_ds: ChunkDataset, val_ds:
         save_checkpoint(os.path.join(out_dir, "last.npz"), final, cfg, train_ds.stats,
                         {**extra, "step": tcfg.num_steps, "history": history,
                          "train_config": dataclasses.asdict(tcfg)})
-    n_timed = tcfg.num_steps - 1
+        if os.path.exists(resume_path):
+            os.remove(resume_path)
+    n_timed = tcfg.num_steps - start - 1
     timing = TrainTiming(first_step_s, train_s, eval_s, n_timed / train_s if n_timed and train_s > 0 else math.nan,
                          tuple(str(d) for d in mesh.devices.flat))
-    return TrainResult(final, best_params, best_loss, history, best_step, timing)
+    return TrainResult(final, best_params, best_loss, history, best_step, timing, start)
+
+
+def _data_fingerprint(train_ds: ChunkDataset, val_ds: ChunkDataset | None) -> str:
+    """A digest of what a run trains and validates on (sample counts and the training set's normalisation
+    statistics): a resumed run must see the same data."""
+    h = hashlib.sha256(f"{len(train_ds)} {0 if val_ds is None else len(val_ds)} {train_ds.chunk_size}".encode())
+    for k, v in sorted(train_ds.stats.to_dict().items()):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(np.asarray(v, np.float64)).tobytes())
+    return h.hexdigest()
