@@ -111,3 +111,25 @@ def test_renderer_reports_the_sensor_image_and_keeps_segmentation_exact():
     assert SceneRenderer(scene, sensor=SensorNoiseConfig.off()).sensor is None
     with pytest.raises(ValueError, match="sensor"):
         SceneRenderer(scene, sensor="d405")
+
+
+def test_renderers_of_one_scene_with_other_noise_share_its_gl_contexts():
+    box = aloha.ObjectSpec("box", (aloha.GeomSpec("box", (0.03, 0.03, 0.03), rgba=(0.2, 0.6, 0.2, 1)),),
+                           pos=(0.0, 0.45, 0.03), free=False)
+    scene = aloha.build_scene(objects=[box])
+    q = scene.home_qpos()
+    other_noise = sensor_preset("d405", seed=7)
+    with SceneRenderer(scene) as base, SceneRenderer(scene, sensor=other_noise) as alone:
+        robots = [base.with_sensor(D405), base.with_sensor(other_noise), base.with_sensor(None)]
+        imgs = [r.render(q, "left/wrist", width=160, height=120) for r in robots]
+        want = alone.render(q, "left/wrist", width=160, height=120)
+        exact = base.render(q, "left/wrist", width=160, height=120)
+        # the same images as renderers of their own: the noise is the sensor's, not the context's
+        assert np.array_equal(imgs[1].rgb, want.rgb) and np.array_equal(imgs[1].depth, want.depth)
+        assert np.array_equal(imgs[2].rgb, exact.rgb) and robots[2].sensor is None
+        assert not np.array_equal(imgs[0].rgb, imgs[1].rgb)
+        assert len(base._renderers) == 1  # one context for the three robots and the base, at this size
+        robots[0].close()  # frees nothing: the base still renders
+        assert np.array_equal(base.render(q, "left/wrist", width=160, height=120).rgb, exact.rgb)
+    with pytest.raises(ValueError, match="sensor"):
+        base.with_sensor("d405")

@@ -15,9 +15,10 @@ class SceneTools:
     """The renderer and the collision checker of one compiled scene, opened and closed together.
 
     scene: the ``TaskScene`` they belong to; renderer: its wrist cameras (with ``sensor``'s noise; None =
-    exact renders); checker: robot contacts for motion planning.  Both hold scratch MuJoCo data and are
-    reused across episodes of the scene; ``close()`` frees the renderer's GL contexts (also a context
-    manager).  Not thread-safe.
+    exact renders), rendering through the GL contexts of the scene's own renderer (``ts.renderer``, so
+    every robot's tools of one scene share one set); checker: robot contacts for motion planning.  Both
+    hold scratch MuJoCo data and are reused across episodes of the scene; ``close()`` (also a context
+    manager) leaves the shared contexts to the scene.  Not thread-safe.
     """
 
     scene: TaskScene
@@ -27,7 +28,7 @@ class SceneTools:
     @classmethod
     def open(cls, ts: TaskScene, sensor: SensorNoiseConfig | None = None) -> "SceneTools":
         """A renderer with ``sensor``'s camera noise (None or ``off()``: exact) and a collision checker of ``ts``."""
-        return cls(ts, SceneRenderer(ts.scene, sensor=sensor), motion.CollisionChecker(ts.scene))
+        return cls(ts, ts.renderer.with_sensor(sensor), motion.CollisionChecker(ts.scene))
 
     @property
     def sensor(self) -> SensorNoiseConfig | None:

@@ -114,8 +114,23 @@ class SceneRenderer:
             r.close()
         renderers.clear()
 
+    def with_sensor(self, sensor: SensorNoiseConfig | None) -> "SceneRenderer":
+        """A renderer of the same scene with ``sensor``'s noise (None or ``off()``: exact) that renders through
+        this one's GL contexts and scratch data.  A population of robots, each with its own camera noise, so
+        holds one set of contexts per scene instead of one per robot (about 50 MB a context and image size
+        with Mesa; a 5-robot grid grew by gigabytes).  Its ``close()`` frees nothing; this one's frees the
+        shared contexts (a later render opens them again).  Not thread-safe, with this one included."""
+        if sensor is not None and not isinstance(sensor, SensorNoiseConfig):
+            raise ValueError(f"sensor must be a SensorNoiseConfig or None, got {type(sensor).__name__}")
+        other = object.__new__(SceneRenderer)
+        other.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_finalizer"})
+        other.sensor = active(sensor)
+        other._finalizer = None  # the contexts are this renderer's to free
+        return other
+
     def close(self) -> None:
-        self._close_all(self._renderers)
+        if self._finalizer is not None:
+            self._close_all(self._renderers)
 
     def __enter__(self):
         return self
