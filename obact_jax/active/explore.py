@@ -24,9 +24,15 @@ from obact_jax import robot
 from obact_jax.geometry import Camera
 from obact_jax.sim import motion, noise
 from obact_jax.sim.render import SceneRenderer
-from obact_jax.sim.tasks.base import Task, TaskScene, exploration_joints, exploration_poses
+from obact_jax.sim.tasks.base import VIEWS_PER_ARM, Task, TaskScene, exploration_joints, exploration_poses
 
 PAIRS = ((0, 3), (1, 4), (2, 5))  # two at a time: one view of each arm per move
+
+
+def view_pairs(views_per_arm: int) -> tuple[tuple[int, int], ...]:
+    """The moves of an exploration of ``views_per_arm`` views per arm: (k, n + k), one view of each arm a
+    move (``PAIRS`` for the paper's three)."""
+    return tuple((k, views_per_arm + k) for k in range(views_per_arm))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -48,7 +54,7 @@ class Exploration:
     planner_world: str = "perceived"
 
     def of_arm(self, arm: str) -> list[int]:
-        """Indices of the arm's views (3)."""
+        """Indices of the arm's views (three in the paper's exploration)."""
         return [i for i, a in enumerate(self.arms) if a == arm]
 
     def images(self, arm: str) -> list[np.ndarray]:
@@ -68,8 +74,11 @@ def _empty(arm: str, camera: Camera, T_target: np.ndarray) -> robot.Observation:
 def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibration, camera: Camera, *,
             renderer: SceneRenderer | None = None, checker: motion.CollisionChecker | None = None,
             seed: int = 0, planner_world: str = "perceived",
-            map_config: robot.MapConfig = robot.MapConfig(), on_step=None) -> Exploration:
-    """Visit the six exploration poses (``data`` is advanced in place; the arms end at views 2 and 5).
+            map_config: robot.MapConfig = robot.MapConfig(), on_step=None,
+            views_per_arm: int = VIEWS_PER_ARM) -> Exploration:
+    """Visit the six exploration poses (``data`` is advanced in place; the arms end at views 2 and 5), or
+    ``views_per_arm`` poses per arm (``sim.tasks.base.exploration_poses``; the Fig. 5 ablation), two at a
+    time (``view_pairs``).
 
     camera: wrist intrinsics of the captures (``sim.aloha.wrist_camera()``); seed: IK seeds;
     planner_world: 'perceived' (default: the robot's model, the table and the map of the views so far) or
@@ -85,22 +94,23 @@ def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibra
         renderer = tools.renderer if renderer is None else renderer
         checker = tools.checker if checker is None else checker
     perceived = robot.PerceivedChecker(ts.scene, calib, robot.OccupancyMap.empty(map_config), checker.config)
-    poses, arms = exploration_poses()
+    poses, arms = exploration_poses(views_per_arm)
+    nv = len(arms)
     # start IK at the nominal solutions: the believed calibration is close to it, and a far IK branch
     # (forearm rolled by pi) would sweep the arm through the scene
-    q_nominal, _ = exploration_joints()
-    q_true = np.zeros((6, 6))
-    ok = np.zeros(6, bool)
+    q_nominal, _ = exploration_joints(views_per_arm)
+    q_true = np.zeros((nv, 6))
+    ok = np.zeros(nv, bool)
     for arm in sorted(set(arms)):
         idx = [i for i, a in enumerate(arms) if a == arm]
         q_cmd, reach, _, _ = robot.camera_ik(calib, arm, poses[idx], seed=seed, q_init=q_nominal[idx],
                                              local=True)
         q_true[idx] = robot.true_joints(calib, arm, q_cmd)
         ok[idx] = reach
-    views: list = [None] * 6
-    reached = np.zeros(6, bool)
+    views: list = [None] * nv
+    reached = np.zeros(nv, bool)
     sim_s = 0.0
-    for pair in PAIRS:
+    for pair in view_pairs(views_per_arm):
         goals = {arms[v]: q_true[v] for v in pair if ok[v]}
         planner = perceived if planner_world == "perceived" else checker
         plans = robot.plan_moves(planner, data, goals) if goals else {}

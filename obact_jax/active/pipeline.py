@@ -58,16 +58,23 @@ from obact_jax.active.score import CandidateScores, score_candidates
 from obact_jax.geometry import SE3, Camera, register_views
 from obact_jax.sim import ik, motion, noise
 from obact_jax.sim.render import SceneRenderer, gripper_mask
-from obact_jax.sim.tasks.base import CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG, Task, TaskScene
+from obact_jax.sim.tasks.base import CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG, VIEWS_PER_ARM, Task, TaskScene
 from obact_jax import splat
 from obact_jax.splat import RenderConfig, RenderOverflowWarning
 from obact_jax.splat.fit import FitConfig, FitResult, fit_gaussians
 from obact_jax.vision import Matcher, SiftMatcher, match_scores
 
+MIN_EXPLORATION_VIEWS, MAX_EXPLORATION_VIEWS = 2, 6  # per arm
+MIN_ALIGN_VIEWS = 3  # frame alignment needs three views (the paper, section IV-C)
 STAGES = ("exploration", "roles", "reconstruction", "centre", "candidates", "initialisation", "refinement", "move")
 # The paper's Table III (RTX 4080, seconds): InstantSplat init 20 + 3DGS training 23, view init 3,
 # differentiable rendering 12.
 PAPER_TABLE_III = {"reconstruction": 43.0, "initialisation": 3.0, "refinement": 12.0}
+
+
+def _default_repr(obj) -> str:
+    """The repr ``dataclasses`` generates (its fields with ``repr=True``, in order)."""
+    return f"{type(obj).__qualname__}({', '.join(f'{f.name}={getattr(obj, f.name)!r}' for f in dataclasses.fields(obj) if f.repr)})"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,8 +132,23 @@ class PipelineConfig:
     # table and the occupancy map of the exploration depth) or "truth" (the simulator's live state, for
     # diagnostics only: it reads the true object, occluder and distractor poses and the true joints)
     planner_world: str = "perceived"
+    # stage 1: exploration views per arm (``explore(views_per_arm=)``; the paper's 3; the Fig. 5 ablation
+    # runs 2 to 5).  The fit takes all of the observer's (at least three slots, see ``reconstruct``); with
+    # fewer than ``MIN_ALIGN_VIEWS`` the views cannot be registered and aligned, and the fit stays at the
+    # reported poses, as the paper does with two.  Out of the repr at its default (``__repr__``)
+    exploration_views: int = dataclasses.field(default=VIEWS_PER_ARM, repr=False)
+
+    def __repr__(self) -> str:
+        # the default's repr is the one from before the field existed, so the view caches and run.json files
+        # keyed by repr(PipelineConfig) stay valid; any other count is named in it
+        r = _default_repr(self)
+        return r if self.exploration_views == VIEWS_PER_ARM else f"{r[:-1]}, exploration_views={self.exploration_views})"
 
     def __post_init__(self):
+        if (isinstance(self.exploration_views, bool) or not isinstance(self.exploration_views, int)
+                or not MIN_EXPLORATION_VIEWS <= self.exploration_views <= MAX_EXPLORATION_VIEWS):
+            raise ValueError(f"exploration_views must be an int in [{MIN_EXPLORATION_VIEWS}, {MAX_EXPLORATION_VIEWS}], "
+                             f"got {self.exploration_views!r}")
         w, h = self.window
         if not (isinstance(w, int) and isinstance(h, int) and w >= 16 and h >= 16):
             raise ValueError(f"window must be two ints >= 16, got {self.window}")
@@ -153,6 +175,12 @@ class PipelineConfig:
         # and dataclasses.replace(config, render=...) need no matching edits of fit and refine
         object.__setattr__(self, "fit", dataclasses.replace(self.fit, render=self.render))
         object.__setattr__(self, "refine", dataclasses.replace(self.refine, render=self.render))
+
+    @property
+    def aligns_views(self) -> bool:
+        """Whether the observer's views are registered and the fit aligned to the reported poses (enough
+        views for it, and ``register_views``)."""
+        return self.register_views and self.exploration_views >= MIN_ALIGN_VIEWS
 
     @staticmethod
     def fast() -> "PipelineConfig":
@@ -416,7 +444,8 @@ def fit_observations(key, views: list, config: PipelineConfig) -> FitResult:
         masks.append(win.cut(static_mask(v, config.mask_arms)))
     T = host.to_se3(np.stack([v.T_world_cam_reported for v in views]))
     distinct = len({id(v) for v in views})  # a repeated view stands in for a missing one
-    if not config.register_views or distinct < 2:
+    # two exploration views per arm: no frame alignment, the fit at the reported poses (``aligns_views``)
+    if not config.aligns_views or distinct < 2:
         return fit_gaussians(key, np.stack(imgs), np.stack(deps), T, _stack_cameras(cams), np.stack(labs), config.fit,
                              masks=np.stack(masks))
     # full frames: an object window alone (table and object) registers less reliably.  The arms stay in: ICP
@@ -428,13 +457,14 @@ def fit_observations(key, views: list, config: PipelineConfig) -> FitResult:
 
 def reconstruct(key, exploration: Exploration, roles: RoleAssignment, idx: list[int],
                 config: PipelineConfig) -> Reconstruction:
-    """Stage 3 from the observer's views ``idx`` (``observer_views``, non-empty): always three views, so the
-    fit compiles once (a missing view is replaced by the observer's best-scoring one, counted twice; the
-    paper's setting always has three).  Blocks until the fit is done (so it can be timed)."""
+    """Stage 3 from the observer's views ``idx`` (``observer_views``, non-empty): always three views (or
+    ``config.exploration_views`` where more), so the fit compiles once per count (a missing view is replaced
+    by the observer's best-scoring one, counted twice; the paper's setting always has three).  Blocks until
+    the fit is done (so it can be timed)."""
     order = exploration.of_arm(roles.observer)
     scores = np.asarray(roles.view_scores[roles.observer])
     best_first = sorted(idx, key=lambda i: -float(scores[order.index(i)]))
-    views = tuple(idx + [best_first[0]] * (3 - len(idx)))
+    views = tuple(idx + [best_first[0]] * (max(MIN_ALIGN_VIEWS, config.exploration_views) - len(idx)))
     fit = fit_observations(key, [exploration.views[i] for i in views], config)
     jax.block_until_ready(fit.losses)
     return Reconstruction(fit, views)
@@ -605,7 +635,8 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
         if exploration is None:
             say("exploring: six views, two at a time")
             exploration = explore(task, ts, data, calib, demo.camera, renderer=renderer, checker=checker, seed=seed,
-                                  planner_world=config.planner_world, on_step=on_step)
+                                  planner_world=config.planner_world, on_step=on_step,
+                                  views_per_arm=config.exploration_views)
     say("assigning observer and actor")
     with _timed(timings, "roles"):
         roles = choose_roles(jax.random.fold_in(key, 2), demo, exploration, config, roles, force_actor)

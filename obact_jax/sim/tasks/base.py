@@ -52,20 +52,42 @@ CAMERA_POS_TOL, CAMERA_ROT_TOL_DEG = 0.005, 2.0  # a view is reachable within th
 ACTOR_RULES = ("random", "travel")
 
 
-def exploration_poses() -> tuple[np.ndarray, tuple[str, ...]]:
-    """The six shared exploration camera poses: (6, 4, 4) T_world_cam (OpenCV) and the arm that takes each.
+VIEWS_PER_ARM = 3  # the paper's exploration: three views per arm, six in all
 
-    60 deg apart around the workspace centre at ``EXPLORATION_RADIUS`` and ``EXPLORATION_HEIGHT``, all
-    looking at the centre; indices 0-2 are on the left arm's side, 3-5 on the right arm's.
+
+def exploration_azimuths(views_per_arm: int = VIEWS_PER_ARM) -> tuple[tuple[float, ...], tuple[str, ...]]:
+    """Azimuths (deg from world +x) of 2 n exploration views evenly spaced around the workspace, n =
+    ``views_per_arm`` >= 1 (360 / 2n deg apart), and the arm taking each: the left arm the n centred on
+    180 deg (its side), then the right arm the n centred on 0 deg, each side in increasing azimuth.  n = 3
+    gives ``EXPLORATION_AZIMUTHS_DEG`` and ``EXPLORATION_ARMS`` (the paper's six views)."""
+    if isinstance(views_per_arm, bool) or not isinstance(views_per_arm, int) or views_per_arm < 1:
+        raise ValueError(f"views_per_arm must be an int >= 1, got {views_per_arm!r}")
+    if views_per_arm == VIEWS_PER_ARM:
+        return EXPLORATION_AZIMUTHS_DEG, EXPLORATION_ARMS
+    n, step = views_per_arm, 180.0 / views_per_arm
+    left = [180.0 + (k - (n - 1) / 2) * step for k in range(n)]
+    right = [((k - (n - 1) / 2) * step) % 360.0 for k in range(n)]
+    return tuple(left + right), ("left",) * n + ("right",) * n
+
+
+def exploration_poses(views_per_arm: int = VIEWS_PER_ARM) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The shared exploration camera poses: (2n, 4, 4) T_world_cam (OpenCV) and the arm that takes each,
+    n = ``views_per_arm`` (default 3: the paper's six views, 60 deg apart).
+
+    Evenly spaced around the workspace centre at ``EXPLORATION_RADIUS`` and ``EXPLORATION_HEIGHT``, all
+    looking at the centre; indices 0..n-1 are on the left arm's side, n..2n-1 on the right arm's
+    (``exploration_azimuths``).  The scenes' occluders are placed against the default six, whatever count
+    a method explores with: the scene does not know the method.
     """
     target = WORKSPACE_CENTRE + np.array([0.0, 0.0, EXPLORATION_TARGET_Z])
+    azimuths, arms = exploration_azimuths(views_per_arm)
     out = []
-    for az in EXPLORATION_AZIMUTHS_DEG:
+    for az in azimuths:
         a = math.radians(az)
         eye = WORKSPACE_CENTRE + np.array([EXPLORATION_RADIUS * math.cos(a), EXPLORATION_RADIUS * math.sin(a),
                                            EXPLORATION_HEIGHT])
         out.append(host.look_at_np(eye, target))
-    return np.stack(out), EXPLORATION_ARMS
+    return np.stack(out), arms
 
 
 # --------------------------------------------------------------------------------------------------
@@ -326,10 +348,11 @@ def camera_ik(arm: str, T_world_cam: np.ndarray, seed: int = 0) -> tuple[np.ndar
     return q[0], bool(ok[0]), float(pe[0]), float(re[0])
 
 
-@functools.lru_cache(maxsize=1)
-def exploration_joints() -> tuple[np.ndarray, np.ndarray]:
-    """Joints (6, 6) of the arm taking each exploration pose (``EXPLORATION_ARMS``) and reachable (6,)."""
-    poses, arms = exploration_poses()
+@functools.lru_cache(maxsize=8)
+def exploration_joints(views_per_arm: int = VIEWS_PER_ARM) -> tuple[np.ndarray, np.ndarray]:
+    """Joints (2n, 6) of the arm taking each exploration pose (``exploration_poses(views_per_arm)``) and
+    reachable (2n,)."""
+    poses, arms = exploration_poses(views_per_arm)
     out = [camera_ik(a, T, seed=i) for i, (T, a) in enumerate(zip(poses, arms))]
     return np.stack([o[0] for o in out]), np.array([o[1] for o in out])
 
