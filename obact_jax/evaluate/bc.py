@@ -37,6 +37,7 @@ from obact_jax.evaluate.plan_cache import ViewCache
 from obact_jax.evaluate.tt import EpisodeScene, robot_context, scene_view
 from obact_jax.evaluate.tt_context import TTContext
 from obact_jax.evaluate.tt_record import RolesStage, ViewStage
+from obact_jax.geometry.host import pose_error
 from obact_jax.sim import aloha
 from obact_jax.sim.tasks import get_task
 
@@ -103,6 +104,10 @@ class BCRecord:
     total_s: float = 0.0
     video: str = ""  # the episode's video relative to the evaluation's folder ('' if none; ``evaluate.media``)
     viewer: str = ""  # its viewer folder, likewise
+    # truth: the policy camera's reported pose (believed FK and calibration) vs its true pose, m / deg (as
+    # ``TTRecord``'s; None without a view)
+    test_cam_err_m: float | None = None
+    test_cam_err_deg: float | None = None
 
     @property
     def success(self) -> bool:
@@ -137,6 +142,8 @@ class BCRecord:
         for k in ("video", "viewer"):
             if getattr(self, k):
                 out[k] = getattr(self, k)
+        if self.test_cam_err_m is not None:
+            out.update(test_cam_err_m=self.test_cam_err_m, test_cam_err_deg=self.test_cam_err_deg)
         out.update(times=dict(self.times), total_s=self.total_s, failure=self.failure)
         return out
 
@@ -193,8 +200,12 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
         T_cam, observer = collect.static_camera()
         q_cmd, ok, _, _ = robot.camera_ik(ctx.calib, observer, T_cam[None], seed=0)
         # a fixed camera, set up before the episode as the recordings set it up (no motion to plan)
-        task.place_arm(ts, data, observer, robot.true_joints(ctx.calib, observer, q_cmd[0]))
-        fields = dict(head, actor=_other(observer), observer=observer, static_ik_ok=bool(ok[0]), times=times)
+        q_true = robot.true_joints(ctx.calib, observer, q_cmd[0])
+        task.place_arm(ts, data, observer, q_true)
+        cam_err = pose_error(robot.reported_camera_pose(ctx.calib, observer, q_true),
+                             robot.true_camera_pose(ctx.calib, observer, q_true))  # truth, for the sweep
+        fields = dict(head, actor=_other(observer), observer=observer, static_ik_ok=bool(ok[0]), times=times,
+                      test_cam_err_m=cam_err[0], test_cam_err_deg=cam_err[1])
         return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, _other(observer), observer)
     demo = ctx.demo(task)
     scene = EpisodeScene(task, ts, tools, state, data, int(spec.seed))
@@ -214,6 +225,9 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
     actor, observer = roles.actor, roles.observer
     fields = dict(head, actor=actor, observer=observer, roles=roles, view=view.view, view_cached=view.cached,
                   times=times, **saved)
+    if view.test is not None:  # truth, for the calibration sweep
+        fields["test_cam_err_m"], fields["test_cam_err_deg"] = pose_error(view.test.T_world_cam_reported,
+                                                                          view.test.T_world_cam_true)
     if view.view is None or not view.view.test_view_ok:
         return fields, None
     return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, actor, observer)

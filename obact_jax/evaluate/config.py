@@ -95,6 +95,9 @@ class EvalConfig:
     view_cache: str | None = "auto"  # the view cache's folder (evaluate.plan_cache); "auto": views/ beside out
     policy: str | None = None  # BC: the folder of trained policies, <task>_<camera>/ each (evaluate.bc)
     bc_yaw: str = "paper"  # BC scenes' yaw range (BC_YAW_MODES)
+    # the calibration sweep (``obact ablate calibration``): every robot's errors of exactly this size
+    # (``sim.noise.CalibrationErrorSize``), directions still per robot; None: the sampled population
+    calibration_error: Any = None
     executor: Any = SerialExecutor()  # obact_jax.executor: SerialExecutor | RayExecutor
     # media beside the records (``evaluate.media``; not run settings: they change nothing an episode does):
     # an MP4 per episode of the execution from the observer's camera; the AV plans' viewer data
@@ -140,6 +143,14 @@ class EvalConfig:
             raise ValueError(f"distractors must be one of {DISTRACTOR_MODES}, got {self.distractors!r}")
         if self.bc_yaw not in BC_YAW_MODES:
             raise ValueError(f"bc_yaw must be one of {BC_YAW_MODES}, got {self.bc_yaw!r}")
+        if self.calibration_error is not None:
+            from obact_jax.sim.noise import CalibrationErrorSize
+            if not isinstance(self.calibration_error, CalibrationErrorSize):
+                raise ValueError(f"calibration_error must be None or a sim.noise.CalibrationErrorSize, got "
+                                 f"{self.calibration_error!r}")
+            if self.perfect_calibration:
+                raise ValueError("calibration_error: a calibration error size and perfect_calibration exclude "
+                                 "each other")
         if not callable(getattr(self.executor, "run", None)):
             raise ValueError(f"executor must be an obact_jax.executor executor (SerialExecutor, RayExecutor), "
                              f"got {self.executor!r}")
@@ -182,7 +193,9 @@ class EvalConfig:
                 "perfect_calibration": self.perfect_calibration, "reassign_actor": self.reassign_actor,
                 "roles": self.roles, "sensor_noise": self.sensor_noise, "robots": self.robots,
                 "distractors": self.distractors, "pipeline_config": repr(self.pipeline_config),
-                "policy": None if self.policy is None else os.path.abspath(self.policy), "bc_yaw": self.bc_yaw}
+                "policy": None if self.policy is None else os.path.abspath(self.policy), "bc_yaw": self.bc_yaw,
+                "calibration_error": (None if self.calibration_error is None
+                                      else dataclasses.asdict(self.calibration_error))}
 
 
 # run.json's keys with the value a run.json from before the key existed ran with: the keys the fair protocol

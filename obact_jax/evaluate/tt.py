@@ -114,17 +114,18 @@ class EpisodeScene:
 
 
 def roles_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, *, roles_method: str = "location",
-                matcher=None, times: dict | None = None, planner_world: str = "perceived"
+                matcher=None, times: dict | None = None, planner_world: str = "perceived", views_per_arm: int = 3
                 ) -> tuple[RolesStage, Exploration, RoleAssignment]:
-    """Stages 1-2: explore (``data`` advanced; moves planned in ``planner_world``) and assign observer / actor
-    against the demo image (the task's welded arm always acts).  Returns (record, the exploration, the role
-    assignment).  ``times`` gets the wall s of "explore" and "roles"."""
+    """Stages 1-2: explore (``data`` advanced; moves planned in ``planner_world``; ``views_per_arm`` views an
+    arm) and assign observer / actor against the demo image (the task's welded arm always acts).  Returns
+    (record, the exploration, the role assignment).  ``times`` gets the wall s of "explore" and "roles"."""
     task, state = scene.task, scene.state
     times = {} if times is None else times
     matcher = SiftMatcher() if matcher is None else matcher
     t0 = time.perf_counter()
     expl = explore(task, scene.ts, scene.data, context.calib, context.camera, renderer=scene.tools.renderer,
-                   checker=scene.tools.checker, seed=scene.seed, planner_world=planner_world)
+                   checker=scene.tools.checker, seed=scene.seed, planner_world=planner_world,
+                   views_per_arm=views_per_arm)
     times["explore"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     roles = exploration_roles(jax.random.fold_in(jax.random.PRNGKey(scene.seed), 2), demo.obs, expl,
@@ -341,7 +342,8 @@ def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mod
             return SceneView(roles_rec, view_rec, hit.test, checker, np.asarray(hit.T_world_obj),
                              dict(hit.times), True)
     roles_rec, expl, roles = roles_stage(context, scene, demo, roles_method=roles_method, matcher=matcher,
-                                         times=times, planner_world=pipeline_config.planner_world)
+                                         times=times, planner_world=pipeline_config.planner_world,
+                                         views_per_arm=pipeline_config.exploration_views)
     if not roles_rec.valid:
         return SceneView(roles_rec, None, None, None, None, times, False)
     # every move after the exploration plans in one world (the perceived one: the six views' map)
@@ -526,6 +528,8 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
         return TTRecord(**head, **stages, times=times, total_s=time.perf_counter() - t_all, view_cached=view.cached)
 
     roles_rec, view_rec, test, checker, T_world_obj_test = view.roles, view.view, view.test, view.checker, view.T_world_obj
+    if test is not None:  # truth, for the calibration sweep: the test camera's reported pose against its real one
+        head["test_cam_err_m"], head["test_cam_err_deg"] = pose_error(test.T_world_cam_reported, test.T_world_cam_true)
     if view_rec is None:
         return ended(roles=roles_rec), None
     # 4. relative object pose
@@ -644,7 +648,8 @@ def robot_context(config: EvalConfig, robot: int) -> TTContext:
     robot), the default wrist camera."""
     if isinstance(robot, bool) or not isinstance(robot, int) or not 0 <= robot < config.robots:
         raise ValueError(f"robot must be an int in [0, {config.robots}), got {robot!r}")
-    return TTContext(run_calibration(config.seed, config.perfect_calibration, robot), DEFAULT_CAMERA,
+    return TTContext(run_calibration(config.seed, config.perfect_calibration, robot, config.calibration_error),
+                     DEFAULT_CAMERA,
                      sensor_preset(config.sensor_noise, seed=config.seed + robot), robot=robot)
 
 

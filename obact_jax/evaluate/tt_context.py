@@ -20,16 +20,24 @@ from obact_jax.sim.sensor import SensorNoiseConfig, active
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, get_task
 
 
-def run_calibration(seed: int, perfect: bool = False, robot: int = 0) -> noise.Calibration:
+def run_calibration(seed: int, perfect: bool = False, robot: int = 0,
+                    size: noise.CalibrationErrorSize | None = None) -> noise.Calibration:
     """Robot ``robot`` (0..K-1) of the population of one ``obact eval`` run with grid seed ``seed``: its
     calibration error, sampled from (seed, robot), or none with ``perfect``.  Robot 0 is the one robot of
-    the runs before the population (the same draw)."""
+    the runs before the population (the same draw).  ``size`` (the calibration sweep): errors of exactly
+    those magnitudes instead (``noise.calibration_of_size``), in directions drawn from (seed, robot), so one
+    robot keeps its directions across the sweep's sizes."""
     if isinstance(robot, bool) or not isinstance(robot, int) or robot < 0:
         raise ValueError(f"robot must be an int >= 0, got {robot!r}")
+    if perfect and size is not None:
+        raise ValueError("size: a calibration error size and perfect calibration exclude each other")
     if perfect:
         return noise.perfect_calibration()
     key = jax.random.fold_in(jax.random.PRNGKey(int(seed)), 7)
-    return noise.sample_calibration(key if robot == 0 else jax.random.fold_in(key, robot))
+    key = key if robot == 0 else jax.random.fold_in(key, robot)
+    if size is not None:
+        return noise.calibration_of_size(jax.random.fold_in(key, 11), size)
+    return noise.sample_calibration(key)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

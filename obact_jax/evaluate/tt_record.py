@@ -176,6 +176,11 @@ class TTRecord:
     # folder ('' when not written); written only when set
     video: str = ""
     viewer: str = ""
+    # truth: the test camera's pose as the robot reports it (believed FK of the encoder readings through the
+    # hand-eye and base calibration) vs its true pose, metres / degrees: the calibration error the episode's
+    # decisions carry (None before a test view); written only when set
+    test_cam_err_m: float | None = None
+    test_cam_err_deg: float | None = None
 
     @property
     def success(self) -> bool:
@@ -214,6 +219,8 @@ class TTRecord:
         for k in ("video", "viewer"):
             if getattr(self, k):
                 out[k] = getattr(self, k)
+        if self.test_cam_err_m is not None:
+            out.update(test_cam_err_m=self.test_cam_err_m, test_cam_err_deg=self.test_cam_err_deg)
         out["failure"] = self.failure
         return out
 

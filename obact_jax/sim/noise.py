@@ -84,6 +84,66 @@ def sample_calibration(key: Array, config: CalibrationNoiseConfig = CalibrationN
     return Calibration(true, believed, offsets)
 
 
+@dataclasses.dataclass(frozen=True)
+class CalibrationErrorSize:
+    """Calibration errors of a fixed size (the calibration sweep): each robot's hand-eye error is a translation
+    of exactly ``hand_eye_mm`` and a rotation of exactly ``hand_eye_deg`` (each arm in its own random
+    direction), the right base is off by exactly ``base_mm`` / ``base_deg`` relative to the left, and every
+    joint encoder reads off by exactly ``encoder_deg`` (random sign per joint).  Sizes, not deviations:
+    a sweep over them measures success against a known error, where ``CalibrationNoiseConfig`` draws a
+    population whose sizes spread."""
+
+    hand_eye_mm: float = 0.0
+    hand_eye_deg: float = 0.0
+    base_mm: float = 0.0
+    base_deg: float = 0.0
+    encoder_deg: float = 0.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{f.name} must be a finite number >= 0, got {v!r}")
+            object.__setattr__(self, f.name, float(v))
+
+    @staticmethod
+    def scaled(mm: float, deg: float, encoder_deg: float) -> "CalibrationErrorSize":
+        """Hand-eye and base-to-base both ``mm`` / ``deg``, encoders ``encoder_deg``."""
+        return CalibrationErrorSize(mm, deg, mm, deg, encoder_deg)
+
+
+def _fixed_step(key, T: SE3, trans_m: float, rot_deg: float) -> SE3:
+    """T exp(delta) with |delta translation| = trans_m and rotation angle rot_deg, directions uniform."""
+    k_t, k_r = jax.random.split(key)
+    unit = lambda k: (lambda v: v / jnp.linalg.norm(v))(jax.random.normal(k, (3,), jnp.float32))  # noqa: E731
+    zero = jnp.zeros(3, jnp.float32)
+    # a pure translation, then a pure rotation: each of exactly its size (one exp of both would couple them)
+    return T @ SE3.exp(jnp.concatenate([trans_m * unit(k_t), zero])) @ SE3.exp(
+        jnp.concatenate([zero, math.radians(rot_deg) * unit(k_r)]))
+
+
+def calibration_of_size(key: Array, size: CalibrationErrorSize) -> Calibration:
+    """A calibration whose errors have exactly ``size``'s magnitudes, in directions drawn from ``key`` (the
+    same key gives the same directions, so the robots of a sweep keep their directions as the size grows).
+    ``CalibrationErrorSize()`` (all zero) is ``perfect_calibration()``."""
+    if not isinstance(size, CalibrationErrorSize):
+        raise ValueError(f"size must be a CalibrationErrorSize, got {type(size).__name__}")
+    true = {a: arm_params(a) for a in aloha.ARMS}
+    k_he, k_enc, k_base = jax.random.split(key, 3)
+    he_keys = jax.random.split(k_he, len(aloha.ARMS))
+    enc_keys = jax.random.split(k_enc, len(aloha.ARMS))
+    believed, offsets = {}, {}
+    for i, a in enumerate(aloha.ARMS):
+        T_ee_cam = _fixed_step(he_keys[i], true[a].T_ee_cam, size.hand_eye_mm / 1000.0, size.hand_eye_deg)
+        T_world_base = true[a].T_world_base
+        if a != aloha.ARMS[0]:  # the left base defines the robot's world, as in sample_calibration
+            T_world_base = _fixed_step(k_base, T_world_base, size.base_mm / 1000.0, size.base_deg)
+        believed[a] = ArmParams(T_world_base, T_ee_cam)
+        signs = jnp.where(jax.random.bernoulli(enc_keys[i], 0.5, (6,)), 1.0, -1.0).astype(jnp.float32)
+        offsets[a] = math.radians(size.encoder_deg) * signs
+    return Calibration(true, believed, offsets)
+
+
 def _check(arm, q):
     if arm not in aloha.ARMS:
         raise ValueError(f"arm must be one of {aloha.ARMS}, got {arm!r}")
