@@ -1,6 +1,6 @@
 """The ``obact`` command: ``obact demo`` (the active-vision loop on an embedded scene), ``obact eval``
-(the Table I grid, TT or BC), ``obact collect`` (BC demonstration datasets) and ``obact train`` (a BC policy
-from a dataset).  The command line is parsed here, and only here: ``obact eval``'s options become one frozen
+(the Table I grid, TT or BC), ``obact collect`` (BC demonstration datasets), ``obact train`` (a BC policy
+from a dataset) and ``obact ablate`` (the paper's ablations, ``evaluate.ablate``).  The command line is parsed here, and only here: ``obact eval``'s options become one frozen
 ``evaluate.EvalConfig`` (``eval_config``), which is what the library sees; ``obact collect``'s an
 ``imitation.collect.CollectConfig``; ``obact train``'s go to ``imitation.bc_train.train_bc``."""
 
@@ -200,6 +200,100 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     return add_executor_arguments(parser)
 
 
+ABLATIONS = ("action-frame", "data-efficiency", "views", "time", "calibration")  # evaluate.ablate.ABLATIONS
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        out = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a comma list of integers, got {text!r}") from None
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected a comma list of integers, got {text!r}")
+    return out
+
+
+def add_ablate_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``obact ablate NAME [--out DIR] [--variants a,b] [--list] [--episodes N] [--tasks ...] [--camera ...]
+    [--occlusion ...] [--method tt,bc] [--seed S] [--robots K] [--batch-size B] [--policy ROOT] [--data ROOT]
+    [--train-config small|default] [--train-steps N] [--train-seeds 0,1] [--view-cache DIR|none] [--report]
+    [--no-progress]`` and the executor options (``evaluate.ablate.AblateOptions``)."""
+    parser.add_argument("name", choices=ABLATIONS, metavar="NAME", help=f"one of {', '.join(ABLATIONS)}")
+    parser.add_argument("--out", default=None, help="the ablation's folder (default results/ablate/NAME): one "
+                                                    "subfolder a variant, ablation.json, table.md, figure.png")
+    parser.add_argument("--variants", type=lambda t: [x.strip() for x in t.split(",") if x.strip()], default=None,
+                        help="comma list of the variants to run (default all; --list names them); the report "
+                             "covers every variant with stored episodes")
+    parser.add_argument("--list", action="store_true", help="print the ablation's variants and exit")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes a cell (default: the ablation's)")
+    parser.add_argument("--tasks", type=_csv(_paper.TASKS, _paper.TASKS), default=None,
+                        help="'all' or a comma list of tasks (default: the ablation's, the paper's where it says)")
+    parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=None, help="comma list of static, av")
+    parser.add_argument("--occlusion", type=_csv(tuple(OCCLUSION_NAMES)), default=None, help="comma list of off, on")
+    parser.add_argument("--method", type=_csv(EVAL_METHODS), default=None,
+                        help="calibration, views: tt and/or bc (default tt, and bc too with --policy)")
+    parser.add_argument("--seed", type=int, default=0, help="grid seed, shared by every variant (paired scenes)")
+    parser.add_argument("--robots", type=int, default=5, help="robot population K (as obact eval)")
+    parser.add_argument("--batch-size", type=int, default=8, help="episodes of one cell a batch (as obact eval)")
+    parser.add_argument("--policy", default=None, metavar="ROOT",
+                        help="BC policies: ROOT/<task>_<camera>/ (calibration, views), <task>_av and <task>_av_robot "
+                             "(action-frame), <task>_<camera>_d<N>_s<seed> (data-efficiency)")
+    parser.add_argument("--data", default=None, metavar="ROOT",
+                        help="action-frame, data-efficiency: datasets ROOT/<task>_<camera>/ (obact collect) to train "
+                             "the policies from, into --policy ROOT or OUT/policies (resumable)")
+    parser.add_argument("--train-config", choices=("small", "default"), default="small", help="training preset")
+    parser.add_argument("--train-steps", type=int, default=None, help="training steps (default: the preset's)")
+    parser.add_argument("--train-seeds", type=_ints, default=[0, 1], help="data-efficiency: training seeds (>= 2)")
+    parser.add_argument("--view-cache", default="auto", metavar="DIR",
+                        help="the view cache of every variant (default 'auto': OUT/views; a Table I grid's views/ "
+                             "to reuse its plans; 'none'); time: default none (fresh timings)")
+    parser.add_argument("--report", action="store_true", help="run nothing: rebuild the report from stored episodes")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    return add_executor_arguments(parser)
+
+
+def ablate_options(args: argparse.Namespace):
+    """The ``evaluate.ablate.AblateOptions`` of parsed ``add_ablate_arguments`` options (ValueError on a bad
+    value)."""
+    from obact_jax.evaluate.ablate import AblateOptions
+
+    none = lambda v: None if v is None else tuple(v)  # noqa: E731
+    return AblateOptions(
+        name=args.name, out=args.out or os.path.join("results", "ablate", args.name), variants=none(args.variants),
+        episodes=args.episodes, tasks=none(args.tasks), cameras=none(args.camera),
+        occlusions=None if args.occlusion is None else tuple(OCCLUSION_NAMES[o] for o in args.occlusion),
+        methods=none(args.method), seed=args.seed, robots=args.robots, batch_size=args.batch_size,
+        progress=not args.no_progress, view_cache=None if args.view_cache.lower() == "none" else args.view_cache,
+        policy=args.policy, data=args.data, train_config=args.train_config, train_steps=args.train_steps,
+        train_seeds=tuple(args.train_seeds), report=args.report, executor=executor_of(args))
+
+
+def run_ablate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """``obact ablate``: a bad option is a usage error naming it; the run is ``evaluate.ablate.ablate``."""
+    from obact_jax.evaluate import ablate as _ablate
+
+    flags = {"episodes": "--episodes", "robots": "--robots", "batch_size": "--batch-size", "seed": "--seed",
+             "variants": "--variants", "train_seeds": "--train-seeds", "train_steps": "--train-steps",
+             "policy": "--policy", "data": "--data", "methods": "--method", "cameras": "--camera",
+             "calibration_error": "--variants", "first_episode": "--episodes"}
+
+    def usage(e: ValueError):
+        field = str(e).split(" ", 1)[0].rstrip(":")
+        parser.error(f"{flags.get(field, field)}: {e}")
+    try:
+        opts = ablate_options(args)
+        variants = _ablate.variants_of(opts)
+        _ablate.selected(opts, variants)
+    except ValueError as e:
+        usage(e)
+    if args.list:
+        for v in variants:
+            print(f"{v.name:<22} {v.label}  ->  {v.config.out}")
+        return 0
+    _ablate.ablate(opts)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="obact",
@@ -222,6 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "cloning)"))
     add_collect_arguments(sub.add_parser("collect", help="record oracle demonstrations for behaviour cloning"))
     add_train_arguments(sub.add_parser("train", help="train an ACT policy on an obact collect dataset"))
+    add_ablate_arguments(sub.add_parser("ablate", help="run one of the paper's ablations (Table II, Fig. 4, Fig. 5, "
+                                                       "Table III) or the calibration sweep, resumable; --report "
+                                                       "rebuilds its table and figure"))
     v = sub.add_parser("view", help="serve a browser viewer (viser) of a stored run: the Gaussians, the cameras, "
                                     "the robot")
     v.add_argument("run_dir", metavar="RUN_DIR",
@@ -235,12 +332,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 TRAIN_FLAGS = {"data": "--data", "out": "--out", "config_name": "--config", "frame": "--frame", "steps": "--steps",
                "batch_size": "--batch-size", "seed": "--seed", "val_fraction": "--val-fraction",
-               "backbone_weights": "--backbone-weights"}
+               "backbone_weights": "--backbone-weights", "demos": "--demos"}
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """``obact train --data DIR --out CKPT [--config default|small] [--frame camera|robot] [--steps N]
-    [--batch-size B] [--seed S] [--val-fraction F] [--backbone-weights NPZ] [--no-progress]``."""
+    [--batch-size B] [--seed S] [--val-fraction F] [--backbone-weights NPZ] [--demos N] [--no-progress]``."""
     parser.add_argument("--data", required=True, help="dataset directory written by obact collect")
     parser.add_argument("--out", required=True,
                         help="checkpoint directory: best.npz, last.npz, train.json, curves.png (an interrupted "
@@ -260,6 +357,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out (default 0.1)")
     parser.add_argument("--backbone-weights", default=None,
                         help="torchvision ResNet-18 state dict as .npz, for --config default")
+    parser.add_argument("--demos", type=int, default=None, metavar="N",
+                        help="train on the dataset's first N demonstrations only (in recording order; the data "
+                             "efficiency ablation; default all)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
@@ -271,7 +371,8 @@ def run_train(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     try:
         rec = train_bc(args.data, args.out, config_name=args.config, frame=args.frame, steps=args.steps,
                        batch_size=args.batch_size, seed=args.seed, val_fraction=args.val_fraction,
-                       progress=not args.no_progress, backbone_weights=args.backbone_weights, code=code_version())
+                       progress=not args.no_progress, backbone_weights=args.backbone_weights, code=code_version(),
+                       demos=args.demos)
     except TrainInputError as e:
         parser.error(f"{TRAIN_FLAGS.get(e.argument, e.argument)}: {e}")
     last = rec.history[-1]
@@ -340,6 +441,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "train":
         return run_train(parser, args)
+    if args.command == "ablate":
+        return run_ablate(parser, args)
     if args.command == "view":
         from obact_jax.viewer.server import serve
         if not 0 < args.port < 65536:

@@ -71,10 +71,13 @@ def load_policy(ckpt_dir: str | os.PathLike) -> BCPolicy:
                     camera_mode=str(ds["camera"]))
 
 
-def policy_dir(root: str | os.PathLike, task: str, camera: str) -> str:
+def policy_dir(root: str | os.PathLike, task: str, camera: str, suffix: str = "") -> str:
     """Where ``obact eval --method bc --policy ROOT`` looks for the policy of (task, camera):
-    ROOT/<task>_<camera>/ (an ``obact train --out`` folder)."""
-    return os.path.join(os.fspath(root), f"{task}_{camera}")
+    ROOT/<task>_<camera>/ (an ``obact train --out`` folder); ROOT/<task>_<camera><suffix>/ for the ablations'
+    other policies of one cell (e.g. "_robot": the robot-frame policy of Table II)."""
+    if not isinstance(suffix, str) or os.sep in suffix:
+        raise ValueError(f"suffix must be a string without {os.sep!r}, got {suffix!r}")
+    return os.path.join(os.fspath(root), f"{task}_{camera}{suffix}")
 
 
 # ------------------------------------------------------------------------------------------ the record
@@ -282,10 +285,11 @@ def bc_episode(spec, context: TTContext, policy: BCPolicy, **kwargs) -> BCRecord
 
 
 # ------------------------------------------------------------------------------------------ obact eval
-def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTContext | None = None) -> int:
+def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTContext | None = None, *,
+             policy_suffix: str = "") -> int:
     """``obact eval --method bc --policy ROOT``: the grid of ``config`` through ``bc_episodes``, each cell's
-    policy from ``policy_dir(ROOT, task, camera)``; the robots, sensor noise, distractors and view cache as
-    ``tt.run_eval``.  Returns the exit status."""
+    policy from ``policy_dir(ROOT, task, camera, policy_suffix)``; the robots, sensor noise, distractors and
+    view cache as ``tt.run_eval``.  Returns the exit status."""
     from obact_jax.evaluate.grid import eval_main
     from obact_jax.executor import SerialExecutor
 
@@ -295,13 +299,14 @@ def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTCont
         raise ValueError(f"methods: run_eval of bc runs only 'bc', got {config.methods}")
     if policy_root is None:
         raise ValueError("policy: --method bc needs --policy ROOT (ROOT/<task>_<camera>/ from obact train)")
-    missing = [policy_dir(policy_root, t, c) for t in config.tasks for c in config.cameras
-               if not os.path.exists(os.path.join(policy_dir(policy_root, t, c), POLICY_FILE))]
+    missing = [policy_dir(policy_root, t, c, policy_suffix) for t in config.tasks for c in config.cameras
+               if not os.path.exists(os.path.join(policy_dir(policy_root, t, c, policy_suffix), POLICY_FILE))]
     if missing and not config.report:
         raise ValueError(f"policy: no trained policy at {missing} (train each with obact train --out there)")
     if context is not None and not isinstance(config.executor, SerialExecutor):
         raise ValueError("context: only with the serial executor (each worker process builds its own)")
-    worker = functools.partial(BCWorker, config.absolute(), os.path.abspath(policy_root), context)
+    worker = functools.partial(BCWorker, config.absolute(), os.path.abspath(policy_root), context,
+                               policy_suffix=policy_suffix)
     return eval_main(config, worker=worker)
 
 
@@ -310,8 +315,10 @@ class BCWorker:
     built once in each process that runs episodes: the robots' contexts (``tt.robot_context``) and the
     cells' policies are made on first use and kept; ``close()`` releases the contexts made here."""
 
-    def __init__(self, config: EvalConfig, policy_root: str | os.PathLike, context: TTContext | None = None):
+    def __init__(self, config: EvalConfig, policy_root: str | os.PathLike, context: TTContext | None = None, *,
+                 policy_suffix: str = ""):
         self.config, self.policy_root, self.given = config, policy_root, context
+        self.policy_suffix = policy_suffix
         self.policies: dict = {}
         self.robots: dict[int, TTContext] = {} if context is None else {0: context}
         self.cache = None if config.view_cache_dir is None else ViewCache(config.view_cache_dir)
@@ -325,7 +332,7 @@ class BCWorker:
     def policy_of(self, cell) -> BCPolicy:
         k = (cell.task, cell.camera)
         if k not in self.policies:
-            self.policies[k] = load_policy(policy_dir(self.policy_root, *k))
+            self.policies[k] = load_policy(policy_dir(self.policy_root, *k, self.policy_suffix))
         return self.policies[k]
 
     def __call__(self, specs) -> list[dict]:

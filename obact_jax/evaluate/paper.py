@@ -1,4 +1,5 @@
-"""The paper's Table I (ObAct, success rates on the five real-robot tasks) as data.
+"""The paper's numbers as data: Table I (success rates on the five real-robot tasks), and the ablations'
+Table II (action frame), Table III (time breakdown) and what the text says of Fig. 4 and Fig. 5 (below).
 
 Source: /work/shared/paper/000_43ec239978e9ea03.txt, Table I ("Success Rates of Different Methods on the
 Five Tasks (without and with occlusions)", label ``tab:manipulation_success_occlusion``), transcribed cell by
@@ -66,3 +67,50 @@ def paper_task_has(occlusion: bool, task: str, paper=None) -> bool:
     """True if any row of the paper's table has this (occlusion, task) column."""
     paper = PAPER_TABLE_I if paper is None else paper
     return any(v is not None for (m, c, o, t), v in paper.items() if o == bool(occlusion) and t == task)
+
+
+# ---- the ablations (section IV-B/C/D of the paper; ``evaluate.ablate``) ------------------------------------
+# Table II ("Impact of action representation on success rates", label ``tab:camera_frame_ablation``, paper text
+# lines 274-285): BC with AV, 10 rollouts a cell, on Mug and Hammer.  The paper does not say whether occluded;
+# its camera-frame row (6/10 Mug, 4/10 Hammer) equals Table I's unoccluded BC-AV cells, so it is read as the
+# unoccluded setting.  Rows: "Camera pose as input, action in robot frame" -> "robot", "Action in camera
+# frame (ours)" -> "camera".
+PAPER_TABLE_II: dict[tuple[str, str], tuple[int, int]] = {
+    ("robot", "pick_mug"): (1, _N), ("robot", "hammer_nail"): (0, _N),
+    ("camera", "pick_mug"): (6, _N), ("camera", "hammer_nail"): (4, _N),
+}
+TABLE_II_TASKS: tuple[str, ...] = ("pick_mug", "hammer_nail")
+TABLE_II_OCCLUSION = False
+
+# Table III ("Time breakdown for each component of our AV pipeline, measured with a RTX 4080Ti GPU", label
+# ``tab:time_breakdown``, paper text lines 301-317; the section's text says RTX 4080), seconds.  Keys are
+# the paper's rows in its order; ``TABLE_III_STAGES`` maps each to the stages of ours that do its work.
+PAPER_TABLE_III_S: dict[str, float] = {
+    "Six-view Exploration": 18.0,
+    "InstantSplat Geometric Initialization": 20.0,
+    "InstantSplat 3DGS Training": 23.0,
+    "Optimal View Initialization": 3.0,
+    "Differential Rendering": 12.0,
+}
+PAPER_TABLE_III_TOTAL_S = 76.0
+TABLE_III_GPU = "RTX 4080 (Ti in the caption)"
+
+# Fig. 4 (label ``fig:scale``, paper text lines 233-238 and 257): BC with AV vs static camera at 30, 50 and 70
+# demonstrations on Pick Mug, Retrieve Pack and Open Drawer.  The figure is an image and the paper's text
+# gives no point of it, so no number is transcribed; what the text states is kept as claims to check.
+FIG4_DEMOS: tuple[int, ...] = (30, 50, 70)
+FIG4_TASKS: tuple[str, ...] = ("pick_mug", "retrieve_pack", "open_drawer")
+FIG4_CLAIMS: tuple[str, ...] = (
+    "given the same number of demonstrations, BC with AV outperforms the static camera on all three tasks",
+    "on Retrieve Pack, BC with a static camera fails completely (0 successes) at every count",
+)
+
+# Fig. 5 (label ``fig:number_of_views``, paper text lines 290-301): 2 to 5 exploration views per arm, BC with
+# AV on Pick Mug with occlusion.  An image without numbers in the text, as Fig. 4; the text's claims:
+FIG5_VIEWS: tuple[int, ...] = (2, 3, 4, 5)
+FIG5_TASK, FIG5_OCCLUSION = "pick_mug", True
+FIG5_CLAIMS: tuple[str, ...] = (
+    "three views per arm strike a good balance between success and execution time",
+    "two views cannot be frame-aligned (alignment needs three): the fit falls back to the reported poses, "
+    "with higher variance in success",
+)

@@ -156,6 +156,7 @@ class TrainRecord:
     backbone_weights: str | None = None
     code: str | None = None
     resumed_from: int = 0  # the step an interrupted run went on from (timings are of the part after it)
+    demos: int | None = None  # trained on the dataset's first N episodes (files in name order); None: all
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -229,7 +230,7 @@ def plot_curves(history: Sequence[dict], path: str | os.PathLike, title: str = "
 def train_bc(data: str | os.PathLike, out: str | os.PathLike, config_name: str = "small", frame: str = "camera",
              steps: int | None = None, batch_size: int | None = None, seed: int = 0, val_fraction: float = 0.1,
              progress: bool = True, backbone_weights: str | os.PathLike | None = None, code: str | None = None,
-             devices=None, dataset: BCDataset | None = None) -> TrainRecord:
+             devices=None, dataset: BCDataset | None = None, demos: int | None = None) -> TrainRecord:
     """Train preset ``config_name`` on the dataset directory ``data``; write ``out``/{best.npz, last.npz,
     train.json, curves.png}.
 
@@ -238,8 +239,10 @@ def train_bc(data: str | os.PathLike, out: str | os.PathLike, config_name: str =
     val_fraction: share of episodes held out (at least one when there are two or more and it is > 0);
     backbone_weights: a torchvision ResNet-18 ``.npz`` (:func:`~obact_jax.imitation.backbone.load_resnet18_npz`)
     for the default preset; devices: what the batch is split over (default every local device);
-    dataset: an already loaded ``data`` (skips reading it again).  Returns the TrainRecord written to
-    train.json.  Raises TrainInputError naming the bad argument.
+    dataset: an already loaded ``data`` (skips reading it again); demos: train (and validate) on the
+    dataset's first ``demos`` episodes only, in file-name order, i.e. the order they were recorded (the data
+    efficiency ablation, Fig. 4; None: all of them).  Returns the TrainRecord written to train.json.  Raises
+    TrainInputError naming the bad argument.
     """
     t_start = time.perf_counter()
     if config_name not in presets.PRESETS:
@@ -258,7 +261,13 @@ def train_bc(data: str | os.PathLike, out: str | os.PathLike, config_name: str =
     out = os.fspath(out)
     if os.path.exists(out) and not os.path.isdir(out):
         raise TrainInputError("out", f"output {out!r} exists and is not a directory")
+    if demos is not None and (isinstance(demos, bool) or not isinstance(demos, int) or demos < 1):
+        raise TrainInputError("demos", f"demos must be an int >= 1, got {demos!r}")
     ds = dataset if dataset is not None else load_dataset_dir(data)
+    if demos is not None:
+        if demos > len(ds.episodes):
+            raise TrainInputError("demos", f"demos {demos} exceeds the {len(ds.episodes)} episodes of {ds.root!r}")
+        ds = dataclasses.replace(ds, episodes=ds.episodes[:demos], files=ds.files[:demos])
     if frame == "robot" and ds.episodes[0].camera_pose is None:
         raise TrainInputError("frame", f"frame 'robot' needs camera_pose in the episodes; {ds.root!r} has none")
 
@@ -317,7 +326,7 @@ def train_bc(data: str | os.PathLike, out: str | os.PathLike, config_name: str =
         eval_s=float(res.timing.eval_s), wall_s=time.perf_counter() - t_start, devices=tuple(res.timing.devices),
         backend=jax.default_backend(),
         backbone_weights=None if backbone_weights is None else os.path.abspath(os.fspath(backbone_weights)),
-        code=code, resumed_from=int(res.resumed_from))
+        code=code, resumed_from=int(res.resumed_from), demos=demos)
     plot_curves(res.history, os.path.join(out, "curves.png"),
                 title=f"{config_name} / {frame} frame, {len(tr_idx)} train + {len(va_idx)} val episodes")
     atomic_write_bytes(os.path.join(out, "train.json"),
