@@ -105,7 +105,7 @@ def test_cli_trains_small_config_and_writes_a_loadable_checkpoint(dataset_dir, t
 
     rec = read_train_record(out)
     assert rec.config_name == "small" and rec.frame == "camera" and rec.dataset["format"] == "obact-bc-v1"
-    assert rec.data == os.path.abspath(dataset_dir)
+    assert rec.data == os.path.abspath(dataset_dir) and rec.demos is None  # every episode
     assert len(rec.train_episodes) == 2 and len(rec.val_episodes) == 1  # 3 episodes, val fraction 0.1 -> 1
     assert set(rec.train_episodes) | set(rec.val_episodes) == {f"episode_{i:04d}.npz" for i in range(3)}
     assert [h["step"] for h in rec.history] == [6, 12, 18, 24, 30]
@@ -228,6 +228,8 @@ def test_robot_frame_training_feeds_the_camera_pose(dataset_dir, tmp_path):
     ("steps_zero", "--steps", "steps must be >= 1"),
     ("val_one", "--val-fraction", "in [0, 1)"),
     ("weights_small", "--backbone-weights", "need config 'default'"),
+    ("demos_zero", "--demos", "demos must be an int >= 1"),
+    ("demos_too_many", "--demos", "exceeds the 2 episodes"),
 ])
 def test_bad_inputs_name_the_argument(tmp_path, capsys, case, flag, text):
     from obact_jax.cli import main
@@ -245,13 +247,32 @@ def test_bad_inputs_name_the_argument(tmp_path, capsys, case, flag, text):
             (data / "dataset.json").write_text(json.dumps({**info, "width": 64}))
     extra = {"no_pose_robot": ["--frame", "robot"], "batch_too_big": ["--batch-size", "64"],
              "steps_zero": ["--steps", "0"], "val_one": ["--val-fraction", "1.0"],
-             "weights_small": ["--backbone-weights", str(tmp_path / "r18.npz")]}.get(case, [])
+             "weights_small": ["--backbone-weights", str(tmp_path / "r18.npz")], "demos_zero": ["--demos", "0"],
+             "demos_too_many": ["--demos", "3"]}.get(case, [])
     with pytest.raises(SystemExit) as e:
         main(["train", "--data", str(data), "--out", str(tmp_path / "ckpt"), "--no-progress", *extra])
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert f"error: {flag}: " in err and text in err, err
     assert not (tmp_path / "ckpt").exists()
+
+
+def test_demos_trains_on_the_first_n_episodes_and_records_it(dataset_dir, tmp_path, monkeypatch):
+    """``obact train --demos N`` (the data-efficiency ablation): the first N episodes in recording order, split
+    into train and validation as N episodes would be, and N in train.json (None without it: every episode,
+    test_cli_trains_small_config_and_writes_a_loadable_checkpoint)."""
+    from obact_jax.cli import main
+    from obact_jax.imitation.bc_train import read_train_record
+
+    monkeypatch.setenv("OBACT_JAX_CACHE", os.environ.get("OBACT_TEST_JAX_CACHE", "off"))  # not ~/.cache
+    out = tmp_path / "ckpt"
+    # the first test's shapes and batch: its compiled programs are in the run's cache
+    assert main(["train", "--data", dataset_dir, "--out", str(out), "--steps", "6", "--batch-size", "4", "--seed", "1",
+                 "--demos", "2", "--no-progress"]) == 0
+    rec = read_train_record(out)
+    assert rec.demos == 2
+    assert sorted(rec.train_episodes + rec.val_episodes) == ["episode_0000.npz", "episode_0001.npz"]
+    assert len(rec.train_episodes) == 1 and len(rec.val_episodes) == 1
 
 
 # --------------------------------------------------------------------------- data parallel
