@@ -67,21 +67,30 @@ def perfect_calibration() -> Calibration:
     return Calibration(true, dict(true), {a: jnp.zeros(6, jnp.float32) for a in aloha.ARMS})
 
 
-def sample_calibration(key: Array, config: CalibrationNoiseConfig = CalibrationNoiseConfig()) -> Calibration:
-    """A seeded calibration error.  key: PRNG key; the same key gives the same errors."""
+def _calibration(key: Array, hand_eye, base, encoders) -> Calibration:
+    """The calibration of one draw of errors: ``hand_eye(key, T_ee_cam)`` and ``base(key, T_world_base)`` give
+    an arm's believed poses (the base only for the right arm: the left base defines the robot's world),
+    ``encoders(key)`` its (6,) encoder offsets; the keys are split from ``key`` in one fixed order."""
     true = {a: arm_params(a) for a in aloha.ARMS}
     k_he, k_enc, k_base = jax.random.split(key, 3)
     he_keys = jax.random.split(k_he, len(aloha.ARMS))
     enc_keys = jax.random.split(k_enc, len(aloha.ARMS))
     believed, offsets = {}, {}
     for i, a in enumerate(aloha.ARMS):
-        T_ee_cam = _perturb(he_keys[i], true[a].T_ee_cam, config.hand_eye_trans_std, config.hand_eye_rot_std_deg)
         T_world_base = true[a].T_world_base
         if a != aloha.ARMS[0]:
-            T_world_base = _perturb(k_base, T_world_base, config.base_trans_std, config.base_rot_std_deg)
-        believed[a] = ArmParams(T_world_base, T_ee_cam)
-        offsets[a] = math.radians(config.encoder_offset_std_deg) * jax.random.normal(enc_keys[i], (6,), jnp.float32)
+            T_world_base = base(k_base, T_world_base)
+        believed[a] = ArmParams(T_world_base, hand_eye(he_keys[i], true[a].T_ee_cam))
+        offsets[a] = encoders(enc_keys[i])
     return Calibration(true, believed, offsets)
+
+
+def sample_calibration(key: Array, config: CalibrationNoiseConfig = CalibrationNoiseConfig()) -> Calibration:
+    """A seeded calibration error.  key: PRNG key; the same key gives the same errors."""
+    return _calibration(
+        key, lambda k, T: _perturb(k, T, config.hand_eye_trans_std, config.hand_eye_rot_std_deg),
+        lambda k, T: _perturb(k, T, config.base_trans_std, config.base_rot_std_deg),
+        lambda k: math.radians(config.encoder_offset_std_deg) * jax.random.normal(k, (6,), jnp.float32))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,23 +134,14 @@ def _fixed_step(key, T: SE3, trans_m: float, rot_deg: float) -> SE3:
 def calibration_of_size(key: Array, size: CalibrationErrorSize) -> Calibration:
     """A calibration whose errors have exactly ``size``'s magnitudes, in directions drawn from ``key`` (the
     same key gives the same directions, so the robots of a sweep keep their directions as the size grows).
-    ``CalibrationErrorSize()`` (all zero) is ``perfect_calibration()``."""
+    ``CalibrationErrorSize()`` (all zero) is ``perfect_calibration()`` to float32 rounding."""
     if not isinstance(size, CalibrationErrorSize):
         raise ValueError(f"size must be a CalibrationErrorSize, got {type(size).__name__}")
-    true = {a: arm_params(a) for a in aloha.ARMS}
-    k_he, k_enc, k_base = jax.random.split(key, 3)
-    he_keys = jax.random.split(k_he, len(aloha.ARMS))
-    enc_keys = jax.random.split(k_enc, len(aloha.ARMS))
-    believed, offsets = {}, {}
-    for i, a in enumerate(aloha.ARMS):
-        T_ee_cam = _fixed_step(he_keys[i], true[a].T_ee_cam, size.hand_eye_mm / 1000.0, size.hand_eye_deg)
-        T_world_base = true[a].T_world_base
-        if a != aloha.ARMS[0]:  # the left base defines the robot's world, as in sample_calibration
-            T_world_base = _fixed_step(k_base, T_world_base, size.base_mm / 1000.0, size.base_deg)
-        believed[a] = ArmParams(T_world_base, T_ee_cam)
-        signs = jnp.where(jax.random.bernoulli(enc_keys[i], 0.5, (6,)), 1.0, -1.0).astype(jnp.float32)
-        offsets[a] = math.radians(size.encoder_deg) * signs
-    return Calibration(true, believed, offsets)
+    return _calibration(
+        key, lambda k, T: _fixed_step(k, T, size.hand_eye_mm / 1000.0, size.hand_eye_deg),
+        lambda k, T: _fixed_step(k, T, size.base_mm / 1000.0, size.base_deg),
+        lambda k: math.radians(size.encoder_deg)
+        * jnp.where(jax.random.bernoulli(k, 0.5, (6,)), 1.0, -1.0).astype(jnp.float32))
 
 
 def _check(arm, q):
