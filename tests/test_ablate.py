@@ -194,3 +194,22 @@ def test_bad_ablate_options_name_the_argument(argv, flag, text, tmp_path, capsys
 def test_report_without_episodes_is_an_error(tmp_path):
     with pytest.raises(ValueError, match="no variant of views has stored episodes"):
         A.ablate(A.AblateOptions("views", str(tmp_path), report=True), say=lambda *a: None)
+
+
+def test_bc_variants_evaluate_their_own_policies(tmp_path, monkeypatch):
+    """The action-frame variants run BC on the same scenes with ROOT/<task>_av/ and ROOT/<task>_av_robot/; a
+    variant folder keeps its description and refuses another (variant.json)."""
+    from obact_jax.evaluate import bc
+
+    calls = []
+    monkeypatch.setattr(bc, "run_eval", lambda config, root, context=None, *, policy_suffix="": calls.append(
+        (config.out, config.seed, root, policy_suffix)) or 0)
+    root = str(tmp_path / "pol")
+    opts = A.AblateOptions("action-frame", str(tmp_path / "af"), policy=root, episodes=3)
+    for v in A.variants_of(opts):
+        assert A.run_variant(v, say=lambda *a: None) == 0
+    assert calls == [(str(tmp_path / "af" / "camera"), 0, root, ""), (str(tmp_path / "af" / "robot"), 0, root, "_robot")]
+    assert bc.policy_dir(root, "pick_mug", "av", "_robot") == os.path.join(root, "pick_mug_av_robot")
+    other = A.variants_of(A.AblateOptions("action-frame", str(tmp_path / "af"), policy=str(tmp_path / "other")))
+    with pytest.raises(ValueError, match="holds variant camera run with other settings"):
+        A.run_variant(other[0], say=lambda *a: None)
