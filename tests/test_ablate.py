@@ -3,6 +3,7 @@ TT episode each), resumed without running anything, its report rebuilt identical
 the variants each ablation defines, the view cache key of the views ablation, the sizes of the calibration
 sweep, and bad options named."""
 
+import dataclasses
 import json
 import os
 import types
@@ -213,3 +214,35 @@ def test_bc_variants_evaluate_their_own_policies(tmp_path, monkeypatch):
     other = A.variants_of(A.AblateOptions("action-frame", str(tmp_path / "af"), policy=str(tmp_path / "other")))
     with pytest.raises(ValueError, match="holds variant camera run with other settings"):
         A.run_variant(other[0], say=lambda *a: None)
+
+
+def test_time_report_gives_each_stage_median_and_quartiles_from_stored_episodes(tmp_path):
+    """Table III from stored TT-AV records (written here, nothing run): each row's median and quartiles over
+    the episodes, per machine, the paper's seconds beside; a plan that stopped early counts only where it has
+    the row's stages."""
+    from obact_jax.evaluate.grid import episode_specs, expand_grid
+    from obact_jax.evaluate.results import EpisodeStore
+
+    opts = A.AblateOptions("time", str(tmp_path), episodes=5)
+    (v,) = A.variants_of(opts)
+    specs = episode_specs(expand_grid(("tt",), ("av",), (True,), (TASK,)), 5, 0)
+    store = EpisodeStore(os.path.join(v.config.out, "episodes.jsonl"))
+    for i, s in enumerate(specs):
+        t = {"reconstruction": 10.0 * (i + 1), "centre": 0.1, "candidates": 1.0, "initialisation": 2.0,
+             "refinement": 3.0, "move": 0.5, "heldout_eval": 4.0}
+        if i == 4:  # stopped after the reconstruction
+            t = {"reconstruction": 50.0}
+        store.append({"method": "tt", "camera": "av", "occlusion": True, "task": TASK, "episode": s.episode,
+                      "seed": s.seed, "success": i % 2 == 0, "machine": "cpu-x", "av_timings": t,
+                      "times": {"explore": float(i + 1), "roles": 0.5}, "exploration_sim_s": 6.0})
+    rep = A.ablate(dataclasses.replace(opts, report=True), say=lambda *a: None)
+    rows = {r.row.split(" (")[0]: r for r in rep.stages}
+    rec = rows["InstantSplat init + 3DGS training"]
+    assert (rec.episodes, rec.median_s, rec.q25_s, rec.q75_s, rec.paper_s) == (5, 30.0, 20.0, 40.0, 43.0)
+    tot = rows["Total"]  # explore + reconstruction + centre + candidates + initialisation + refinement
+    assert tot.episodes == 4 and tot.median_s == pytest.approx(np.median([(i + 1) + 10 * (i + 1) + 6.1 for i in range(4)]))
+    assert tot.paper_s == 76.0 and rows["Six-view Exploration, simulated arm motion"].median_s == 6.0
+    assert {r.machine for r in rep.stages} == {"cpu-x"}
+    table = (tmp_path / "table.md").read_text()
+    assert "| Total (the paper's components) |" in table and "30.0 [20.0, 40.0] | 43 |" in table
+    assert (tmp_path / "figure.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -172,9 +172,9 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
     # the fair protocol's fields (issue 21) came after it
     fair = {"protocol", "robot_seed", "distractors", "demo_view_occluded", "demo_view_visibility", "planner_world"}
     # and the test camera's reported-pose error (issue 23's calibration sweep): zero with perfect calibration
-    sweep = {"test_cam_err_m", "test_cam_err_deg"}
+    sweep = {"test_cam_err_m", "test_cam_err_deg", "exploration_sim_s"}  # and Table III's simulated motion time
     assert set(rec) == set(want) | {"times", "total_s"} | fair | sweep
-    assert rec["test_cam_err_m"] < 1e-4 and rec["test_cam_err_deg"] < 0.02
+    assert rec["test_cam_err_m"] < 1e-4 and rec["test_cam_err_deg"] < 0.02 and rec["exploration_sim_s"] > 1.0
     assert (rec["protocol"], rec["robot_seed"], rec["distractors"], rec["planner_world"]) == ("fair-v1", 0, False,
                                                                                               "truth")
     assert rec["demo_view_occluded"] is False and 0.0 < rec["demo_view_visibility"] <= 1.0

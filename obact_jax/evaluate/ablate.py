@@ -464,7 +464,10 @@ METRICS: dict[str, tuple[str, float]] = {
 
 # Table III: (row, the paper's seconds or None, our stages: "times.<key>" of the record, or av_timings keys)
 TIME_ROWS: tuple[tuple[str, float | None, tuple[str, ...]], ...] = (
-    ("Six-view Exploration", _paper.PAPER_TABLE_III_S["Six-view Exploration"], ("times.explore",)),
+    ("Six-view Exploration (ours: wall time of simulating and capturing)",
+     _paper.PAPER_TABLE_III_S["Six-view Exploration"], ("times.explore",)),
+    ("Six-view Exploration, simulated arm motion (what the moves take at the simulated speed)",
+     _paper.PAPER_TABLE_III_S["Six-view Exploration"], ("record.exploration_sim_s",)),
     ("InstantSplat init + 3DGS training (ours: RGB-D lift, ICP, 3DGS fit)",
      _paper.PAPER_TABLE_III_S["InstantSplat Geometric Initialization"]
      + _paper.PAPER_TABLE_III_S["InstantSplat 3DGS Training"], ("reconstruction",)),
@@ -484,12 +487,13 @@ PIPELINE_STAGES = ("times.explore", "times.roles", "reconstruction", "centre", "
 
 
 def _stage_seconds(r: Mapping, stages: Sequence[str]) -> float | None:
-    """Sum of the record's stage times (``times.<k>``: the episode's clock; else ``av_timings[k]``); None
-    when the record lacks one (not an AV plan, or a plan that stopped before the stage)."""
+    """Sum of the record's stage times (``times.<k>``: the episode's clock; ``record.<k>``: a field of the
+    record; else ``av_timings[k]``); None when the record lacks one (not an AV plan, a plan that stopped
+    before the stage, or a field older records do not have)."""
     tot = 0.0
     for s in stages:
-        src = (r.get("times") if s.startswith("times.") else r.get("av_timings")) or {}
-        k = s.split(".", 1)[1] if s.startswith("times.") else s
+        where, _, k = s.rpartition(".")
+        src = {"times": r.get("times"), "record": r, "": r.get("av_timings")}[where] or {}
         if k not in src or src[k] is None:
             return None
         tot += float(src[k])

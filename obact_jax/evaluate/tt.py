@@ -142,7 +142,8 @@ def roles_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, *, roles_
         view_scores={a: tuple(float(x) for x in roles.view_scores[a]) for a in aloha.ARMS},
         exploration_reached=tuple(bool(x) for x in expl.reached),
         exploration_visibility=tuple(float(v.key_visibility) for v in expl.views),
-        static_view=int(expl.of_arm(roles.observer)[int(np.argmax(scores))]), yaw_rel_deg=float(dyaw))
+        static_view=int(expl.of_arm(roles.observer)[int(np.argmax(scores))]), yaw_rel_deg=float(dyaw),
+        exploration_sim_s=float(expl.sim_seconds))
     return rec, expl, roles
 
 

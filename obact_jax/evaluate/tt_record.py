@@ -31,14 +31,21 @@ class RolesStage:
     exploration_visibility: tuple  # truth: (6,) key-part visibility 0..1 at each exploration view
     static_view: int  # index 0..5 of the observer's exploration view with the highest match score
     yaw_rel_deg: float  # truth: object yaw minus the demo's, degrees in [-180, 180)
+    # the exploration's simulated arm-motion time, s (``Exploration.sim_seconds``: what a real robot's moves
+    # would take at the simulated speed, beside the wall time of computing it); None in a view-cache entry
+    # written before the field existed; written only when set
+    exploration_sim_s: float | None = None
 
     def to_json(self) -> dict:
-        return {"task_actor": self.task_actor, "yaw_rel_deg": self.yaw_rel_deg, "observer": self.observer,
-                "actor": self.actor, "swapped": self.swapped, "roles_valid": self.valid,
-                "roles_method": self.method, "roles_by": self.decided_by,
-                "view_scores": {a: list(v) for a, v in self.view_scores.items()},
-                "exploration_reached": list(self.exploration_reached),
-                "exploration_visibility": list(self.exploration_visibility), "static_view": self.static_view}
+        out = {"task_actor": self.task_actor, "yaw_rel_deg": self.yaw_rel_deg, "observer": self.observer,
+               "actor": self.actor, "swapped": self.swapped, "roles_valid": self.valid,
+               "roles_method": self.method, "roles_by": self.decided_by,
+               "view_scores": {a: list(v) for a, v in self.view_scores.items()},
+               "exploration_reached": list(self.exploration_reached),
+               "exploration_visibility": list(self.exploration_visibility), "static_view": self.static_view}
+        if self.exploration_sim_s is not None:
+            out["exploration_sim_s"] = self.exploration_sim_s
+        return out
 
 
 @dataclasses.dataclass(frozen=True)
