@@ -19,6 +19,7 @@ III-D                  trajectory transfer (eqs. 2-6)         ``from obact_jax.i
 III-D                  ACT behaviour cloning                  ``from obact_jax.imitation import train_act``
 Table I                one trajectory-transfer episode        ``from obact_jax.evaluate import tt_episode``
 Table I                the evaluation grid                    ``obact eval`` (command line)
+Tables II-III          ablations, Figs 4-5, calibration       ``obact ablate NAME`` (command line)
 =====================  =====================================  ==============================================
 
 Subpackages:
