@@ -797,6 +797,10 @@ def figure_png(report: AblationReport) -> bytes:
             _errorbar_line(ax, pts, f"{m.upper()} {cam}, {_paper.TASK_LABELS.get(t, t)}{' occ' if o else ''}",
                            colours[i % len(colours)])
         if name == "calibration":
+            # the sampled population (no single size): its rate as a dotted line across
+            for i, c in enumerate(c for c in cells if c.x is None):
+                ax.axhline(c.rate, ls=":", color=colours[(len(series) + i) % len(colours)],
+                           label=f"{c.method.upper()} {c.camera}: sampled population")
             # the single-source variants at the top of the range, as open markers
             for c in cells:
                 if c.variant.split("-", 1)[1] in ("hand-eye-10mm", "base-10mm", "encoder-1deg"):
