@@ -371,7 +371,7 @@ def ablate(opts: AblateOptions, say=print) -> "AblationReport":
 @dataclasses.dataclass(frozen=True)
 class CellResult:
     """One variant's cell (method, camera, occlusion, task): successes / episodes with the Wilson 95 % interval;
-    against the reference variant on the same scenes (paired episodes): this-only and reference-only
+    against the reference variant (``reference``, a variant name) on the same scenes (paired episodes): this-only and reference-only
     successes and the exact McNemar p (None for the reference itself or without pairs); metrics: medians of
     per-episode quantities (None where no episode has it; keys in ``METRICS``); paper: the paper's
     (successes, episodes) of this cell, where it has one."""
@@ -380,6 +380,7 @@ class CellResult:
     label: str
     x: Any
     seed: int | None
+    reference: str
     method: str
     camera: str
     occlusion: bool
@@ -573,7 +574,8 @@ def build_report(name: str, variants: Sequence[Variant]) -> AblationReport:
                             vals = [x for x in (_metric(r, key) for r in rs) if x is not None]
                             metrics[key] = float(np.median(vals)) if vals else None
                         cells.append(CellResult(
-                            v.name, v.label, v.x, v.seed, m, cam, o, t, k, len(rs), wilson_interval(k, len(rs), Z95),
+                            v.name, v.label, v.x, v.seed, v.reference, m, cam, o, t, k, len(rs),
+                            wilson_interval(k, len(rs), Z95),
                             0 if p is None else p.pairs, None if p is None else p.av_only,
                             None if p is None else p.static_only, None if p is None else p.p_value, metrics,
                             _paper_cell(name, v, cam, o, t)))
@@ -634,8 +636,10 @@ def _cell_text(k: int, n: int) -> str:
 
 
 def _pair_text(c: CellResult) -> str:
+    if c.variant == c.reference:
+        return "reference"
     if c.this_only is None:
-        return "reference" if c.pairs == 0 else "—"
+        return f"— ({c.reference}: no paired episodes)"
     return f"{c.this_only} / {c.reference_only}, p = {c.p_value:.3g} ({c.pairs} pairs)"
 
 
