@@ -19,7 +19,7 @@ kernel from ``kernels/``) with :func:`register_backend` and select them with ``R
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -132,6 +132,22 @@ def _chunk_weights(alpha, start, log_tmin):
     return log1m, incl, keep, t_before, jnp.where(keep, alpha * t_before, 0.0)
 
 
+def alpha_grads(g_alpha, through, raw, e, dx, dy, co):
+    """From d loss / d alpha (P, S) of one chunk to the per-Gaussian gradients summed over its P pixels:
+    (means2d (S, 2), conics (S, 3), opacities (S,)).  through, raw, e, dx, dy: :func:`_chunk_alpha`'s;
+    co: (S, 3) conics."""
+    g_raw = jnp.where(through, g_alpha, 0.0)
+    g_pow = g_raw * raw
+    g_op = jnp.sum(g_raw * e, axis=0)
+    g_co = jnp.stack([-0.5 * jnp.sum(g_pow * dx * dx, 0), -jnp.sum(g_pow * dx * dy, 0),
+                      -0.5 * jnp.sum(g_pow * dy * dy, 0)], -1)
+    u = jnp.sum(g_pow * dx, 0)
+    v = jnp.sum(g_pow * dy, 0)
+    # d power / d mean = (a dx + b dy, b dx + c dy)
+    g_m = jnp.stack([co[:, 0] * u + co[:, 1] * v, co[:, 1] * u + co[:, 2] * v], -1)
+    return g_m, g_co, g_op
+
+
 def _tile_forward(px, py, nonempty, means2d, conics, opacities, payload):
     """composite_chunks' result plus log T at the start of every chunk ((n_chunks, P), the backward's residual)."""
     n_pix, dtype = px.shape[0], means2d.dtype
@@ -189,16 +205,7 @@ def _composite_tile_bwd(res, cts):
         # sum over Gaussians behind i (later in this chunk, then the later chunks' carried sum)
         behind = suffix[:, None] + wgp @ later
         g_alpha = jnp.where(keep, t_before * gp - (behind + g_final[:, None]) / (1.0 - alpha), 0.0)
-        g_raw = jnp.where(through, g_alpha, 0.0)
-        g_pow = g_raw * raw
-        g_op = jnp.sum(g_raw * e, axis=0)
-        g_co = jnp.stack([-0.5 * jnp.sum(g_pow * dx * dx, 0), -jnp.sum(g_pow * dx * dy, 0),
-                          -0.5 * jnp.sum(g_pow * dy * dy, 0)], -1)
-        u = g_pow * dx
-        v = g_pow * dy
-        # d power / d mean = (a dx + b dy, b dx + c dy)
-        g_m = jnp.stack([co[:, 0] * jnp.sum(u, 0) + co[:, 1] * jnp.sum(v, 0),
-                         co[:, 1] * jnp.sum(u, 0) + co[:, 2] * jnp.sum(v, 0)], -1)
+        g_m, g_co, g_op = alpha_grads(g_alpha, through, raw, e, dx, dy, co)
         return suffix + jnp.sum(wgp, axis=1), (g_m, g_co, g_op, w.T @ g_acc)
 
     def skip(suffix, xs):
@@ -311,18 +318,92 @@ def composite_tiles_remat(tile_ids: Array, means2d: Array, conics: Array, opacit
 _BACKENDS: dict[str, Callable] = {"jax": composite_tiles_jax, "jax_remat": composite_tiles_remat}
 
 
-def register_backend(name: str, fn: Callable) -> None:
-    """Make ``render(..., backend=name)`` use ``fn`` (same signature as :func:`composite_tiles_jax`)."""
+class SortBackend(NamedTuple):
+    """A compositor for the sort binning (``RenderConfig(binning="sort")``): two per-window steps with
+    the signatures of ``composite_sorted.forward_window_jax`` / ``backward_window_jax``; the windows
+    loop, the custom VJP and the segment sum of per-pair gradients are shared
+    (``splat/composite_sorted.py``).  chunk: Gaussians per step the backend needs (None: the config's)."""
+
+    forward: Callable
+    backward: Callable
+    chunk: int | None = None
+
+
+_SORT_BACKENDS: dict[str, SortBackend] = {}
+# backends that live in obact_jax.kernels and register themselves when their module is imported
+_KERNEL_MODULES = {"pallas": "obact_jax.kernels.raster_pallas"}
+
+
+def register_backend(name: str, fn: Callable | SortBackend) -> None:
+    """Make ``render(..., backend=name)`` use ``fn``: a callable with the signature of
+    :func:`composite_tiles_jax` (capacity binning), or a :class:`SortBackend` (sort binning)."""
+    if isinstance(fn, SortBackend):
+        if not (callable(fn.forward) and callable(fn.backward)):
+            raise ValueError(f"sort backend {name!r} needs callable forward and backward steps")
+        _SORT_BACKENDS[name] = fn
+        return
     if not callable(fn):
-        raise ValueError(f"backend {name!r} must be callable")
+        raise ValueError(f"backend {name!r} must be callable or a SortBackend")
     _BACKENDS[name] = fn
 
 
+def _import_kernels(name: str) -> None:
+    """Import the kernel module that registers ``name``.  In a source checkout on ``PYTHONPATH`` (not
+    installed, as on the GPU machine) ``obact_jax.kernels`` has no package-dir mapping: load it from the
+    top-level kernels/ folder beside the package instead."""
+    import importlib
+    import importlib.util
+    import os
+    import sys
+
+    module = _KERNEL_MODULES[name]
+    try:
+        importlib.import_module(module)
+        return
+    except ModuleNotFoundError as e:
+        if e.name not in ("obact_jax.kernels", module):
+            raise
+    src = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "kernels")
+    if not os.path.isfile(os.path.join(src, "__init__.py")):
+        raise ValueError(f"backend {name!r} needs obact_jax.kernels (install the project, or run from its checkout)")
+    spec = importlib.util.spec_from_file_location("obact_jax.kernels", os.path.join(src, "__init__.py"),
+                                                  submodule_search_locations=[src])
+    pkg = importlib.util.module_from_spec(spec)
+    sys.modules["obact_jax.kernels"] = pkg
+    spec.loader.exec_module(pkg)
+    importlib.import_module(module)
+
+
+def _known(name: str) -> bool:
+    if name in _KERNEL_MODULES and name not in _BACKENDS and name not in _SORT_BACKENDS:
+        _import_kernels(name)
+    return name in _BACKENDS or name in _SORT_BACKENDS
+
+
 def get_backend(name: str) -> Callable:
+    """The capacity-binning compositor called ``name``."""
     if name not in _BACKENDS:
-        raise ValueError(f"backend must be one of {sorted(_BACKENDS)}, got {name!r}")
+        if _known(name):
+            raise ValueError(f"backend {name!r} composites the sort binning only: use binning='sort'")
+        raise ValueError(f"backend must be one of {available_backends()}, got {name!r}")
     return _BACKENDS[name]
 
 
+def get_sort_backend(name: str) -> SortBackend:
+    """The sort-binning compositor called ``name``."""
+    if not _known(name) or name not in _SORT_BACKENDS:
+        if name in _BACKENDS:
+            raise ValueError(f"backend {name!r} composites the capacity binning only: use binning='capacity'")
+        raise ValueError(f"backend must be one of {available_backends()}, got {name!r}")
+    return _SORT_BACKENDS[name]
+
+
+def backend_binnings(name: str) -> tuple[str, ...]:
+    """The binnings backend ``name`` composites: ("capacity",), ("sort",) or both (raises if unknown)."""
+    if not _known(name):
+        raise ValueError(f"backend must be one of {available_backends()}, got {name!r}")
+    return tuple(b for b, reg in (("capacity", _BACKENDS), ("sort", _SORT_BACKENDS)) if name in reg)
+
+
 def available_backends() -> list[str]:
-    return sorted(_BACKENDS)
+    return sorted(set(_BACKENDS) | set(_SORT_BACKENDS) | set(_KERNEL_MODULES))

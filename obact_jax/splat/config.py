@@ -22,6 +22,7 @@ MODES = ("classic", "antialiased")
 POSE_BATCHING = ("auto", "map", "vmap")
 PLATFORMS = ("auto", "cpu", "accelerator")
 TILE_TESTS = ("ellipse", "square")
+BINNINGS = ("auto", "capacity", "sort")
 
 # Pairs held live at once by one batch on an accelerator: Gaussian-pixel pairs when compositing
 # (tile_batch x tile_capacity x tile_size^2), Gaussian-tile overlap tests when binning (tiles x N).
@@ -70,7 +71,13 @@ class RenderConfig:
     platform: which policy the automatic choices follow: "cpu", "accelerator", or "auto"
       (from ``jax.default_backend()``);
     tile_test: which tiles a Gaussian is binned to: "ellipse" (its drawn ellipse reaches the tile's
-      pixel centres; fewer pairs, the same image) or "square" (the square of its largest radius).
+      pixel centres; fewer pairs, the same image) or "square" (the square of its largest radius);
+    binning: "capacity" (each tile keeps its front-most ``tile_capacity`` Gaussians, a static table),
+      "sort" (gsplat's: pairs sorted by (tile, depth), exact per-tile ranges, nothing dropped,
+      ``tile_capacity`` unused and ``num_overflow`` 0), or "auto": "capacity" when the backend composites
+      it (the measured faster path on CPU, see ``benchmarks/measured/2026-12-18``), else "sort";
+    pair_budget: with binning "sort", (Gaussian, tile) pairs sorted together in one window (None: 4 per
+      Gaussian, ``binning.default_pair_budget``); any value gives the same image, more pairs take more windows.
     """
 
     tile_capacity: int = 512
@@ -86,6 +93,8 @@ class RenderConfig:
     pose_batching: Literal["auto", "map", "vmap"] = "auto"
     platform: Literal["auto", "cpu", "accelerator"] = "auto"
     tile_test: Literal["ellipse", "square"] = "ellipse"
+    binning: Literal["auto", "capacity", "sort"] = "auto"
+    pair_budget: int | None = None
 
     def __post_init__(self):
         # normalise numpy scalars and sequences, so equal settings hash equal
@@ -94,6 +103,7 @@ class RenderConfig:
         put("tile_size", _positive_int("tile_size", self.tile_size))
         put("tile_batch", _positive_int("tile_batch", self.tile_batch, optional=True))
         put("chunk", _positive_int("chunk", self.chunk, optional=True))
+        put("pair_budget", _positive_int("pair_budget", self.pair_budget, optional=True))
         if self.mode not in MODES:
             raise ValueError(f"RenderConfig.mode must be one of {MODES}, got {self.mode!r}")
         near, far, eps2d = _real("near", self.near), _real("far", self.far), _real("eps2d", self.eps2d)
@@ -118,6 +128,8 @@ class RenderConfig:
             raise ValueError(f"RenderConfig.platform must be one of {PLATFORMS}, got {self.platform!r}")
         if self.tile_test not in TILE_TESTS:
             raise ValueError(f"RenderConfig.tile_test must be one of {TILE_TESTS}, got {self.tile_test!r}")
+        if self.binning not in BINNINGS:
+            raise ValueError(f"RenderConfig.binning must be one of {BINNINGS}, got {self.binning!r}")
 
     @property
     def antialiased(self) -> bool:
@@ -125,7 +137,7 @@ class RenderConfig:
 
     def resolved(self) -> "RenderConfig":
         """This config with every automatic choice made (``platform``, ``tile_batch``, ``chunk``,
-        ``pose_batching``): the only place the render policy reads ``jax.default_backend()``.
+        ``pose_batching``, ``binning``): the only place the render policy reads ``jax.default_backend()``.
 
         cpu: one tile composited at a time, chunks of CPU_CHUNK (32), poses mapped (each keeps its early exit);
         accelerator: as many tiles as fit ``PAIR_BUDGET`` live Gaussian-pixel pairs, chunks of 512,
@@ -142,8 +154,17 @@ class RenderConfig:
         pose_batching = self.pose_batching
         if pose_batching == "auto":
             pose_batching = "map" if cpu else "vmap"
+        from obact_jax.splat.composite import backend_binnings  # late: composite's registry fills on import
+
+        binnings = backend_binnings(self.backend)
+        binning = self.binning
+        if binning == "auto":
+            binning = "capacity" if "capacity" in binnings else "sort"
+        elif binning not in binnings:
+            raise ValueError(f"RenderConfig.backend {self.backend!r} composites the {binnings[0]} binning, "
+                             f"not binning={binning!r}")
         return dataclasses.replace(self, platform=platform, tile_batch=tile_batch, chunk=chunk,
-                                   pose_batching=pose_batching)
+                                   pose_batching=pose_batching, binning=binning)
 
     def bin_batch(self, n_tiles: int, num_gaussians: int) -> int:
         """Tiles binned together for N = ``num_gaussians`` (a resolved config): a few on CPU, on
@@ -154,4 +175,4 @@ class RenderConfig:
         return int(max(1, min(n_tiles, per_batch)))
 
 
-__all__ = ["RenderConfig", "RenderOverflowWarning", "MODES", "PAIR_BUDGET", "TILE_TESTS"]
+__all__ = ["BINNINGS", "RenderConfig", "RenderOverflowWarning", "MODES", "PAIR_BUDGET", "TILE_TESTS"]

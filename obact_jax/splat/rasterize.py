@@ -32,7 +32,9 @@ from obact_jax._validate import check_finite, check_shape, is_concrete
 from obact_jax.geometry.camera import Camera
 from obact_jax.geometry.se3 import SE3
 from obact_jax.splat.composite import get_backend
-from obact_jax.splat.config import TILE_TESTS, RenderConfig
+from obact_jax.splat.binning import bin_tiles, default_pair_budget, depth_order, ellipse_reaches, sort_bins  # noqa: F401
+from obact_jax.splat.composite_sorted import SortStatic, composite_sorted, tiles_to_image
+from obact_jax.splat.config import RenderConfig
 from obact_jax.splat.gaussians import Gaussians, validate_gaussians
 from obact_jax.splat.project import Projected, project_gaussians
 
@@ -70,84 +72,6 @@ def finish_render(out: Array, trans: Array, background: Array, num_overflow, num
                   jnp.asarray(num_visible, jnp.int32))
 
 
-def depth_order(proj: Projected) -> Array:
-    """(N,) indices sorting valid Gaussians front to back; culled ones last."""
-    key = jnp.where(proj.valid, jax.lax.stop_gradient(proj.depths), jnp.inf)
-    return jnp.argsort(key, stable=True)
-
-
-def ellipse_reaches(mu: Array, conics: Array, opacities: Array, lo: Array, hi: Array) -> Array:
-    """Whether a Gaussian's drawn ellipse reaches a box of pixel centres: min over the box of
-    q = d^T Q d (d = pixel - mean, Q the conic) is <= 2 log(255 opacity), the level outside which every
-    alpha is below the 1/255 skip threshold (so a pair this rejects adds exactly nothing).
-
-    mu: (..., 2), conics: (..., 3) (a, b, c), opacities: (...,); lo, hi: (..., 2) box corners
-    (broadcast together). Returns a bool array of the broadcast shape.
-
-    The minimum of a convex quadratic over a box is 0 with the mean inside it, otherwise on an edge:
-    on the edges x = const the best y is -b dx / c clamped into the box, and likewise for the other pair.
-    """
-    a, b, c = conics[..., 0], conics[..., 1], conics[..., 2]
-    dlo, dhi = lo - mu, hi - mu  # (..., 2) offsets of the box corners from the mean
-    q = lambda dx, dy: a * dx * dx + 2.0 * b * dx * dy + c * dy * dy  # noqa: E731
-    safe = lambda v: jnp.where(v > 0, v, 1.0)  # noqa: E731
-    best = []
-    for dx in (dlo[..., 0], dhi[..., 0]):
-        best.append(q(dx, jnp.clip(-b * dx / safe(c), dlo[..., 1], dhi[..., 1])))
-    for dy in (dlo[..., 1], dhi[..., 1]):
-        best.append(q(jnp.clip(-b * dy / safe(a), dlo[..., 0], dhi[..., 0]), dy))
-    inside = (dlo[..., 0] <= 0) & (dhi[..., 0] >= 0) & (dlo[..., 1] <= 0) & (dhi[..., 1] >= 0)
-    q_min = jnp.where(inside, 0.0, jnp.minimum(jnp.minimum(best[0], best[1]), jnp.minimum(best[2], best[3])))
-    level = 2.0 * jnp.log(jnp.maximum(opacities * 255.0, 1.0))
-    # a relative margin of 1e-3 covers the compositor's own rounding of the power at the boundary
-    return q_min <= level * (1.0 + 1e-3) + 1e-3
-
-
-def bin_tiles(proj: Projected, width: int, height: int, tile_size: int, capacity: int, tile_batch: int,
-              tile_test: str = "ellipse"):
-    """Per tile, the front-most ``capacity`` overlapping Gaussians.
-
-    tile_test: "square", a Gaussian overlaps the tiles its square of half-width ``proj.radii`` touches;
-    "ellipse", additionally its drawn ellipse must reach the tile's pixel centres
-    (:func:`ellipse_reaches`): fewer pairs, the same image (the pairs it drops have every alpha below
-    the skip threshold).
-    Returns tile_ids (n_tiles, capacity) int32 (N marks an empty slot; tiles row-major) and
-    num_overflow () int32 = sum over tiles of max(0, overlapping - capacity).
-    """
-    if tile_test not in TILE_TESTS:
-        raise ValueError(f"tile_test must be one of {TILE_TESTS}, got {tile_test!r}")
-    n = proj.means2d.shape[0]
-    order = depth_order(proj)
-    sg = jax.lax.stop_gradient
-    mu = sg(proj.means2d)[order]
-    r = proj.radii[order]
-    valid = proj.valid[order]
-    conics, opac = sg(proj.conics)[order], sg(proj.opacities)[order]
-    x_lo, x_hi = mu[:, 0] - r, mu[:, 0] + r
-    y_lo, y_hi = mu[:, 1] - r, mu[:, 1] + r
-    order_pad = jnp.concatenate([order.astype(jnp.int32), jnp.array([n], jnp.int32)])
-    n_ty, n_tx = -(-height // tile_size), -(-width // tile_size)
-    tiles = jnp.arange(n_ty * n_tx)
-    dtype = mu.dtype
-    x0s = ((tiles % n_tx) * tile_size).astype(dtype)
-    y0s = ((tiles // n_tx) * tile_size).astype(dtype)
-
-    def one_tile(origin):
-        x0, y0 = origin
-        hit = valid & (x_hi > x0) & (x_lo < x0 + tile_size) & (y_hi > y0) & (y_lo < y0 + tile_size)
-        if tile_test == "ellipse":
-            # the tile's pixel centres, clipped to the image (edge tiles may be partial)
-            lo = jnp.stack([x0 + 0.5, y0 + 0.5])
-            hi = jnp.stack([jnp.minimum(x0 + tile_size, width) - 0.5, jnp.minimum(y0 + tile_size, height) - 0.5])
-            hit = hit & ellipse_reaches(mu, conics, opac, lo, hi)
-        (slots,) = jnp.nonzero(hit, size=capacity, fill_value=n)
-        return order_pad[slots], jnp.sum(hit, dtype=jnp.int32)
-
-    ids, counts = jax.lax.map(one_tile, (x0s, y0s), batch_size=tile_batch)
-    overflow = jnp.sum(jnp.maximum(counts - capacity, 0))
-    return ids, overflow
-
-
 @dataclasses.dataclass(frozen=True)
 class _Static:
     """What the jitted renders specialise on: a resolved RenderConfig whose background is neutral (the
@@ -171,11 +95,20 @@ def _render_tiles(gaussians: Gaussians, camera: Camera, T_cam_world: SE3, backgr
         eps2d=cfg.eps2d, antialiased=cfg.antialiased,
     )
     n_tiles = (-(-h // ts)) * (-(-w // ts))
+    payload = payload_of(gaussians, proj)
+    if cfg.binning == "sort":
+        n = gaussians.means.shape[0]
+        st = SortStatic(cfg.backend, w, h, ts, cfg.pair_budget or default_pair_budget(n), cfg.chunk, cfg.tile_test,
+                        min(cfg.tile_batch, n_tiles))
+        acc, trans = composite_sorted(st, sort_bins(proj, w, h, ts), proj.means2d, proj.conics, proj.opacities,
+                                      payload)
+        out, trans = tiles_to_image(acc, trans, w, h, ts)
+        return finish_render(out, trans, background, 0, jnp.sum(proj.valid))
     tile_ids, overflow = bin_tiles(proj, w, h, ts, cfg.tile_capacity, cfg.bin_batch(n_tiles, gaussians.means.shape[0]),
                                    cfg.tile_test)
     composite = get_backend(cfg.backend)
     out, trans = composite(
-        tile_ids, proj.means2d, proj.conics, proj.opacities, payload_of(gaussians, proj),
+        tile_ids, proj.means2d, proj.conics, proj.opacities, payload,
         width=w, height=h, tile_size=ts, tile_batch=min(cfg.tile_batch, n_tiles), chunk=cfg.chunk,
     )
     return finish_render(out, trans, background, overflow, jnp.sum(proj.valid))
@@ -296,7 +229,6 @@ def render(
     cfg, background = settings(config, overrides)
     validate_inputs(gaussians, camera, T_cam_world)
     background = background_array(background, gaussians.means.dtype)
-    get_backend(cfg.backend)
     static = _Static.of(cfg, sh_degree_of(gaussians, sh_degree))
     return map_poses(lambda T: _render_tiles(gaussians, camera, T, background, static), T_cam_world,
                      cfg.pose_batching)
