@@ -8,13 +8,16 @@ Scenes: N random Gaussians in a 2 m cube seen from 3.5 m (anisotropic, random ro
 is set per configuration to the largest per-tile count (rounded up to 256), so nothing overflows and
 both renderers compute the same image (checked: max |rgb difference| is recorded).
 forward+backward = gradient of a weighted rgb sum w.r.t. every Gaussian parameter and the pose tangent.
+The scaling suite also times the sort binning (``binning="sort"``: exact per-tile ranges, no capacity) as
+sort_fwd / sort_fwd_bwd, with sort/capacity ratios (``--no-sort`` leaves it out).
 Dense configurations whose Gaussian-pixel pair count exceeds a budget are skipped with the reason
 recorded (they take minutes and several GB on the 2-core CPU).
 
 Suite "pick_mug" (``--suites pick_mug``): the active-vision loop's three render workloads on a real
 Pick Mug scene (``benchmarks/data/pick_mug_scene.npz``: 4000 fitted Gaussians, 112x84, tile capacity
 1024), the earlier CPU path ("old": backend "jax_remat", tile_test "square", chunk 128) beside the
-current default ("new"), with old/new ratios:
+current default ("new", capacity binning) and the sort binning ("sort", ``binning="sort"``), with old/new
+and sort/new ratios (> 1: sort is slower):
   fit_step: forward+backward over the fit's 3 views (lax.map), gradient w.r.t. every Gaussian parameter
     of an rgb + depth loss (the fit's loss terms apart, the render work of one ``splat.fit`` step);
   cand24: forward renders of 24 candidate poses (one batched call, poses mapped);
@@ -84,9 +87,13 @@ def build_fns(g, cam, poses, capacity, dense_chunk):
     delta0 = jnp.zeros((*poses.batch_shape, 6), jnp.float32)
 
     settings = RenderConfig(tile_capacity=capacity)
+    sort_settings = RenderConfig(binning="sort")
 
     def tile_img(g, T):
         return render(g, cam, T, config=settings)
+
+    def sort_img(g, T):
+        return render(g, cam, T, config=sort_settings)
 
     def dense_img(g, T):
         return render_dense(g, cam, T, pixel_chunk=dense_chunk)
@@ -105,7 +112,7 @@ def build_fns(g, cam, poses, capacity, dense_chunk):
         bwd = jax.jit(jax.grad(loss, argnums=(0, 1)))
         return fwd, bwd
 
-    return make(tile_img), make(dense_img), delta0
+    return make(tile_img), make(dense_img), delta0, make(sort_img)
 
 
 PICK_MUG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "pick_mug_scene.npz")
@@ -129,7 +136,8 @@ def pick_mug_suite(bench: Bench, repeats: int) -> dict:
     rng = np.random.default_rng(1)
     wr = jnp.asarray(rng.normal(size=(3, h, w, 3)), jnp.float32)
     wd = jnp.asarray(rng.normal(size=(3, h, w)), jnp.float32)
-    configs = {"old": RenderConfig(tile_capacity=1024, **OLD_CPU_PATH), "new": RenderConfig(tile_capacity=1024)}
+    configs = {"old": RenderConfig(tile_capacity=1024, **OLD_CPU_PATH), "new": RenderConfig(tile_capacity=1024),
+               "sort": RenderConfig(binning="sort")}
     fns = {}
     for name, rc in configs.items():
         def fit_loss(g, rc=rc):
@@ -149,15 +157,18 @@ def pick_mug_suite(bench: Bench, repeats: int) -> dict:
     args = dict(fit_step=(g,), cand24=(cands,), pose_grad=(jnp.zeros(6, jnp.float32),))
     # old and new alternate, so a shared machine's load falls on both alike
     for work in ("fit_step", "cand24", "pose_grad"):
-        for name in ("old", "new"):
+        for name in ("old", "new", "sort"):
             bench.add(f"{work}_{name}", time_fn(fns[name][work], args[work], repeats=repeats), suite="pick_mug",
                       n=int(g.means.shape[0]), size=f"{w}x{h}")
         bench.ratio(f"{work}_old", f"{work}_new", label=f"{work} old/new", suite="pick_mug")
+        bench.ratio(f"{work}_sort", f"{work}_new", label=f"{work} sort/new (capacity)", suite="pick_mug")
     dense = render_dense(g, cam, cands[:4]).rgb
     checks = {f"max_abs_rgb_vs_dense_{k}": float(jnp.abs(fns[k]["cand24"](cands)[:4] - dense).max()) for k in fns}
     for work in ("fit_step", "pose_grad"):
-        new, old = (jax.tree_util.tree_leaves(fns[k][work](*args[work])) for k in ("new", "old"))
+        new, old, srt = (jax.tree_util.tree_leaves(fns[k][work](*args[work])) for k in ("new", "old", "sort"))
         checks[f"{work}_grad_rel_diff"] = max(float(jnp.abs(a - b).max() / jnp.abs(b).max()) for a, b in zip(new, old))
+        checks[f"{work}_grad_rel_diff_sort"] = max(float(jnp.abs(a - b).max() / jnp.abs(b).max())
+                                                   for a, b in zip(srt, new))
     proj = [project_gaussians(g, cam, cands[i], sh_degree=g.sh_degree) for i in range(4)]
     for test in ("square", "ellipse"):
         checks[f"pairs_per_view_{test}"] = float(np.mean([int(jnp.sum(bin_tiles(
@@ -175,6 +186,8 @@ def main():
     ap.add_argument("--dense-fwd-pairs", type=float, default=1.0e9,
                     help="skip dense forward above this many Gaussian-pixel pairs (N*H*W*views)")
     ap.add_argument("--dense-bwd-pairs", type=float, default=3.0e8)
+    ap.add_argument("--no-sort", dest="sort", action="store_false",
+                    help="scaling suite: leave out the sort binning (binning='sort') rows")
     ap.add_argument("--out-dir", default=None)
     ap.add_argument("--name", default="raster")
     args = ap.parse_args()
@@ -197,7 +210,8 @@ def main():
                 try:
                     poses = make_poses(batch)
                     cap = required_capacity(g, cam, poses)
-                    (t_fwd, t_bwd), (d_fwd, d_bwd), delta0 = build_fns(g, cam, poses, cap, dense_chunk=1024)
+                    (t_fwd, t_bwd), (d_fwd, d_bwd), delta0, (s_fwd, s_bwd) = build_fns(g, cam, poses, cap,
+                                                                                       dense_chunk=1024)
                     pairs = float(n) * size * size * batch
                     params = dict(n=n, size=size, batch=batch)
                     reps = args.repeats if pairs < 2e8 or platform != "cpu" else max(2, args.repeats // 2)
@@ -205,18 +219,27 @@ def main():
                     bench.add("tile_fwd", time_fn(t_fwd, (g, poses), repeats=reps), capacity=cap, **params)
                     rgb_t, ovf = t_fwd(g, poses)
                     overflow = int(jnp.sum(ovf))
+                    sort_err = None
                     bench.add("tile_fwd_bwd", time_fn(t_bwd, (g, delta0), repeats=reps), capacity=cap, **params)
+                    if args.sort:  # the sort binning beside the capacity one, same scene and poses
+                        bench.add("sort_fwd", time_fn(s_fwd, (g, poses), repeats=reps), **params)
+                        bench.add("sort_fwd_bwd", time_fn(s_bwd, (g, delta0), repeats=reps), **params)
+                        bench.ratio("sort_fwd", "tile_fwd", label="fwd sort/capacity", **params)
+                        bench.ratio("sort_fwd_bwd", "tile_fwd_bwd", label="fwd+bwd sort/capacity", **params)
+                        sort_err = float(jnp.abs(s_fwd(g, poses)[0] - rgb_t).max())
                     dense_ok = pairs <= args.dense_fwd_pairs
                     if dense_ok:
                         dreps = 1 if pairs > 1e8 and platform == "cpu" else reps
                         bench.add("dense_fwd", time_fn(d_fwd, (g, poses), repeats=dreps), **params)
                         err = float(jnp.abs(rgb_t - d_fwd(g, poses)[0]).max())
-                        checks.append(dict(**params, capacity=cap, overflow=overflow, max_abs_rgb_diff=err))
+                        checks.append(dict(**params, capacity=cap, overflow=overflow, max_abs_rgb_diff=err,
+                                           max_abs_rgb_sort_vs_capacity=sort_err))
                         bench.ratio("dense_fwd", "tile_fwd", label="fwd speed-up", **params)
                     else:
                         bench.skip("dense_fwd", f"{pairs:.2g} Gaussian-pixel pairs > budget {args.dense_fwd_pairs:.2g} "
                                    f"(minutes on this {platform})", **params)
-                        checks.append(dict(**params, capacity=cap, overflow=overflow, max_abs_rgb_diff=None))
+                        checks.append(dict(**params, capacity=cap, overflow=overflow, max_abs_rgb_diff=None,
+                                           max_abs_rgb_sort_vs_capacity=sort_err))
                     if pairs <= args.dense_bwd_pairs:
                         dreps = 1 if pairs > 1e8 and platform == "cpu" else reps
                         bench.add("dense_fwd_bwd", time_fn(d_bwd, (g, delta0), repeats=dreps), **params)

@@ -11,8 +11,10 @@ config field and a jit static argument) plus keyword overrides.  ``RenderConfig.
 place the CPU-vs-accelerator policy is decided.  A render that dropped Gaussians because a tile was full
 reports ``num_overflow`` > 0; callers that collect it warn with ``RenderOverflowWarning``.
 
-Stages (gsplat's split): ``project`` (EWA projection, SH colour) -> ``rasterize.bin_tiles``
-(16 px tiles, static capacity) -> ``composite`` (front-to-back blending behind a backend switch).
+Stages (gsplat's split): ``project`` (EWA projection, SH colour) -> ``binning`` (16 px tiles:
+``bin_tiles``, a static capacity per tile, or ``RenderConfig(binning="sort")``, pairs sorted by
+(tile, depth) with exact per-tile ranges) -> ``composite`` / ``composite_sorted`` (front-to-back
+blending behind a backend switch: "jax", "jax_remat", and "pallas", the GPU kernels of ``obact_jax.kernels``).
 
 Fitting (``fit``): ``init_from_rgbd`` (Gaussians lifted from RGB-D views), ``fit_gaussians`` (the
 sparse-view fit, ``FitConfig`` -> ``FitResult``), ``render_in_robot_frame``, and the held-out evaluation

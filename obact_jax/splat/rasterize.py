@@ -9,7 +9,9 @@ keeps the front-most ``tile_capacity`` (static K) Gaussians whose drawn ellipse 
 centres (``RenderConfig.tile_test``; "square": whose square screen extent overlaps it), in depth
 order.  Pairs beyond the capacity are dropped *and counted* in ``num_overflow``; when it is non-zero,
 raise the capacity (the result is then exact again; callers that report it warn with
-``RenderOverflowWarning``).  Binning has no gradient (it only chooses indices).
+``RenderOverflowWarning``).  With ``binning="sort"`` (``splat/binning.py``) every tile instead gets
+the exact range of its Gaussians in one (tile, depth)-sorted pair list: nothing is dropped,
+``num_overflow`` is 0 and ``tile_capacity`` is unused.  Binning has no gradient (it only chooses indices).
 
 Depth is the *normalised* expected depth (gsplat's "ED"): ``sum_i w_i z_i / sum_i w_i``, 0 where
 nothing was drawn; ``depth_sum`` holds the unnormalised ``sum_i w_i z_i``.
