@@ -18,6 +18,8 @@ from typing import Literal
 import jax
 import numpy as np
 
+from obact_jax._repr import added, stable_repr
+
 MODES = ("classic", "antialiased")
 POSE_BATCHING = ("auto", "map", "vmap")
 PLATFORMS = ("auto", "cpu", "accelerator")
@@ -93,8 +95,10 @@ class RenderConfig:
     pose_batching: Literal["auto", "map", "vmap"] = "auto"
     platform: Literal["auto", "cpu", "accelerator"] = "auto"
     tile_test: Literal["ellipse", "square"] = "ellipse"
-    binning: Literal["auto", "capacity", "sort"] = "auto"
-    pair_budget: int | None = None
+    # added after reprs of this config were stored in keys (view cache, run.json): shown only when set
+    binning: Literal["auto", "capacity", "sort"] = added("auto")
+    pair_budget: int | None = added(None)
+    __repr__ = stable_repr
 
     def __post_init__(self):
         # normalise numpy scalars and sequences, so equal settings hash equal
