@@ -4,7 +4,8 @@
 # image has torch, ninja, rich, jaxtyping; gsplat builds its CUDA on first use, about 80 s).  Writes to $OUT:
 # raster_gpu_gsplat.json, raster_gpu.json (rows, ratios to gsplat, PSNR), gsplat.log, ours.log, tests.log.
 set -u
-python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/gsplat-1.5.3-py3-none-any.whl || exit 1
+# SKIP_INSTALL=1: the caller installed the wheels into /tmp/site already (e.g. beside device_session.sh)
+[ "${SKIP_INSTALL:-0}" = 1 ] || python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/gsplat-1.5.3-py3-none-any.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false OUT=${OUT:-/tmp/raster_out}
 mkdir -p "$OUT"; nvidia-smi -L; T0=$SECONDS
 JAX_PLATFORMS=cpu timeout 200 python3 benchmarks/bench_raster_gpu.py --phase gsplat --budget-s 120 --out-dir "$OUT" \
