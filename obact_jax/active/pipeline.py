@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from obact_jax._repr import added, stable_repr
 from obact_jax.geometry import host
 from obact_jax import robot
 from obact_jax.active.candidates import CandidateConfig, Candidates, filter_feasible, hemisphere_candidates
@@ -70,11 +71,6 @@ STAGES = ("exploration", "roles", "reconstruction", "centre", "candidates", "ini
 # The paper's Table III (RTX 4080, seconds): InstantSplat init 20 + 3DGS training 23, view init 3,
 # differentiable rendering 12.
 PAPER_TABLE_III = {"reconstruction": 43.0, "initialisation": 3.0, "refinement": 12.0}
-
-
-def _default_repr(obj) -> str:
-    """The repr ``dataclasses`` generates (its fields with ``repr=True``, in order)."""
-    return f"{type(obj).__qualname__}({', '.join(f'{f.name}={getattr(obj, f.name)!r}' for f in dataclasses.fields(obj) if f.repr)})"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,14 +131,10 @@ class PipelineConfig:
     # stage 1: exploration views per arm (``explore(views_per_arm=)``; the paper's 3; the Fig. 5 ablation
     # runs 2 to 5).  The fit takes all of the observer's (at least three slots, see ``reconstruct``); with
     # fewer than ``MIN_ALIGN_VIEWS`` the views cannot be registered and aligned, and the fit stays at the
-    # reported poses, as the paper does with two.  Out of the repr at its default (``__repr__``)
-    exploration_views: int = dataclasses.field(default=VIEWS_PER_ARM, repr=False)
-
-    def __repr__(self) -> str:
-        # the default's repr is the one from before the field existed, so the view caches and run.json files
-        # keyed by repr(PipelineConfig) stay valid; any other count is named in it
-        r = _default_repr(self)
-        return r if self.exploration_views == VIEWS_PER_ARM else f"{r[:-1]}, exploration_views={self.exploration_views})"
+    # reported poses, as the paper does with two.  Added after the config's repr was stored in keys (view
+    # cache, run.json): named in the repr only away from its default (``_repr``)
+    exploration_views: int = added(VIEWS_PER_ARM)
+    __repr__ = stable_repr
 
     def __post_init__(self):
         if (isinstance(self.exploration_views, bool) or not isinstance(self.exploration_views, int)
