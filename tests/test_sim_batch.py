@@ -167,8 +167,27 @@ def test_inserted_object_rests_on_table():
         aloha.ObjectSpec("a/b", (aloha.GeomSpec("sphere", (0.1,)),))
 
 
-def test_mjx_rejects_unsupported_collision_pairs_clearly():
-    can = aloha.ObjectSpec("can", (aloha.GeomSpec("cylinder", (0.03, 0.05)),), pos=(0.0, 0.5, 0.05))
+def test_mjx_backend_options_are_checked():
+    """mjx_config only with backend 'mjx'; the MJX variant carries the scene's cylinders (as prisms)."""
+    from obact_jax.sim.mjx_model import MjxConfig
+
+    scene = aloha.build_scene(aloha.SceneConfig(table=False, cone="pyramidal"))
+    with pytest.raises(ValueError, match="mjx_config"):
+        AlohaEnv(scene, backend="mujoco", mjx_config=MjxConfig())
+    env = AlohaEnv(scene, backend="mjx", mjx_config=MjxConfig(ls_iterations=4))
+    assert env.mjx_model.model.opt.ls_iterations == 4 and scene.model.opt.ls_iterations == 50
+    s = env.reset(jax.random.key(0), ResetConfig(batch_size=2))
+    assert s.overflow.dtype == bool and not np.asarray(s.overflow).any() and np.asarray(s.valid).all()
+
+
+@pytest.mark.slow
+def test_mjx_steps_a_standing_cylinder():
+    """A can (cylinder: a convex prism in the MJX variant) stands on the table under MJX as under C MuJoCo."""
+    can = aloha.ObjectSpec("can", (aloha.GeomSpec("cylinder", (0.03, 0.05), pos=(0, 0, 0.05), mass=0.1),),
+                           pos=(0.0, 0.5, 0.001))
     scene = aloha.build_scene(objects=[can])
-    with pytest.raises(ValueError, match="mjx"):
-        AlohaEnv(scene, backend="mjx")
+    err, sc, sm = _agreement(scene, 25, 2)
+    adr = scene.object_qpos_adr["can"]
+    np.testing.assert_allclose(np.asarray(sm.qpos)[:, adr + 2], 0.0, atol=1.5e-3)
+    np.testing.assert_allclose(np.asarray(sm.qpos)[:, adr + 3], 1.0, atol=1e-3)  # upright
+    assert np.asarray(sm.valid).all()

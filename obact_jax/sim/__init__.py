@@ -17,6 +17,8 @@ its GL platform when it is first imported, so the default must be in place befor
     noise       sample_calibration / perfect_calibration, believed vs true poses
     tasks       get_task(name) -> Task (Pick Mug, Hammer Nail, Open Drawer, Retrieve Pack, Insert Coin)
     batch       AlohaEnv(scene, backend='mujoco'|'mjx').reset / .step, State, ResetConfig
+    mjx_model   build_mjx_model / MjxConfig: a scene's MJX variant (prisms for cylinders, a plane table,
+                bounded line search and contact slots; what differs from the C model and why)
 
 ``AlohaEnv`` is the batched environment for users who want to step many ALOHA scenes (MuJoCo or MJX);
 the method's own path does not use it: the tasks (``tasks``) step one ``mujoco.MjData`` through

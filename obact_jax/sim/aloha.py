@@ -146,8 +146,8 @@ class GeomSpec:
     type: 'box' | 'sphere' | 'capsule' | 'cylinder' | 'ellipsoid'; size: MuJoCo half-sizes
     (box 3, sphere 1, capsule/cylinder (radius, half-length), ellipsoid 3); pos/quat (wxyz) in the body.
     mass: kg (None: density 1000 kg/m^3 from the volume).  collide=False makes it visual only.
-    MJX (backend 'mjx') has no cylinder-box or cylinder-cylinder collider: such scenes run on the CPU
-    backend only (``AlohaEnv`` says so with a ValueError).
+    MJX has no cylinder-box collider: the scene's MJX variant (``sim.mjx_model``, used by backend 'mjx')
+    collides colliding cylinders as 16-sided convex prisms; the C model keeps the cylinders.
     """
 
     type: str

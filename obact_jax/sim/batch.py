@@ -13,10 +13,14 @@ physics steps holding the targets.  Values outside the joint ranges are clipped 
 Backends (DESIGN.md section 6):
 - ``'mujoco'`` (default, CPU): C MuJoCo through ``mujoco.rollout`` with a persistent thread pool;
   arrays are float64 numpy.  Fastest on this CPU machine (see benchmarks/bench_sim.py).
-- ``'mjx'``: MJX, ``vmap`` over the batch and a ``fori_loop`` over substeps inside one ``jit``; arrays are
-  float32 jax arrays committed to the default device.  For GPUs with large batches.
+- ``'mjx'``: MJX on the scene's MJX variant (``sim.mjx_model``: cylinders as convex prisms, the table a
+  plane, the line search and contact slots bounded; ``MjxConfig`` says what and why), ``vmap`` over the
+  batch and a ``fori_loop`` over substeps inside one ``jit``, the batch split over the local devices when
+  there are several (``shard_map``; each device runs its own solver loops); arrays are float32 jax arrays
+  committed to the devices.  For GPUs with large batches.  ``State.overflow`` flags an environment whose
+  step may have lost a touching contact to the contact caps, ``State.valid`` is neither that nor non-finite.
 Both start every control step from a zero solver warm start, so they see the same inputs; with the
-converged Newton solver they agree to float32 precision (tests/test_sim_batch.py).
+converged Newton solver they agree to float32 precision without contacts (tests/test_sim_batch.py).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import numpy as np
 from obact_jax._validate import check_finite, is_concrete
 from obact_jax.sim import aloha
 from obact_jax.sim.aloha import AlohaScene
+from obact_jax.sim.mjx_model import MjxConfig, build_mjx_model
 
 Array = jax.Array
 BACKENDS = ("mujoco", "mjx")
@@ -44,8 +49,9 @@ class State:
     """Batched simulator state (B environments).
 
     qpos: (B, nq), qvel: (B, nv), act: (B, na), ctrl: (B, nu) last actuator targets, time: (B,) seconds,
-    step: (B,) int32 control steps since reset, done: (B,) bool (set when the physics turns non-finite).
-    float64 numpy arrays for the 'mujoco' backend, float32 jax arrays for 'mjx'.
+    step: (B,) int32 control steps since reset, done: (B,) bool (set when the physics turns non-finite),
+    overflow: (B,) bool (MJX: a step may have lost a touching contact to the contact caps, ``sim.mjx_model``;
+    always False for 'mujoco').  float64 numpy arrays for the 'mujoco' backend, float32 jax arrays for 'mjx'.
     """
 
     qpos: Array
@@ -55,10 +61,16 @@ class State:
     time: Array
     step: Array
     done: Array
+    overflow: Array
 
     @property
     def batch_size(self) -> int:
         return int(self.qpos.shape[0])
+
+    @property
+    def valid(self):
+        """(B,) bool: finite physics and no contact-cap overflow since reset."""
+        return ~self.done & ~self.overflow
 
     def replace(self, **kw) -> "State":
         return dataclasses.replace(self, **kw)
@@ -85,14 +97,18 @@ def arm_action(joints: np.ndarray, gripper: float) -> np.ndarray:
 class AlohaEnv:
     """Pure reset/step over a compiled scene.  The env object only holds static things (models, pools);
     all per-episode data lives in ``State``.  nthread: threads of the 'mujoco' backend's persistent
-    rollout pool (default: all cores; 0 runs on the calling thread).
+    rollout pool (default: all cores; 0 runs on the calling thread).  mjx_config: the 'mjx' backend's
+    ``MjxConfig`` (default ``MjxConfig()``); ``self.mjx_model`` is the variant it steps.
 
     Observations are rendered on request: ``SceneRenderer(scene).render(state.qpos[i], camera)``.
     """
 
-    def __init__(self, scene: AlohaScene, backend: str = "mujoco", nthread: int | None = None):
+    def __init__(self, scene: AlohaScene, backend: str = "mujoco", nthread: int | None = None,
+                 mjx_config: MjxConfig | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if mjx_config is not None and backend != "mjx":
+            raise ValueError(f"mjx_config is for backend 'mjx', got backend {backend!r}")
         self.scene = scene
         self.backend = backend
         self.model = scene.model
@@ -123,14 +139,12 @@ class AlohaEnv:
             off = np.concatenate([[0], np.cumsum(sizes)])
             self._slices = {k: slice(int(off[i]), int(off[i + 1])) for i, k in enumerate(("time", "qpos", "qvel", "act"))}
         else:
-            from mujoco import mjx
-
-            self._mjx = mjx
             try:
-                self._mx = mjx.put_model(m)
-            except NotImplementedError as e:  # e.g. cylinder-box pairs: MJX 3.17 has no such collider
-                raise ValueError(f"scene cannot run on backend 'mjx': {e} Use backend='mujoco', or capsules, "
-                                 "boxes and spheres for the colliding geoms.") from e
+                self.mjx_model = build_mjx_model(scene, MjxConfig() if mjx_config is None else mjx_config)
+            except ValueError as e:
+                raise ValueError(f"scene cannot run on backend 'mjx': {e} Use backend='mujoco'.") from e
+            devs = jax.local_devices()
+            self._mesh = jax.sharding.Mesh(np.array(devs), ("b",)) if len(devs) > 1 else None
             self._mjx_step = self._make_mjx_step()
 
     # -- conversions -------------------------------------------------------------------------------
@@ -186,13 +200,19 @@ class AlohaEnv:
             ctrl[:, self.scene.arm_ctrl_adr[a][6]] = qpos[:, self.scene.finger_qpos_adr[a][0]]
         state = State(
             qpos=qpos, qvel=np.zeros((b, m.nv)), act=np.zeros((b, m.na)), ctrl=ctrl, time=np.zeros(b),
-            step=np.zeros(b, np.int32), done=np.zeros(b, bool),
+            step=np.zeros(b, np.int32), done=np.zeros(b, bool), overflow=np.zeros(b, bool),
         )
         if self.backend == "mjx":
-            # Commit to the device so the first jitted call and later ones share one compilation.
-            state = jax.device_put(jax.tree_util.tree_map(
-                lambda x: jnp.asarray(x, jnp.float32) if np.asarray(x).dtype == np.float64 else jnp.asarray(x), state))
+            # Commit to the devices (split over them when the batch divides) so the first jitted call and
+            # later ones share one compilation.
+            state = jax.tree_util.tree_map(lambda x: x.astype(np.float32) if x.dtype == np.float64 else x, state)
+            state = jax.device_put(state, self._sharding(b))
         return state
+
+    def _sharding(self, b: int):
+        if self._mesh is not None and b % self._mesh.size == 0:
+            return jax.sharding.NamedSharding(self._mesh, jax.sharding.PartitionSpec("b"))
+        return jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
 
     # -- step --------------------------------------------------------------------------------------
     def _check_action(self, state: State, action) -> None:
@@ -228,29 +248,52 @@ class AlohaEnv:
         done = state.done | ~np.all(np.isfinite(qpos), axis=1)
         return State(
             qpos=qpos.copy(), qvel=last[:, self._slices["qvel"]].copy(), act=last[:, self._slices["act"]].copy(),
-            ctrl=ctrl, time=last[:, 0].copy(), step=state.step + 1, done=done,
+            ctrl=ctrl, time=last[:, 0].copy(), step=state.step + 1, done=done, overflow=state.overflow,
         )
 
     def _make_mjx_step(self):
-        mjx, mx, n_sub = self._mjx, self._mx, self.n_substeps
+        from mujoco import mjx
+
+        mm, n_sub = self.mjx_model, self.n_substeps
         lo, hi = jnp.asarray(self._ctrl_lo, jnp.float32), jnp.asarray(self._ctrl_hi, jnp.float32)
         is_grip = jnp.asarray(self._is_gripper)
         perm = jnp.asarray(self._ctrl_perm)
 
         def one(qpos, qvel, act, time, ctrl):
-            d = mjx.make_data(mx).replace(qpos=qpos, qvel=qvel, act=act, time=time, ctrl=ctrl)
-            d = jax.lax.fori_loop(0, n_sub, lambda _, d: mjx.step(mx, d), d)
-            return d.qpos, d.qvel, d.act, d.time
+            # a fresh Data: the control step starts from a zero warm start, as the 'mujoco' backend does
+            d = mjx.make_data(mm.mx).replace(qpos=qpos, qvel=qvel, act=act, time=time, ctrl=ctrl)
 
-        @jax.jit
-        def step(state: State, action: Array) -> State:
+            def sub(_, carry):
+                d, ovf = carry
+                d, o = mm.step(d)
+                return d, ovf | o
+
+            d, ovf = jax.lax.fori_loop(0, n_sub, sub, (d, jnp.zeros((), bool)))
+            return d.qpos, d.qvel, d.act, d.time, ovf
+
+        def batch(state: State, action: Array) -> State:
             a = action[:, perm]
             grip = lo + jnp.clip(a, 0.0, 1.0) * (hi - lo)
             ctrl = jnp.clip(jnp.where(is_grip, grip, a), lo, hi)
-            qpos, qvel, act, time = jax.vmap(one)(state.qpos, state.qvel, state.act, state.time, ctrl)
+            qpos, qvel, act, time, ovf = jax.vmap(one)(state.qpos, state.qvel, state.act, state.time, ctrl)
             done = state.done | ~jnp.all(jnp.isfinite(qpos), axis=1)
-            return State(qpos, qvel, act, ctrl, time, state.step + 1, done)
+            return State(qpos, qvel, act, ctrl, time, state.step + 1, done, state.overflow | ovf)
 
+        if self._mesh is None:
+            return jax.jit(batch)
+        spec = jax.sharding.PartitionSpec("b")
+        # shard_map, not a sharded jit: each device runs its own solver while-loops (a partitioned vmap would
+        # join the devices at every loop test)
+        split = jax.shard_map(batch, mesh=self._mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)
+        whole = jax.jit(batch)
+
+        def step(state: State, action: Array) -> State:
+            if state.batch_size % self._mesh.size:
+                return whole(state, jax.device_put(action, state.qpos.sharding))
+            return split_jit(state, jax.device_put(action, state.qpos.sharding))
+
+        split_jit = jax.jit(split)
+        step._cache_size = lambda: split_jit._cache_size() + whole._cache_size()
         return step
 
     def close(self) -> None:
