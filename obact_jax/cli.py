@@ -48,7 +48,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     --method tt  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
     --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
     --reassign-actor  --roles location|match|reach  --sensor-noise d405|off  --robots 5  --distractors half|off|all
-    --first-episode F  --shard I/N  --view-cache DIR|none  --report.
+    --first-episode F  --shard I/N  --view-cache DIR|none  --physics mujoco|mjx  --report.
     ``eval_config`` turns the parsed options into an ``EvalConfig``."""
     parser.add_argument("--method", type=_csv(EVAL_METHODS), default=["tt"],
                         help="tt (trajectory transfer) or bc (behaviour cloning: needs --policy); one per run")
@@ -94,6 +94,9 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
                         help="folder of the view cache: each scene's exploration, roles and test view, stored once "
                              "and reused by every grid over the same scenes (TT, BC, the ablations); 'none': compute every view; default 'auto': views/ beside --out, so grids written side by side "
                              "share it")
+    parser.add_argument("--physics", choices=("mujoco", "mjx"), default="mujoco",
+                        help="TT's open-loop execution: 'mujoco' (default; C MuJoCo, faster on a CPU) or 'mjx' (the "
+                             "scene's MJX variant, for large batches on a GPU; sim.tasks.rollout_mjx)")
     parser.add_argument("--report", action="store_true",
                         help="run nothing: write the table, chart and summary from the episodes already in --out")
     parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
@@ -114,7 +117,7 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
         paper=not args.no_paper, report=args.report, perfect_calibration=args.perfect_calibration,
         reassign_actor=args.reassign_actor, roles=args.roles, sensor_noise=args.sensor_noise, robots=args.robots,
         distractors=args.distractors, view_cache=None if args.view_cache.lower() == "none" else args.view_cache,
-        policy=args.policy)
+        policy=args.policy, physics=args.physics)
 
 
 def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

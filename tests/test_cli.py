@@ -54,7 +54,7 @@ def test_eval_options_become_one_eval_config():
     assert eval_config(a).run_settings() == {"protocol": "fair-v1", "seed": 3, "paired": True,
                                              "perfect_calibration": True, "reassign_actor": False, "roles": "match",
                                              "sensor_noise": "d405", "robots": 5, "distractors": "half",
-                                             "pipeline_config": "None", "policy": None}
+                                             "pipeline_config": "None", "policy": None, "physics": "mujoco"}
     # the fair protocol's population, sensor noise and distractors are the defaults; each has its off switch
     b = build_parser().parse_args(["eval", "--robots", "1", "--sensor-noise", "off", "--distractors", "off"])
     cb = eval_config(b)
@@ -66,3 +66,9 @@ def test_eval_options_become_one_eval_config():
         eval_config(build_parser().parse_args(["eval", "--robots", "0"]))
     assert build_parser().parse_args(["demo"]).sensor_noise == "d405"
     assert eval_config(build_parser().parse_args(["eval", "--roles", "reach"])).roles == "reach"
+    # TT's open-loop execution on MJX is an option (C MuJoCo is the default: faster on a CPU); BC refuses it
+    assert eval_config(build_parser().parse_args(["eval", "--physics", "mjx"])).run_settings()["physics"] == "mjx"
+    with pytest.raises(ValueError, match="physics"):
+        EvalConfig(methods=("bc",), physics="mjx")
+    with pytest.raises(ValueError, match="physics"):
+        EvalConfig(physics="warp")

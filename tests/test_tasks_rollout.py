@@ -99,7 +99,13 @@ def test_bad_jobs_are_refused():
     d.xfrc_applied[1, 2] = 1.0
     with pytest.raises(ValueError, match=r"jobs\[0\].data has non-zero"):
         execute_many([ExecutionJob(task, ts, st, task.oracle(ts, st), d)])
-    assert execute_many([]) == []
+    assert execute_many([]) == [] and execute_many([], physics="mjx") == []
+    with pytest.raises(ValueError, match="physics"):
+        execute_many([], physics="warp")
+    with pytest.raises(ValueError, match="mjx_config"):
+        execute_many([], mjx_config=object())
+    with pytest.raises(ValueError, match="mjx_config"):
+        execute_many([], physics="mjx", mjx_config=object())
     # a batch of one on a thread pool (it runs on the calling thread)
     d.xfrc_applied[:] = 0.0
     (res, d_out), = execute_many([ExecutionJob(task, ts, st, task.oracle(ts, st), d)], nthread=2)

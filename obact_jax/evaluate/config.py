@@ -54,7 +54,9 @@ class EvalConfig:
     view_cache (a folder: stages 1-3 of every scene, shared by the TT and BC grids and the ablations,
     ``evaluate.plan_cache``; "auto", the default: ``views`` beside ``out``, so grids written side by side
     share it; None: none; not a run setting, since a hit continues exactly as a miss would); policy (BC:
-    the folder holding one ``obact train`` output per cell, ``<task>_<camera>/``; a run setting).
+    the folder holding one ``obact train`` output per cell, ``<task>_<camera>/``; a run setting); physics
+    (TT's open-loop execution: "mujoco", the default and faster on a CPU, or "mjx", the scene's MJX variant,
+    ``sim.tasks.rollout_mjx``; a run setting).
     """
 
     out: str = "results/eval"
@@ -80,6 +82,7 @@ class EvalConfig:
     pipeline_config: Any = None  # active.pipeline.PipelineConfig | None
     view_cache: str | None = "auto"  # the view cache's folder (evaluate.plan_cache); "auto": views/ beside out
     policy: str | None = None  # BC: the folder of trained policies, <task>_<camera>/ each (evaluate.bc)
+    physics: str = "mujoco"  # TT's open-loop execution: "mujoco" (C, mujoco.rollout) or "mjx" (sim.tasks.rollout_mjx)
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once here)
@@ -117,6 +120,10 @@ class EvalConfig:
             raise ValueError(f"policy must be None or a non-empty path string, got {self.policy!r}")
         if self.distractors not in DISTRACTOR_MODES:
             raise ValueError(f"distractors must be one of {DISTRACTOR_MODES}, got {self.distractors!r}")
+        if self.physics not in ("mujoco", "mjx"):
+            raise ValueError(f"physics must be 'mujoco' or 'mjx', got {self.physics!r}")
+        if self.physics != "mujoco" and "bc" in self.methods:
+            raise ValueError("physics: BC's closed loop runs on C MuJoCo only; 'mjx' is for TT's open-loop execution")
 
     @property
     def view_cache_dir(self) -> str | None:
@@ -142,7 +149,7 @@ class EvalConfig:
                 "perfect_calibration": self.perfect_calibration, "reassign_actor": self.reassign_actor,
                 "roles": self.roles, "sensor_noise": self.sensor_noise, "robots": self.robots,
                 "distractors": self.distractors, "pipeline_config": repr(self.pipeline_config),
-                "policy": None if self.policy is None else os.path.abspath(self.policy)}
+                "policy": None if self.policy is None else os.path.abspath(self.policy), "physics": self.physics}
 
 
 # run.json's keys with the value a run.json from before the key existed ran with: the keys the fair protocol

@@ -55,7 +55,7 @@ from obact_jax.sim import aloha, noise
 from obact_jax.sim.sensor import SensorNoiseConfig, sensor_preset
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, TaskState, Trajectory, get_task
 from obact_jax.sim.tasks.base import keyframes_feasible
-from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many
+from obact_jax.sim.tasks.rollout import PHYSICS, ExecutionJob, execute_many
 from obact_jax.vision import SiftMatcher, relative_object_pose
 
 INLIER_THRESHOLD = 0.005  # m, the paper's Procrustes-RANSAC setting (issue 7)
@@ -371,7 +371,7 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
                camera_mode: str | None = None, occlusion: bool | None = None, demo: TTDemo | None = None,
                pipeline_config=None, num_hypotheses: int = 256, matcher=None, reassign_actor: bool = False,
                roles_method: str = "location", distractors: bool = False,
-               view_cache: ViewCache | None = None) -> TTRecord:
+               view_cache: ViewCache | None = None, physics: str = "mujoco") -> TTRecord:
     """One trajectory-transfer rollout for ``spec`` (a ``grid.EpisodeSpec``); ``.to_json()`` is its
     episodes.jsonl record.
 
@@ -387,8 +387,11 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
     (window-sized renders, a different job): to plug one model in everywhere, set both.  distractors: the
     test scene has the two distractors (``TaskConfig.distractors``).  view_cache: a
     ``plan_cache.ViewCache`` holding stages 1-3 of scenes already run (by TT or BC): a hit continues from
-    the stored physics, a miss computes and stores them (``scene_view``).
+    the stored physics, a miss computes and stores them (``scene_view``).  physics: the open-loop execution on
+    "mujoco" (``Task.execute``) or "mjx" (``sim.tasks.rollout.execute_many(physics="mjx")``).
     """
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
     ctx, own = _context(context, calib, camera, sensor)
     try:
         rec, job = _prepare(spec, ctx, camera_mode=camera_mode, occlusion=occlusion, demo=demo,
@@ -398,7 +401,10 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
         if job is None:
             return rec
         t0 = time.perf_counter()
-        res, _ = job.task.execute(job.ts, job.state, job.traj, data=job.data, encoder_offset=job.encoder_offset)
+        if physics == "mjx":
+            (res, _), = execute_many([job], physics="mjx")
+        else:
+            res, _ = job.task.execute(job.ts, job.state, job.traj, data=job.data, encoder_offset=job.encoder_offset)
         return _finish(rec, res, time.perf_counter() - t0)
     finally:
         if own:
@@ -406,13 +412,15 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
 
 
 def tt_episodes(specs, context=None, *, nthread: int | None = None, calib=None, camera=None, sensor=None,
-                distractors=False, **kwargs) -> list[TTRecord]:
+                distractors=False, physics: str = "mujoco", **kwargs) -> list[TTRecord]:
     """``tt_episode`` for each of ``specs`` (same keyword arguments), the open-loop executions of all of them
     run as one batch (``sim.tasks.rollout.execute_many``, ``nthread`` threads; default the cores this process
     may use), with the same records as one by one.  times["execute"] is each episode's share of the batch's
     execution time.  context: one ``TTContext`` for all, or a sequence of one per spec (a batch may mix the
     robots of a population: each job carries its robot's encoder error); distractors: a bool for all, or
-    one per spec."""
+    one per spec; physics: the batch's execution on "mujoco" or "mjx" (``execute_many``)."""
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
     specs = list(specs)
     many = context is not None and not isinstance(context, TTContext)
     if many:
@@ -431,7 +439,7 @@ def tt_episodes(specs, context=None, *, nthread: int | None = None, calib=None, 
         prepared = [_prepare(spec, c, distractors=d, **kwargs) for spec, c, d in zip(specs, ctxs, dis)]
         todo = [i for i, (_, job) in enumerate(prepared) if job is not None]
         t0 = time.perf_counter()
-        results = execute_many([prepared[i][1] for i in todo], nthread=nthread)
+        results = execute_many([prepared[i][1] for i in todo], nthread=nthread, physics=physics)
         share = (time.perf_counter() - t0) / max(1, len(todo))
         out = [rec for rec, _ in prepared]
         for i, (res, _) in zip(todo, results):
@@ -540,7 +548,8 @@ def run_eval(config: EvalConfig, context: TTContext | None = None) -> int:
             raise ValueError("context holds another robot than config's robot 0 (calibration or sensor noise)")
         robots[0] = context
     kw = dict(pipeline_config=config.pipeline_config, reassign_actor=config.reassign_actor, roles_method=config.roles,
-              view_cache=None if config.view_cache_dir is None else ViewCache(config.view_cache_dir))
+              view_cache=None if config.view_cache_dir is None else ViewCache(config.view_cache_dir),
+              physics=config.physics)
 
     def robot_of(spec) -> TTContext:
         r = config.robot_of(spec.episode)

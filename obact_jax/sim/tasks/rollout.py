@@ -11,6 +11,10 @@ The result equals ``Task.execute``'s: the same physics steps from the same input
 derived quantities from the start of the last step, as ``mj_step`` leaves them).  ``mujoco.rollout``
 stops a rollout at the first simulator warning; such an episode (e.g. a NaN acceleration, which
 ``execute`` scores as unstable) is stepped again one by one (``Task.step_plan``), so it is scored the same way.
+
+``physics="mjx"`` runs the batch on MJX instead (``rollout_mjx``: the scene's MJX variant, float32; an
+episode that turned non-finite or may have lost a contact to MJX's caps runs again here on C MuJoCo).  It
+pays with large batches on a GPU; on a CPU the C rollout is faster (benchmarks/bench_sim.py).
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ import mujoco
 import numpy as np
 
 from obact_jax.sim.tasks.base import ExecutionPlan, RolloutResult, Task, TaskScene, TaskState, Trajectory
+
+PHYSICS = ("mujoco", "mjx")
 
 _S = mujoco.mjtState
 FULL = int(_S.mjSTATE_FULLPHYSICS)
@@ -73,19 +79,53 @@ def _check_job(i: int, job: ExecutionJob) -> None:
         raise ValueError(f"jobs[{i}].data has non-zero qfrc_applied / xfrc_applied, which execute_many does not carry")
 
 
-def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None) -> list[tuple[RolloutResult, mujoco.MjData]]:
+def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None, *, physics: str = "mujoco",
+                 mjx_config=None) -> list[tuple[RolloutResult, mujoco.MjData]]:
     """Run every job as ``job.task.execute(job.ts, job.state, job.traj, data=job.data,
     encoder_offset=job.encoder_offset)`` would, the physics batched; returns [(RolloutResult, MjData)] in
     job order.  nthread: rollout threads (default: the cores this process may use; 0 or 1 runs on the calling
-    thread)."""
+    thread).  physics: 'mujoco' (C MuJoCo, ``mujoco.rollout``) or 'mjx' (``execute_many_mjx``; mjx_config:
+    its ``MjxConfig``, default ``MjxConfig()``)."""
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
+    if physics == "mjx":
+        return [(e.result, e.data) for e in execute_many_mjx(jobs, nthread, mjx_config)]
+    if mjx_config is not None:
+        raise ValueError("mjx_config is for physics='mjx'")
     jobs = list(jobs)
     for i, job in enumerate(jobs):
         _check_job(i, job)
     if not jobs:
         return []
+    plans = [j.task.plan_execution(j.ts, j.state, j.traj, j.data, j.encoder_offset) for j in jobs]
+    return _execute_planned(jobs, plans, nthread)
+
+
+def execute_many_mjx(jobs: Sequence[ExecutionJob], nthread: int | None = None, config=None) -> list:
+    """``execute_many`` on MJX, with what happened to each job: a list of ``rollout_mjx.MjxExecution``
+    (result, data, fallback: None, or why the job ran on C MuJoCo instead, with ``nthread`` threads)."""
+    from obact_jax.sim.mjx_model import MjxConfig
+    from obact_jax.sim.tasks import rollout_mjx
+
+    config = MjxConfig() if config is None else config
+    if not isinstance(config, MjxConfig):
+        raise ValueError(f"mjx_config must be an MjxConfig, got {type(config).__name__}")
+    jobs = list(jobs)
+    for i, job in enumerate(jobs):
+        _check_job(i, job)
+    plans = [j.task.plan_execution(j.ts, j.state, j.traj, j.data, j.encoder_offset) for j in jobs]
+    out = rollout_mjx.run_mjx(jobs, plans, config) if jobs else []
+    again = [i for i, o in enumerate(out) if isinstance(o, str)]
+    if again:
+        redo = _execute_planned([jobs[i] for i in again], [plans[i] for i in again], nthread)
+        for i, (res, d) in zip(again, redo):
+            out[i] = rollout_mjx.MjxExecution(res, d, out[i])
+    return out
+
+
+def _execute_planned(jobs: list, plans: list, nthread: int | None) -> list:
     # the cores this process may run on (a shard pinned to one core gets one thread), not the machine's
     nthread = len(os.sched_getaffinity(0)) if nthread is None else int(nthread)
-    plans = [j.task.plan_execution(j.ts, j.state, j.traj, j.data, j.encoder_offset) for j in jobs]
     out: list = [None] * len(jobs)
     groups: dict[tuple, list[int]] = {}
     for i, job in enumerate(jobs):
@@ -133,4 +173,4 @@ def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None) -> li
     return out
 
 
-__all__ = ["ExecutionJob", "execute_many", "CONTROL_SPEC"]
+__all__ = ["ExecutionJob", "execute_many", "execute_many_mjx", "CONTROL_SPEC", "PHYSICS"]
