@@ -174,10 +174,24 @@ def test_mjx_backend_options_are_checked():
     scene = aloha.build_scene(aloha.SceneConfig(table=False, cone="pyramidal"))
     with pytest.raises(ValueError, match="mjx_config"):
         AlohaEnv(scene, backend="mujoco", mjx_config=MjxConfig())
+    with pytest.raises(ValueError, match="mjx_chunk"):
+        AlohaEnv(scene, backend="mjx", mjx_chunk=-1)
     env = AlohaEnv(scene, backend="mjx", mjx_config=MjxConfig(ls_iterations=4))
     assert env.mjx_model.model.opt.ls_iterations == 4 and scene.model.opt.ls_iterations == 50
     s = env.reset(jax.random.key(0), ResetConfig(batch_size=2))
     assert s.overflow.dtype == bool and not np.asarray(s.overflow).any() and np.asarray(s.valid).all()
+
+
+def test_mjx_chunked_batch_matches_cpu():
+    """A batch stepped as a sequence of chunks (lax.map) is the same physics: against the C backend."""
+    scene = aloha.build_scene(aloha.SceneConfig(table=False, cone="pyramidal"))
+    cpu, env = AlohaEnv(scene, backend="mujoco"), AlohaEnv(scene, backend="mjx", mjx_chunk=2)
+    cfg = ResetConfig(batch_size=4, joint_noise=0.1)
+    sc, sm = cpu.reset(jax.random.key(3), cfg), env.reset(jax.random.key(3), cfg)
+    for a in _actions(5, 4, seed=2):
+        sc, sm = cpu.step(sc, a), env.step(sm, a)
+    np.testing.assert_allclose(np.asarray(sm.qpos), sc.qpos, atol=1e-4)
+    cpu.close()
 
 
 @pytest.mark.slow

@@ -177,3 +177,16 @@ def test_mjx_task_execution_matches_mujoco():
             assert abs(e.result.progress - rc.progress) <= 0.1, name
             pc, pm = task.object_pose(ts, dc), task.object_pose(ts, e.data)
             assert np.linalg.norm(pc[:3, 3] - pm[:3, 3]) < 0.010, name
+
+
+def test_cholesky_solve_without_lapack():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(7, 16, 16))
+    a = a @ np.transpose(a, (0, 2, 1)) + 16 * np.eye(16)
+    b = rng.normal(size=(7, 16))
+    x = jax.jit(jax.vmap(mjx_model._cholesky_solve))(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32))
+    np.testing.assert_allclose(np.asarray(x), np.linalg.solve(a, b[..., None])[..., 0], rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="lapack"):
+        MjxConfig(lapack=False, fast_elliptic_hessian=False)
+    scene = aloha.build_scene(aloha.SceneConfig(table=False))
+    assert build_mjx_model(scene, MjxConfig(lapack=False)).model.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE

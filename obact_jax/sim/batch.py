@@ -94,21 +94,37 @@ def arm_action(joints: np.ndarray, gripper: float) -> np.ndarray:
     return np.concatenate([np.asarray(joints, np.float64).reshape(6), [float(gripper)]])
 
 
+def _chunked(fn, chunk: int):
+    """vmap of ``fn`` over the leading axis, as a ``lax.map`` over chunks of ``chunk`` when that divides the
+    batch into several."""
+    def run(*xs):
+        b = xs[0].shape[0]
+        if not chunk or b <= chunk or b % chunk:
+            return jax.vmap(fn)(*xs)
+        out = jax.lax.map(lambda c: jax.vmap(fn)(*c), tuple(x.reshape(b // chunk, chunk, *x.shape[1:]) for x in xs))
+        return jax.tree_util.tree_map(lambda y: y.reshape(b, *y.shape[2:]), out)
+
+    return run
+
+
 class AlohaEnv:
     """Pure reset/step over a compiled scene.  The env object only holds static things (models, pools);
     all per-episode data lives in ``State``.  nthread: threads of the 'mujoco' backend's persistent
     rollout pool (default: all cores; 0 runs on the calling thread).  mjx_config: the 'mjx' backend's
-    ``MjxConfig`` (default ``MjxConfig()``); ``self.mjx_model`` is the variant it steps.
+    ``MjxConfig`` (default ``MjxConfig()``; with ``lapack=False`` on several CPU devices); ``self.mjx_model`` is
+    the variant it steps.  mjx_chunk: environments a device steps at once; a larger batch runs as a sequence
+    of such chunks (``lax.map``), which keeps a CPU's working set in its caches (1.4x at 1024 a device on
+    this CPU); default 128 on CPU devices, no chunking on accelerators; 0: none.
 
     Observations are rendered on request: ``SceneRenderer(scene).render(state.qpos[i], camera)``.
     """
 
     def __init__(self, scene: AlohaScene, backend: str = "mujoco", nthread: int | None = None,
-                 mjx_config: MjxConfig | None = None):
+                 mjx_config: MjxConfig | None = None, mjx_chunk: int | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if mjx_config is not None and backend != "mjx":
-            raise ValueError(f"mjx_config is for backend 'mjx', got backend {backend!r}")
+        if (mjx_config is not None or mjx_chunk is not None) and backend != "mjx":
+            raise ValueError(f"mjx_config and mjx_chunk are for backend 'mjx', got backend {backend!r}")
         self.scene = scene
         self.backend = backend
         self.model = scene.model
@@ -139,12 +155,21 @@ class AlohaEnv:
             off = np.concatenate([[0], np.cumsum(sizes)])
             self._slices = {k: slice(int(off[i]), int(off[i + 1])) for i, k in enumerate(("time", "qpos", "qvel", "act"))}
         else:
-            try:
-                self.mjx_model = build_mjx_model(scene, MjxConfig() if mjx_config is None else mjx_config)
-            except ValueError as e:
-                raise ValueError(f"scene cannot run on backend 'mjx': {e} Use backend='mujoco'.") from e
+            cfg = MjxConfig() if mjx_config is None else mjx_config
+            if not isinstance(cfg, MjxConfig):
+                raise ValueError(f"mjx_config must be an MjxConfig, got {type(cfg).__name__}")
             devs = jax.local_devices()
             self._mesh = jax.sharding.Mesh(np.array(devs), ("b",)) if len(devs) > 1 else None
+            if mjx_chunk is not None and not (isinstance(mjx_chunk, int) and mjx_chunk >= 0):
+                raise ValueError(f"mjx_chunk must be None or an int >= 0, got {mjx_chunk!r}")
+            self._chunk = (128 if devs[0].platform == "cpu" else 0) if mjx_chunk is None else mjx_chunk
+            if self._mesh is not None and devs[0].platform == "cpu":
+                # jaxlib's CPU LAPACK deadlocks when two devices call it at once (DESIGN.md section 6)
+                cfg = dataclasses.replace(cfg, lapack=False)
+            try:
+                self.mjx_model = build_mjx_model(scene, cfg)
+            except ValueError as e:
+                raise ValueError(f"scene cannot run on backend 'mjx': {e} Use backend='mujoco'.") from e
             self._mjx_step = self._make_mjx_step()
 
     # -- conversions -------------------------------------------------------------------------------
@@ -275,7 +300,7 @@ class AlohaEnv:
             a = action[:, perm]
             grip = lo + jnp.clip(a, 0.0, 1.0) * (hi - lo)
             ctrl = jnp.clip(jnp.where(is_grip, grip, a), lo, hi)
-            qpos, qvel, act, time, ovf = jax.vmap(one)(state.qpos, state.qvel, state.act, state.time, ctrl)
+            qpos, qvel, act, time, ovf = _chunked(one, self._chunk)(state.qpos, state.qvel, state.act, state.time, ctrl)
             done = state.done | ~jnp.all(jnp.isfinite(qpos), axis=1)
             return State(qpos, qvel, act, ctrl, time, state.step + 1, done, state.overflow | ovf)
 

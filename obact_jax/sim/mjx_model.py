@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
 import threading
 
@@ -75,7 +76,10 @@ class MjxConfig:
     Newton exits early) or a cap.  plane_table: the table box as a plane at its top.  cylinder_sides:
     faces around the convex prism that replaces each colliding cylinder (>= 6).  max_geom_pairs /
     max_contact_points: MJX's broad-phase and contact caps (None: no cap).  fast_elliptic_hessian: build
-    the elliptic cone's Newton Hessian per contact (same result, see the module docstring).
+    the elliptic cone's Newton Hessian per contact (same result, see the module docstring).  lapack: False
+    factors the Newton Hessian in jnp and the mass matrix with MJX's sparse (jnp) path, no LAPACK call:
+    jaxlib's CPU LAPACK deadlocks when two XLA CPU devices call it at once (``AlohaEnv`` sets it when it
+    splits a batch over several CPU devices).
     """
 
     cone: str | None = None
@@ -86,6 +90,7 @@ class MjxConfig:
     max_geom_pairs: int | None = 48
     max_contact_points: int | None = 48
     fast_elliptic_hessian: bool = True
+    lapack: bool = True
 
     def __post_init__(self):
         if self.cone is not None and self.cone not in _CONES:
@@ -100,6 +105,8 @@ class MjxConfig:
             v = getattr(self, n)
             if v is not None and not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{n} must be None or an int >= 1, got {v!r}")
+        if not self.lapack and not self.fast_elliptic_hessian:
+            raise ValueError("lapack=False needs fast_elliptic_hessian=True (the jnp Newton step is the fast one)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,7 +137,7 @@ class MjxModel:
         traces).  Returns (data, overflow bool: a contact cap may have dropped a touching contact)."""
         from mujoco import mjx
 
-        with _solver_patch(self.config.fast_elliptic_hessian):
+        with _solver_patch(self.config.fast_elliptic_hessian, self.config.lapack):
             d = mjx.step(self.mx, d)
         return d, contact_overflow(self, d)
 
@@ -229,6 +236,8 @@ def build_mjx_model(scene: aloha.AlohaScene, config: MjxConfig = MjxConfig()) ->
         getattr(model, f)[:] = getattr(base, f)
     mujoco.mj_setConst(model, mujoco.MjData(model))
     model.opt.ls_iterations = config.ls_iterations
+    if not config.lapack:  # MJX's sparse mass matrix is factored in jnp
+        model.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
     if config.iterations is not None:
         model.opt.iterations = config.iterations
     if config.cone is not None:
@@ -284,7 +293,7 @@ def contact_overflow(mm: MjxModel, d) -> jax.Array:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# The elliptic cone's Newton Hessian, per contact
+# The Newton step: the elliptic cone's Hessian per contact, and a Cholesky without LAPACK
 # ---------------------------------------------------------------------------------------------------------
 _PATCH_LOCK = threading.RLock()
 
@@ -298,43 +307,78 @@ def _mjx_solver():
 _ORIG_UPDATE_GRADIENT = None
 
 
-def _fast_update_gradient(m, d, ctx):
-    """MJX's ``solver._update_gradient`` for the Newton solver with elliptic cones, the Hessian
-    M + J^T (diag(D active) + blockdiag(H_c)) J summed per contact instead of through a dense
-    (nefc x nefc) matrix with one scatter per contact.  Other solvers and cones: MJX's own."""
+def _cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
+    """x with a x = b for one small SPD (n, n) matrix a and (n,) b, in jnp (no LAPACK call): jaxlib's CPU
+    LAPACK deadlocks when several XLA CPU devices call it at once (DESIGN.md section 6)."""
+    n = a.shape[0]
+    idx = jnp.arange(n)
+
+    def column(j, a):  # right-looking: column j of L, then the trailing update
+        below = idx > j
+        d = jnp.sqrt(jnp.maximum(a[j, j], 1e-30))
+        col = jnp.where(below, a[:, j] / d, 0.0).at[j].set(d)
+        a = a - jnp.where(below[:, None] & below[None, :], col[:, None] * col[None, :], 0.0)
+        return a.at[:, j].set(col)
+
+    L = jnp.tril(jax.lax.fori_loop(0, n, column, a))
+
+    def fwd(i, y):
+        return y.at[i].set((b[i] - L[i] @ y) / L[i, i])  # y[i:] is still 0
+
+    y = jax.lax.fori_loop(0, n, fwd, jnp.zeros_like(b))
+
+    def bwd(k, x):
+        i = n - 1 - k
+        return x.at[i].set((y[i] - L[:, i] @ x) / L[i, i])
+
+    return jax.lax.fori_loop(0, n, bwd, jnp.zeros_like(b))
+
+
+def _newton_gradient(m, d, ctx, fast_hessian: bool, lapack: bool):
+    """MJX's ``solver._update_gradient`` for the Newton solver: H = M + J^T (diag(D active) + blockdiag(H_c)) J
+    (elliptic cones' blocks H_c summed per contact with ``fast_hessian``, instead of MJX's dense
+    (nefc x nefc) matrix with one scatter per contact), then Mgrad = H^-1 grad (through LAPACK, or
+    ``_cholesky_solve`` without ``lapack``).  Other cases: MJX's own."""
     from mujoco.mjx._src import support
     from mujoco.mjx._src.types import ConeType, SolverType
 
-    if not (m.opt.solver == SolverType.NEWTON and m.opt.cone == ConeType.ELLIPTIC):
+    elliptic = m.opt.cone == ConeType.ELLIPTIC
+    if m.opt.solver != SolverType.NEWTON or (elliptic and not fast_hessian and lapack):
         return _ORIG_UPDATE_GRADIENT(m, d, ctx)
+    if elliptic and not fast_hessian:
+        raise ValueError("lapack=False needs fast_elliptic_hessian=True with the elliptic cone")
     grad = ctx.Ma - d.qfrc_smooth - ctx.qfrc_constraint
     J = d._impl.efc_J
     h = (J.T * (d._impl.efc_D * ctx.active)) @ J
-    dim = np.asarray(d._impl.contact.dim)  # static: shapes are fixed at trace time
-    adr = np.asarray(d._impl.contact.efc_address)
-    cones = np.flatnonzero(dim > 1)  # ctx.h rows: the contacts with dim > 1, in contact order
-    for c in sorted(set(dim[cones].tolist())):
-        sel = np.flatnonzero(dim[cones] == c)  # cones of this condim: their c rows and H_c[:c, :c]
-        rows = adr[cones[sel]][:, None] + np.arange(c)
-        if np.array_equal(rows.ravel(), np.arange(rows[0, 0], rows[0, 0] + rows.size)):
-            Jc = J[rows[0, 0]:rows[0, 0] + rows.size].reshape(len(sel), c, -1)  # one block of rows: a slice
-        else:
-            Jc = J[rows]  # (n, c, nv)
-        # H_c J_c as a broadcast sum, not a dot: a batched dot of tiny blocks runs one GEMM per block on
-        # the CPU (10 ms per solver iteration at batch 256); then one (c n)-long contraction
-        hj = jnp.sum(ctx.h[sel, :c, :c, None] * Jc[:, None, :, :], axis=2)
-        h = h + Jc.reshape(-1, J.shape[1]).T @ hj.reshape(-1, J.shape[1])
+    if elliptic:
+        dim = np.asarray(d._impl.contact.dim)  # static: shapes are fixed at trace time
+        adr = np.asarray(d._impl.contact.efc_address)
+        cones = np.flatnonzero(dim > 1)  # ctx.h rows: the contacts with dim > 1, in contact order
+        for c in sorted(set(dim[cones].tolist())):
+            sel = np.flatnonzero(dim[cones] == c)  # cones of this condim: their c rows and H_c[:c, :c]
+            rows = adr[cones[sel]][:, None] + np.arange(c)
+            if np.array_equal(rows.ravel(), np.arange(rows[0, 0], rows[0, 0] + rows.size)):
+                Jc = J[rows[0, 0]:rows[0, 0] + rows.size].reshape(len(sel), c, -1)  # one block of rows: a slice
+            else:
+                Jc = J[rows]  # (n, c, nv)
+            # H_c J_c as a broadcast sum, not a dot: a batched dot of tiny blocks runs one GEMM per block on
+            # the CPU (10 ms per solver iteration at batch 256); then one (c n)-long contraction
+            hj = jnp.sum(ctx.h[sel, :c, :c, None] * Jc[:, None, :, :], axis=2)
+            h = h + Jc.reshape(-1, J.shape[1]).T @ hj.reshape(-1, J.shape[1])
     h = support.full_m(m, d) + h
     h = 0.5 * (h + h.T)  # as MJX: symmetric for the Cholesky
-    factor = jax.scipy.linalg.cho_factor(h)
-    return ctx.replace(grad=grad, Mgrad=jax.scipy.linalg.cho_solve(factor, grad))
+    if lapack:
+        mgrad = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(h), grad)
+    else:
+        mgrad = _cholesky_solve(h, grad)
+    return ctx.replace(grad=grad, Mgrad=mgrad)
 
 
 @contextlib.contextmanager
-def _solver_patch(enabled: bool):
-    """While tracing: MJX's solver uses ``_fast_update_gradient`` (a no-op when not ``enabled``)."""
+def _solver_patch(fast_hessian: bool, lapack: bool = True):
+    """While tracing: MJX's solver uses ``_newton_gradient`` (a no-op for MJX's own settings)."""
     global _ORIG_UPDATE_GRADIENT
-    if not enabled:
+    if not fast_hessian and lapack:
         yield
         return
     solver = _mjx_solver()
@@ -342,7 +386,7 @@ def _solver_patch(enabled: bool):
         if _ORIG_UPDATE_GRADIENT is None:
             _ORIG_UPDATE_GRADIENT = solver._update_gradient
         before = solver._update_gradient
-        solver._update_gradient = _fast_update_gradient
+        solver._update_gradient = functools.partial(_newton_gradient, fast_hessian=fast_hessian, lapack=lapack)
         try:
             yield
         finally:
