@@ -96,6 +96,24 @@ def machine_info() -> dict:
     return info
 
 
+def provenance() -> dict:
+    """What a record needs to be rerun: the command line, the commit of this tree and whether tracked files
+    differed from it (``dirty``), the load average at the time (the shared CPU's timings depend on it)."""
+    import subprocess
+
+    here = os.path.dirname(os.path.abspath(__file__))
+
+    def git(*a):
+        try:
+            return subprocess.run(["git", "-C", here, *a], capture_output=True, text=True, timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    return {"command": " ".join([os.path.basename(sys.executable), *sys.argv]), "cwd": os.getcwd(),
+            "commit": git("rev-parse", "HEAD") or "unknown", "dirty": bool(git("status", "--porcelain", "-uno")),
+            "load_avg": list(os.getloadavg())}
+
+
 def write_json_atomic(path: str, payload: Any) -> None:
     """Write JSON atomically (temp file + rename: never a half-written file)."""
     from obact_jax._io import atomic_write_bytes
@@ -113,6 +131,7 @@ class Bench:
         self.rows: list[dict] = []
         self.ratios: list[dict] = []
         self.skipped: list[dict] = []
+        self.provenance = provenance()  # at the start: the commit and command the rows were measured with
 
     def add(self, variant: str, timing: Timing, **params) -> dict:
         row = {"variant": variant, **params, **timing.as_dict()}
@@ -154,13 +173,19 @@ class Bench:
             lines.append(f"skipped {s['variant']}: {s['reason']}")
         return "\n".join(lines)
 
-    def finish(self, extra: dict | None = None) -> str:
+    def write(self, extra: dict | None = None) -> str:
+        """Write the JSON as it stands (a long benchmark calls this after each part, so a run cut short keeps
+        what it finished); returns its path."""
         path = os.path.join(self.out_dir, f"{self.name}.json")
         write_json_atomic(path, {
             "benchmark": self.name, "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "machine": machine_info(), "config": self.config, "rows": self.rows, "ratios": self.ratios,
-            "skipped": self.skipped, **(extra or {}),
+            "provenance": self.provenance, "machine": machine_info(), "config": self.config, "rows": self.rows,
+            "ratios": self.ratios, "skipped": self.skipped, **(extra or {}),
         })
+        return path
+
+    def finish(self, extra: dict | None = None) -> str:
+        path = self.write(extra)
         print(self.table())
         print(f"wrote {path}")
         return path
