@@ -165,6 +165,9 @@ class AlohaEnv:
             self._chunk = (128 if devs[0].platform == "cpu" else 0) if mjx_chunk is None else mjx_chunk
             if self._mesh is not None and devs[0].platform == "cpu":
                 # jaxlib's CPU LAPACK deadlocks when two devices call it at once (DESIGN.md section 6)
+                if not cfg.fast_elliptic_hessian:
+                    raise ValueError("mjx_config: fast_elliptic_hessian=False factors with LAPACK, which deadlocks "
+                                     f"on several CPU devices ({len(devs)} here); use one device")
                 cfg = dataclasses.replace(cfg, lapack=False)
             try:
                 self.mjx_model = build_mjx_model(scene, cfg)
@@ -309,16 +312,14 @@ class AlohaEnv:
         spec = jax.sharding.PartitionSpec("b")
         # shard_map, not a sharded jit: each device runs its own solver while-loops (a partitioned vmap would
         # join the devices at every loop test)
-        split = jax.shard_map(batch, mesh=self._mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)
-        whole = jax.jit(batch)
+        split = jax.jit(jax.shard_map(batch, mesh=self._mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False))
+        whole = jax.jit(batch)  # a batch the devices do not divide: on one
 
         def step(state: State, action: Array) -> State:
-            if state.batch_size % self._mesh.size:
-                return whole(state, jax.device_put(action, state.qpos.sharding))
-            return split_jit(state, jax.device_put(action, state.qpos.sharding))
+            fn = whole if state.batch_size % self._mesh.size else split
+            return fn(state, jax.device_put(action, state.qpos.sharding))
 
-        split_jit = jax.jit(split)
-        step._cache_size = lambda: split_jit._cache_size() + whole._cache_size()
+        step._cache_size = lambda: split._cache_size() + whole._cache_size()
         return step
 
     def close(self) -> None:
