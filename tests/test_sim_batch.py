@@ -194,6 +194,47 @@ def test_mjx_chunked_batch_matches_cpu():
     cpu.close()
 
 
+_TWO_DEVICES = """
+import jax, numpy as np
+from obact_jax.sim import aloha
+from obact_jax.sim.batch import AlohaEnv, ResetConfig
+from obact_jax.sim.mjx_model import MjxConfig
+assert len(jax.local_devices()) == 2
+scene = aloha.build_scene(aloha.SceneConfig(table=False, cone="pyramidal"))
+try:
+    AlohaEnv(scene, backend="mjx", mjx_config=MjxConfig(fast_elliptic_hessian=False))
+    raise SystemExit("a LAPACK config on two CPU devices was accepted")
+except ValueError as e:
+    assert "fast_elliptic_hessian" in str(e), e
+cpu, env = AlohaEnv(scene, backend="mujoco"), AlohaEnv(scene, backend="mjx")
+assert not env.mjx_model.config.lapack
+for b in (2, 3):  # split over the devices; a batch they do not divide runs whole on one
+    cfg = ResetConfig(batch_size=b, joint_noise=0.1)
+    sc, sm = cpu.reset(jax.random.key(3), cfg), env.reset(jax.random.key(3), cfg)
+    assert len(sm.qpos.sharding.device_set) == (2 if b == 2 else 1)
+    a = np.concatenate([aloha.HOME_JOINTS, [1.0]] * 2) + np.zeros((b, 1))
+    for _ in range(3):
+        sc, sm = cpu.step(sc, a), env.step(sm, a)
+    np.testing.assert_allclose(np.asarray(sm.qpos), sc.qpos, atol=1e-4)
+print("ok")
+"""
+
+
+def test_mjx_on_two_cpu_devices():
+    """Two XLA CPU devices (a fresh process: the flag must precede JAX): the batch is split over them, the
+    Newton step runs without LAPACK (jaxlib's CPU LAPACK deadlocked two devices), a LAPACK config is refused,
+    and the physics is the C backend's."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"))
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES], env=env, capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stdout[-2000:] + r.stderr[-4000:]
+
+
 @pytest.mark.slow
 def test_mjx_steps_a_standing_cylinder():
     """A can (cylinder: a convex prism in the MJX variant) stands on the table under MJX as under C MuJoCo."""
