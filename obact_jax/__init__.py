@@ -25,6 +25,7 @@ Subpackages:
     geometry   SO3/SE3/Sim3, pinhole cameras, Umeyama/Kabsch/RANSAC, ICP, host-side NumPy pose maths
     optim      pure-JAX optimisers (init/update pairs) and an SE(3) manifold step
     compilation  a persistent XLA compilation cache in the user's cache directory (``obact`` turns it on)
+    executor   where a long run's batches execute: this process or Ray workers (``--executor ray``)
     splat      3D Gaussian Splatting: tiled rasteriser, sparse-view RGB-D fit, .ply files
     vision     matchers, feature pyramids, masks, relative object pose from matches
     sim        MuJoCo ALOHA scene, tasks, kinematics, IK, motion planning, sensor and calibration noise
@@ -32,6 +33,7 @@ Subpackages:
     active     the active-vision method: exploration, roles, candidates, scoring, refinement, plan_view
     imitation  the actor: trajectory transfer and ACT behaviour cloning
     evaluate   Table I episodes, the evaluation grid, statistics, tables and charts
+    viewer     see a run: its on-disk viewer data (views.json, scene.ply) and ``obact view``, a viser browser viewer
     kernels    accelerator kernels behind the splat backend switch (installed as ``obact_jax.kernels``)
 """
 
@@ -39,8 +41,8 @@ import importlib
 
 __version__ = "0.1.0"
 
-_SUBPACKAGES = ("geometry", "optim", "compilation", "splat", "vision", "sim", "robot", "active", "imitation",
-                "evaluate", "kernels")
+_SUBPACKAGES = ("geometry", "optim", "compilation", "executor", "splat", "vision", "sim", "robot", "active",
+                "imitation", "evaluate", "viewer", "kernels")
 
 __all__ = ["__version__", *_SUBPACKAGES]
 

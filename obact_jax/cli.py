@@ -13,7 +13,10 @@ from typing import Sequence
 
 import obact_jax
 from obact_jax.evaluate import paper as _paper
-from obact_jax.evaluate.config import DISTRACTOR_MODES, OCCLUSION_NAMES, ROLE_METHODS, SENSOR_NOISE, EvalConfig
+from obact_jax.evaluate.config import (
+    BC_YAW_MODES, DISTRACTOR_MODES, OCCLUSION_NAMES, PHYSICS, ROLE_METHODS, SENSOR_NOISE, EvalConfig,
+)
+from obact_jax.executor import EXECUTORS
 
 EVAL_METHODS = ("tt", "bc")  # one per run: the two grids share the view cache, not a process
 
@@ -43,17 +46,64 @@ def _shard(text: str) -> tuple[int, int]:
     return i, n
 
 
+def add_executor_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``--executor serial|ray [--address ADDR] [--ray-workers N] [--ray-cpus-per-worker C]
+    [--ray-gpus-per-worker G]`` (``obact_jax.executor``), shared by ``obact eval`` and ``obact collect``."""
+    g = parser.add_argument_group("where the work runs")
+    g.add_argument("--executor", choices=EXECUTORS, default="serial",
+                   help="'serial' (default: this process) or 'ray': batches as tasks on Ray workers, this process "
+                        "writing the one resumable output (pip install 'obact_jax[ray]')")
+    g.add_argument("--address", default=None,
+                   help="ray: the cluster to join ('auto', HOST:6379, ray://HOST:10001); default: a local Ray on "
+                        "this machine for the run")
+    g.add_argument("--ray-workers", type=int, default=None, metavar="N",
+                   help="ray: worker processes (default: as many as the cluster's CPUs/GPUs hold)")
+    g.add_argument("--ray-cpus-per-worker", type=float, default=1.0, metavar="C", help="ray: CPUs a worker declares")
+    g.add_argument("--ray-gpus-per-worker", type=float, default=0.0, metavar="G", help="ray: GPUs a worker declares")
+    return parser
+
+
+def executor_of(args: argparse.Namespace):
+    """The executor of parsed ``add_executor_arguments`` options; ValueError naming the option on a bad
+    value, a Ray option without ``--executor ray``, or ``--executor ray`` without Ray installed."""
+    from obact_jax.executor import RAY_HINT, RayExecutor, SerialExecutor
+
+    if args.executor == "serial":
+        given = [f for f, v, d in (("--address", args.address, None), ("--ray-workers", args.ray_workers, None),
+                                   ("--ray-cpus-per-worker", args.ray_cpus_per_worker, 1.0),
+                                   ("--ray-gpus-per-worker", args.ray_gpus_per_worker, 0.0)) if v != d]
+        if given:
+            raise ValueError(f"{', '.join(given)}: only with --executor ray")
+        return SerialExecutor()
+    import importlib.util
+    if importlib.util.find_spec("ray") is None:
+        raise ValueError(RAY_HINT)
+    try:
+        return RayExecutor(address=args.address, workers=args.ray_workers, cpus_per_worker=args.ray_cpus_per_worker,
+                           gpus_per_worker=args.ray_gpus_per_worker)
+    except ValueError as e:  # the dataclass names its field: name the option instead
+        field = str(e).split(" ", 1)[0]
+        flag = {"workers": "--ray-workers", "cpus_per_worker": "--ray-cpus-per-worker",
+                "gpus_per_worker": "--ray-gpus-per-worker", "address": "--address"}.get(field, field)
+        raise ValueError(f"{flag}: {e}") from None
+
+
 def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``obact eval`` options to ``parser`` (e.g. a subparser) and return it:
     --method tt  --camera static,av  --occlusion off,on  --tasks all|pick_mug,...  --episodes 100
     --seed 0  --out DIR  --batch-size 8  --unpaired  --no-progress  --no-paper  --perfect-calibration
     --reassign-actor  --roles location|match|reach  --sensor-noise d405|off  --robots 5  --distractors half|off|all
-    --first-episode F  --shard I/N  --view-cache DIR|none  --physics mujoco|mjx  --report.
+    --first-episode F  --shard I/N  --view-cache DIR|none  --physics mujoco|mjx  --report  --policy ROOT
+    --bc-yaw paper|static  --video  --save-views, and those of ``add_executor_arguments``.
     ``eval_config`` turns the parsed options into an ``EvalConfig``."""
     parser.add_argument("--method", type=_csv(EVAL_METHODS), default=["tt"],
                         help="tt (trajectory transfer) or bc (behaviour cloning: needs --policy); one per run")
     parser.add_argument("--policy", default=None, metavar="ROOT",
                         help="bc: the folder of trained policies, ROOT/<task>_<camera>/ each an obact train --out")
+    parser.add_argument("--bc-yaw", choices=BC_YAW_MODES, default="paper",
+                        help="bc: object yaw of the scenes: 'paper' (default; static cells within 45 deg of the demo, "
+                             "AV cells the full range) or 'static' (AV cells too within 45 deg: the static cells' "
+                             "scenes, a paired comparison beside the paper's)")
     parser.add_argument("--camera", type=_csv(_paper.CAMERAS), default=list(_paper.CAMERAS),
                         help="comma list of static, av")
     parser.add_argument("--occlusion", type=_csv(tuple(OCCLUSION_NAMES)), default=list(OCCLUSION_NAMES),
@@ -94,16 +144,25 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
                         help="folder of the view cache: each scene's exploration, roles and test view, stored once "
                              "and reused by every grid over the same scenes (TT, BC, the ablations); 'none': compute every view; default 'auto': views/ beside --out, so grids written side by side "
                              "share it")
-    parser.add_argument("--physics", choices=("mujoco", "mjx"), default="mujoco",
+    parser.add_argument("--physics", choices=PHYSICS, default="mujoco",
                         help="TT's open-loop execution: 'mujoco' (default; C MuJoCo, faster on a CPU) or 'mjx' (the "
                              "scene's MJX variant, for large batches on a GPU; sim.tasks.rollout_mjx)")
     parser.add_argument("--report", action="store_true",
                         help="run nothing: write the table, chart and summary from the episodes already in --out")
+    parser.add_argument("--video", action="store_true",
+                        help="write an MP4 of each episode's execution from the observer's wrist camera into "
+                             "OUT/videos/<cell>/<episode>.mp4 (linked from table.md; about 2 s an episode; needs "
+                             "pip install -e '.[video]')")
+    parser.add_argument("--save-views", action="store_true",
+                        help="write the viewer data of every AV plan computed in this run into "
+                             "OUT/viewer/<cell>/<episode>/ (obact view OUT serves it; about 1.5 MB an episode; a view "
+                             "cache hit has no plan: use --view-cache none to recompute)")
     parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
                         help="run only episodes I, I+N, ... of the grid (parallel processes, one --out each; "
                              "concatenate their episodes.jsonl into one folder and write the merged table "
-                             "with --report)")
-    return parser
+                             "with --report; for schedulers such as Slurm arrays; one machine or a Ray cluster: "
+                             "--executor ray)")
+    return add_executor_arguments(parser)
 
 
 def eval_config(args: argparse.Namespace) -> EvalConfig:
@@ -117,13 +176,15 @@ def eval_config(args: argparse.Namespace) -> EvalConfig:
         paper=not args.no_paper, report=args.report, perfect_calibration=args.perfect_calibration,
         reassign_actor=args.reassign_actor, roles=args.roles, sensor_noise=args.sensor_noise, robots=args.robots,
         distractors=args.distractors, view_cache=None if args.view_cache.lower() == "none" else args.view_cache,
-        policy=args.policy, physics=args.physics)
+        policy=args.policy, bc_yaw=args.bc_yaw, executor=executor_of(args), video=args.video,
+        save_views=args.save_views, physics=args.physics)
 
 
 def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``obact collect`` options to ``parser`` and return it: --task --camera av|static --demos N
     --out DIR  --seed 0  --robots 5  --sensor-noise d405|off  --width 128 --height 96 --stride 5
-    --perfect-calibration  --no-progress (``imitation.collect.CollectConfig``)."""
+    --perfect-calibration  --no-progress  --video, and those of ``add_executor_arguments``
+    (``imitation.collect.CollectConfig``)."""
     parser.add_argument("--task", required=True, choices=_paper.TASKS, help="task name")
     parser.add_argument("--camera", required=True, choices=("av", "static"),
                         help="'av': the observer at a demonstration view around v*_demo per demo; 'static': one "
@@ -138,7 +199,10 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     parser.add_argument("--stride", type=int, default=5, help="control steps per policy step (default 5: 10 Hz)")
     parser.add_argument("--perfect-calibration", action="store_true", help="no calibration error on any robot")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    return parser
+    parser.add_argument("--video", action="store_true",
+                        help="also write DIR/videos/episode_XXXX.mp4 per demo: the observer's wrist camera at 320 x "
+                             "240 (needs pip install -e '.[video]')")
+    return add_executor_arguments(parser)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -156,10 +220,21 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--fast", action="store_true", help="a cheaper pipeline preset (fewer Gaussians and steps)")
     d.add_argument("--sensor-noise", choices=SENSOR_NOISE, default="d405",
                    help="wrist-camera noise: 'd405' (default; sim.sensor) or 'off' (exact renders)")
+    d.add_argument("--video", action="store_true",
+                   help="also write OUT/videos/demo.mp4: the observer's wrist camera through the robot's moves "
+                        "(needs pip install -e '.[video]')")
     add_eval_arguments(sub.add_parser("eval", help="run the Table I evaluation grid (trajectory transfer or behaviour "
                                                    "cloning)"))
     add_collect_arguments(sub.add_parser("collect", help="record oracle demonstrations for behaviour cloning"))
     add_train_arguments(sub.add_parser("train", help="train an ACT policy on an obact collect dataset"))
+    v = sub.add_parser("view", help="serve a browser viewer (viser) of a stored run: the Gaussians, the cameras, "
+                                    "the robot")
+    v.add_argument("run_dir", metavar="RUN_DIR",
+                   help="a folder holding viewer data (views.json) at or below it: an obact demo --out, or an "
+                        "obact eval --out run with --save-views")
+    v.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080)")
+    v.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 for every interface)")
     return p
 
 
@@ -204,7 +279,7 @@ def run_train(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     except TrainInputError as e:
         parser.error(f"{TRAIN_FLAGS.get(e.argument, e.argument)}: {e}")
     last = rec.history[-1]
-    val = f", val L1 {last['val_l1']:.4f}" if "val_l1" in last else ""
+    val = f", val L1 {last['val_l1_z0']:.4f} acting (z = 0)" if "val_l1_z0" in last else ""
     print(f"trained {rec.config_name} ({rec.frame} frame) for {rec.train_config['num_steps']} steps on "
           f"{len(rec.train_episodes)} episodes: train L1 {last['train_l1']:.4f}{val}; best step {rec.best_step}; "
           f"{rec.steps_per_s:.2f} steps/s on {len(rec.devices)} device(s); wrote {args.out}")
@@ -229,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--task must be one of {sorted(TASKS)}, got {args.task!r}")
         run_demo(args.out, task_name=args.task, seed=args.seed, occluders=not args.no_occluder,
                  config=PipelineConfig.fast() if args.fast else PipelineConfig(),
-                 sensor=sensor_preset(args.sensor_noise, seed=args.seed))
+                 sensor=sensor_preset(args.sensor_noise, seed=args.seed), video=args.video)
         return 0
     if args.command == "eval":
         try:
@@ -256,7 +331,8 @@ def main(argv: list[str] | None = None) -> int:
             config = _collect.CollectConfig(
                 out=args.out, task=args.task, camera=args.camera, demos=args.demos, seed=args.seed,
                 robots=args.robots, sensor_noise=args.sensor_noise, width=args.width, height=args.height,
-                stride=args.stride, perfect_calibration=args.perfect_calibration, progress=not args.no_progress)
+                stride=args.stride, perfect_calibration=args.perfect_calibration, progress=not args.no_progress,
+                executor=executor_of(args), video=args.video)
         except ValueError as e:
             parser.error(str(e))
         try:
@@ -267,6 +343,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "train":
         return run_train(parser, args)
+    if args.command == "view":
+        from obact_jax.viewer.server import serve
+        if not 0 < args.port < 65536:
+            parser.error(f"--port must be in 1..65535, got {args.port}")
+        try:
+            serve(args.run_dir, host=args.host, port=args.port, stream=sys.stderr)
+        except FileNotFoundError as e:
+            parser.error(str(e))
+        return 0
     parser.error(f"unknown command {args.command!r}")
     return 2
 

@@ -69,6 +69,31 @@ def test_static_episode_through_the_cli_records_and_resumes(trained, capsys):
         main(argv[:4] + [str(root / "policies2")] + argv[5:])
 
 
+def test_video_of_a_bc_episode(trained, tmp_path):
+    """``--video`` on a BC episode (``bc_episodes`` with ``media``, four policy steps): the closed loop filmed
+    from the observer's camera, one frame before the loop and one a policy step; the record names it."""
+    from obact_jax.evaluate.config import EvalConfig
+    from obact_jax.evaluate.grid import Cell, EpisodeSpec, episode_seed
+    from obact_jax.evaluate.media import Media
+    from obact_jax.evaluate.tt import robot_context
+    from obact_jax.sim.video import read_mp4
+
+    _, policies, _ = trained
+    ctx = robot_context(EvalConfig(robots=1), 0)
+    try:
+        cell = Cell("bc", "static", False, TASK)
+        spec = EpisodeSpec(cell, 3, episode_seed(0, cell, 3))
+        p = bc.load_policy(bc.policy_dir(policies, TASK, "static"))
+        rec, = bc.bc_episodes([spec], ctx, p, max_steps=4, media=Media(str(tmp_path), video=True))
+    finally:
+        ctx.close()
+    r = rec.to_json()
+    assert r["video"] == "videos/bc_static_pick_mug_noocc/0003.mp4" and r["times"]["video"] > 0
+    frames, fps = read_mp4(tmp_path / r["video"])
+    assert frames.shape == (r["policy_steps"] + 1, 240, 320, 3) and fps == pytest.approx(50 / 10)
+    assert 1 <= r["policy_steps"] <= 4
+
+
 def test_static_camera_is_where_the_recordings_put_it(trained):
     """The static BC episode's camera pose (truth, from the physics) is the recordings' (their sidecars'
     truth_T_world_cam at the first frame), to the IK's tolerance."""
@@ -91,6 +116,32 @@ def test_static_camera_is_where_the_recordings_put_it(trained):
         assert np.linalg.norm(T[:3, 3] - T_want[:3, 3]) < 0.02  # believed IK with the robot's calibration error
     finally:
         ctx.close()
+
+
+def test_bc_yaw_static_gives_av_the_static_cells_scenes():
+    """--bc-yaw static: an AV cell's object pose is the static cell's (from the same seed);
+    the paper's protocol keeps the position but draws the AV yaw from the full range."""
+    from obact_jax.evaluate.config import EvalConfig
+    from obact_jax.sim.tasks import get_task
+
+    task = get_task(TASK)
+    pose = lambda cfg, seed: task.placement(seed, cfg)[0]  # noqa: E731
+    yaw = lambda T: np.degrees(np.arctan2(T[1, 0], T[0, 0]))  # noqa: E731
+    static, paper_av, paired_av = (bc.scene_config("static"), bc.scene_config("av"),
+                                   bc.scene_config("av", "static"))
+    assert paired_av.max_yaw_deg == static.max_yaw_deg == collect.STATIC_MAX_YAW_DEG
+    assert paper_av.max_yaw_deg > static.max_yaw_deg
+    differ = 0
+    for seed in range(6):
+        s, a, p = pose(static, seed), pose(paired_av, seed), pose(paper_av, seed)
+        np.testing.assert_allclose(a, s, atol=1e-12)
+        np.testing.assert_allclose(p[:3, 3], s[:3, 3], atol=1e-12)
+        differ += abs(yaw(p) - yaw(s)) > 1.0
+    assert differ >= 3
+    with pytest.raises(ValueError, match="bc_yaw"):
+        bc.scene_config("av", "full")
+    with pytest.raises(ValueError, match="bc_yaw"):
+        EvalConfig(bc_yaw="full")
 
 
 class _Replay:

@@ -14,13 +14,16 @@ says, then the actor runs the policy closed-loop (``bc_loop.run_policy``):
 
 Scenes come from the episode seed as for TT (paired cells share them); the static cells draw their yaw from
 the restricted range, so static and AV BC share the object position and the occluders but not the yaw
-(the paper's protocol).  The task's predicate (truth) scores the physics; nothing the robot decides reads
+(the paper's protocol, ``bc_yaw="paper"``).  ``bc_yaw="static"`` draws the AV cells' yaw from the static
+range too: then both cells of an episode see the same object pose, the paired comparison a reviewer asks
+for beside the paper's (the AV policy still trained on the full range).  The task's predicate (truth) scores the physics; nothing the robot decides reads
 the simulator's poses.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
 
@@ -29,8 +32,9 @@ import numpy as np
 from obact_jax import robot
 from obact_jax.evaluate.bc_loop import BCPolicy, PolicyJob, PolicyStage, run_policy
 from obact_jax.evaluate.config import PROTOCOL, EvalConfig
+from obact_jax.evaluate.media import Media, video_path, viewer_path, write_video
 from obact_jax.evaluate.plan_cache import ViewCache
-from obact_jax.evaluate.tt import EpisodeScene, scene_view
+from obact_jax.evaluate.tt import EpisodeScene, robot_context, scene_view
 from obact_jax.evaluate.tt_context import TTContext
 from obact_jax.evaluate.tt_record import RolesStage, ViewStage
 from obact_jax.sim import aloha
@@ -77,7 +81,8 @@ def policy_dir(root: str | os.PathLike, task: str, camera: str) -> str:
 class BCRecord:
     """One behaviour-cloning episode.  roles / view: stages 1-3 (AV only; None for the static camera);
     policy: the closed loop (None when no view was reached); actor / observer: the arms (method);
-    static_ik_ok: the static camera's believed IK reached its pose (static only)."""
+    static_ik_ok: the static camera's believed IK reached its pose (static only); bc_yaw: the scenes'
+    yaw range (``scene_config``)."""
 
     camera_mode: str
     protocol: str
@@ -93,8 +98,11 @@ class BCRecord:
     policy: PolicyStage | None = None
     static_ik_ok: bool | None = None
     view_cached: bool = False
+    bc_yaw: str = "paper"
     times: dict = dataclasses.field(default_factory=dict)
     total_s: float = 0.0
+    video: str = ""  # the episode's video relative to the evaluation's folder ('' if none; ``evaluate.media``)
+    viewer: str = ""  # its viewer folder, likewise
 
     @property
     def success(self) -> bool:
@@ -118,7 +126,7 @@ class BCRecord:
         out = {"success": self.success, "camera_mode": self.camera_mode, "protocol": self.protocol,
                "robot_seed": self.robot_seed, "distractors": self.distractors, "planner_world": self.planner_world,
                "policy_task": self.policy_task, "policy_camera": self.policy_camera, "actor": self.actor,
-               "observer": self.observer}
+               "observer": self.observer, "bc_yaw": self.bc_yaw}
         for stage in (self.roles, self.view, self.policy):
             if stage is not None:
                 out.update(stage.to_json())
@@ -126,6 +134,9 @@ class BCRecord:
             out["static_ik_ok"] = self.static_ik_ok
         if self.view_cached:
             out["view_cached"] = True
+        for k in ("video", "viewer"):
+            if getattr(self, k):
+                out[k] = getattr(self, k)
         out.update(times=dict(self.times), total_s=self.total_s, failure=self.failure)
         return out
 
@@ -135,8 +146,26 @@ def _other(arm: str) -> str:
     return "left" if arm == "right" else "right"
 
 
+def scene_config(camera: str, bc_yaw: str = "paper"):
+    """The ``TaskConfig`` (before occluders and distractors) of a BC test scene for camera mode ``camera``:
+    the dataset's (``collect.task_config``), with the static cells' yaw range for AV when ``bc_yaw`` is
+    "static" (see the module docstring)."""
+    from obact_jax.evaluate.config import BC_YAW_MODES
+    from obact_jax.imitation import collect
+
+    if camera not in CAMERA_MODES:
+        raise ValueError(f"camera must be 'static' or 'av', got {camera!r}")
+    if bc_yaw not in BC_YAW_MODES:
+        raise ValueError(f"bc_yaw must be one of {BC_YAW_MODES}, got {bc_yaw!r}")
+    base = collect.task_config(camera)
+    if camera == "av" and bc_yaw == "static":
+        base = dataclasses.replace(base, max_yaw_deg=collect.task_config("static").max_yaw_deg)
+    return base
+
+
 def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipeline_config, roles_method: str,
-             view_cache: ViewCache | None, matcher=None) -> tuple[dict, PolicyJob | None]:
+             view_cache: ViewCache | None, matcher=None, bc_yaw: str = "paper",
+             media: Media | None = None) -> tuple[dict, PolicyJob | None]:
     """The episode up to the closed loop: (the record's fields so far, the job or None when no view was
     reached)."""
     from obact_jax.active.pipeline import PipelineConfig
@@ -150,7 +179,7 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
         raise ValueError(f"the policy was trained for {policy.task}/{policy.camera_mode}, the cell is {cell.task}/{mode}")
     pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
     task = get_task(cell.task)
-    base = collect.task_config(mode)
+    base = scene_config(mode, bc_yaw)
     ts = task.build(dataclasses.replace(base, occluders=bool(cell.occlusion), distractors=bool(distractors)))
     times: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -158,7 +187,7 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
     data = task.reset(ts, state)
     tools = ctx.tools(ts)
     times["reset"] = time.perf_counter() - t0
-    head = dict(camera_mode=mode, protocol=PROTOCOL, robot_seed=ctx.robot, distractors=bool(distractors),
+    head = dict(camera_mode=mode, protocol=PROTOCOL, robot_seed=ctx.robot, distractors=bool(distractors), bc_yaw=bc_yaw,
                 planner_world=pipeline_config.planner_world, policy_task=policy.task, policy_camera=policy.camera_mode)
     if mode == "static":
         T_cam, observer = collect.static_camera()
@@ -169,13 +198,22 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
         return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, _other(observer), observer)
     demo = ctx.demo(task)
     scene = EpisodeScene(task, ts, tools, state, data, int(spec.seed))
+    saved = {}
+
+    def keep_views(plan):
+        from obact_jax.evaluate.tt import save_views
+        t0 = time.perf_counter()
+        saved["viewer"] = viewer_path(spec)
+        save_views(os.path.join(media.out, saved["viewer"]), plan, scene, demo, spec)
+        times["viewer"] = time.perf_counter() - t0
     view = scene_view(ctx, scene, demo, "av", roles_method=roles_method, matcher=matcher,
-                      pipeline_config=pipeline_config, cache=view_cache)
+                      pipeline_config=pipeline_config, cache=view_cache,
+                      on_plan=keep_views if media is not None and media.views else None)
     times.update(view.times)
     roles = view.roles
     actor, observer = roles.actor, roles.observer
     fields = dict(head, actor=actor, observer=observer, roles=roles, view=view.view, view_cached=view.cached,
-                  times=times)
+                  times=times, **saved)
     if view.view is None or not view.view.test_view_ok:
         return fields, None
     return fields, PolicyJob(task, ts, data, tools.renderer, ctx.calib, actor, observer)
@@ -183,11 +221,13 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
 
 def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipeline_config=None,
                 roles_method: str = "location", view_cache: ViewCache | None = None, matcher=None,
-                max_steps: int | None = None) -> list[BCRecord]:
+                max_steps: int | None = None, bc_yaw: str = "paper", media: Media | None = None) -> list[BCRecord]:
     """Behaviour-cloning episodes of one cell (``specs``: ``grid.EpisodeSpec``s), their closed loops run as one
     batch (``run_policy``).  contexts: one ``TTContext`` for all or one per spec (the robots of a
     population); distractors: a bool or one per spec; view_cache: shared with trajectory transfer's AV cells;
-    max_steps: the policy steps of the loop (default the policy's time limit)."""
+    max_steps: the policy steps of the loop (default the policy's time limit); bc_yaw: the scenes' yaw range
+    (``scene_config``); media: what to write beside the records (``evaluate.media``: a video of each closed
+    loop from the observer's camera at the policy rate, the AV plans' viewer data)."""
     specs = list(specs)
     ctxs = [contexts] * len(specs) if isinstance(contexts, TTContext) else list(contexts)
     dis = [bool(distractors)] * len(specs) if isinstance(distractors, (bool, np.bool_)) else [bool(d) for d in distractors]
@@ -197,11 +237,15 @@ def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipelin
     for s, c, d in zip(specs, ctxs, dis):
         t0 = time.perf_counter()
         prepared.append(_prepare(s, c, policy, distractors=d, pipeline_config=pipeline_config,
-                                 roles_method=roles_method, view_cache=view_cache, matcher=matcher))
+                                 roles_method=roles_method, view_cache=view_cache, matcher=matcher, bc_yaw=bc_yaw,
+                                 media=media))
         prep_s.append(time.perf_counter() - t0)
     todo = [i for i, (_, job) in enumerate(prepared) if job is not None]
+    filming = media is not None and media.video
+    traces: list[list] = [[] for _ in todo]
     t0 = time.perf_counter()
-    stages = run_policy([prepared[i][1] for i in todo], policy, max_steps=max_steps)
+    stages = run_policy([prepared[i][1] for i in todo], policy, max_steps=max_steps,
+                        on_step=(lambda k, d: traces[k].append(np.array(d.qpos, np.float64))) if filming else None)
     share = (time.perf_counter() - t0) / max(len(todo), 1)
     out = []
     for i, (fields, job) in enumerate(prepared):
@@ -209,6 +253,11 @@ def bc_episodes(specs, contexts, policy: BCPolicy, *, distractors=False, pipelin
         if job is not None:
             fields["policy"] = stages[todo.index(i)]
             fields["times"] = {**fields["times"], "policy": share}
+            if filming:
+                fields["video"] = video_path(specs[i])
+                fields["times"]["video"] = write_video(media.out, fields["video"], job.ts.renderer,
+                                                       traces[todo.index(i)], job.observer,
+                                                       fps=aloha.CONTROL_HZ / policy.stride)
         out.append(BCRecord(**fields, total_s=prep_s[i] + (share if job is not None else 0.0)))
     return out
 
@@ -224,7 +273,7 @@ def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTCont
     policy from ``policy_dir(ROOT, task, camera)``; the robots, sensor noise, distractors and view cache as
     ``tt.run_eval``.  Returns the exit status."""
     from obact_jax.evaluate.grid import eval_main
-    from obact_jax.evaluate.tt import robot_context
+    from obact_jax.executor import SerialExecutor
 
     if not isinstance(config, EvalConfig):
         raise ValueError(f"config must be an EvalConfig, got {type(config).__name__}")
@@ -236,34 +285,49 @@ def run_eval(config: EvalConfig, policy_root: str | os.PathLike, context: TTCont
                if not os.path.exists(os.path.join(policy_dir(policy_root, t, c), POLICY_FILE))]
     if missing and not config.report:
         raise ValueError(f"policy: no trained policy at {missing} (train each with obact train --out there)")
-    policies: dict = {}
-    robots: dict[int, TTContext] = {} if context is None else {0: context}
-    cache = None if config.view_cache_dir is None else ViewCache(config.view_cache_dir)
+    if context is not None and not isinstance(config.executor, SerialExecutor):
+        raise ValueError("context: only with the serial executor (each worker process builds its own)")
+    worker = functools.partial(BCWorker, config.absolute(), os.path.abspath(policy_root), context)
+    return eval_main(config, worker=worker)
 
-    def robot_of(spec) -> TTContext:
-        r = config.robot_of(spec.episode)
-        if r not in robots:
-            robots[r] = robot_context(config, r)
-        return robots[r]
 
-    def policy_of(cell) -> BCPolicy:
+class BCWorker:
+    """The batch episode function of ``run_eval`` (``bc_episodes`` of one cell, ``BCRecord.to_json()`` each),
+    built once in each process that runs episodes: the robots' contexts (``tt.robot_context``) and the
+    cells' policies are made on first use and kept; ``close()`` releases the contexts made here."""
+
+    def __init__(self, config: EvalConfig, policy_root: str | os.PathLike, context: TTContext | None = None):
+        self.config, self.policy_root, self.given = config, policy_root, context
+        self.policies: dict = {}
+        self.robots: dict[int, TTContext] = {} if context is None else {0: context}
+        self.cache = None if config.view_cache_dir is None else ViewCache(config.view_cache_dir)
+
+    def robot_of(self, spec) -> TTContext:
+        r = self.config.robot_of(spec.episode)
+        if r not in self.robots:
+            self.robots[r] = robot_context(self.config, r)
+        return self.robots[r]
+
+    def policy_of(self, cell) -> BCPolicy:
         k = (cell.task, cell.camera)
-        if k not in policies:
-            policies[k] = load_policy(policy_dir(policy_root, *k))
-        return policies[k]
+        if k not in self.policies:
+            self.policies[k] = load_policy(policy_dir(self.policy_root, *k))
+        return self.policies[k]
 
-    def batch_fn(specs):
-        recs = bc_episodes(specs, [robot_of(s) for s in specs], policy_of(specs[0].cell),
+    def __call__(self, specs) -> list[dict]:
+        config = self.config
+        recs = bc_episodes(specs, [self.robot_of(s) for s in specs], self.policy_of(specs[0].cell),
                            distractors=[config.distractors_in(s.episode) for s in specs],
-                           pipeline_config=config.pipeline_config, roles_method=config.roles, view_cache=cache)
+                           pipeline_config=config.pipeline_config, roles_method=config.roles, view_cache=self.cache,
+                           bc_yaw=config.bc_yaw, media=config.media)
         return [r.to_json() for r in recs]
 
-    try:
-        return eval_main(config, batch_episode_fn=batch_fn)
-    finally:
-        for c in robots.values():
-            if c is not context:
+    def close(self) -> None:
+        for c in self.robots.values():
+            if c is not self.given:
                 c.close()
+        self.robots = {} if self.given is None else {0: self.given}
 
 
-__all__ = ["BCRecord", "CAMERA_MODES", "bc_episode", "bc_episodes", "load_policy", "policy_dir", "run_eval"]
+__all__ = ["BCRecord", "BCWorker", "CAMERA_MODES", "bc_episode", "bc_episodes", "load_policy", "policy_dir", "run_eval",
+           "scene_config"]

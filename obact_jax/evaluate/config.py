@@ -8,11 +8,16 @@ import os
 from typing import Any
 
 from obact_jax.evaluate import paper as _paper
+from obact_jax.executor import SerialExecutor
 
 OCCLUSION_NAMES: dict[str, bool] = {"off": False, "on": True}
 ROLE_METHODS = ("location", "match", "reach")  # as active.roles.TRAJECTORY_ROLE_METHODS (not imported: JAX)
+PHYSICS = ("mujoco", "mjx")  # TT's open-loop execution, as sim.tasks.rollout.PHYSICS (not imported: MuJoCo)
 SENSOR_NOISE = ("off", "d405")  # sim.sensor.sensor_preset names
 DISTRACTOR_MODES = ("off", "half", "all")  # which episodes' scenes get the two distractors
+# BC scenes' object yaw: "paper" (static cells within 45 deg of the demo, AV cells the full range, as the paper
+# evaluates) or "static" (every cell within the static cells' range: AV and static BC on the same scenes)
+BC_YAW_MODES = ("paper", "static")
 # The evaluation protocol the episodes run under, named on every record and in run.json.  "fair-v1" (issue 21):
 # occluders placed without the demonstration, the tool arm drawn at random among the feasible ones, a
 # population of robots (calibration per episode), d405 sensor noise and distractors in half of the scenes.
@@ -47,7 +52,11 @@ class EvalConfig:
     keyframes), sensor_noise ("d405", the default, or "off"), robots (K: the
     population; episode i is robot i mod K, each with its own calibration error and demo; 1: one robot),
     distractors ("half", the default: the odd episodes of every cell; "off"; "all"), pipeline_config (an
-    ``active.pipeline.PipelineConfig`` for the AV cells; None: its defaults).
+    ``active.pipeline.PipelineConfig`` for the AV cells; None: its defaults), bc_yaw (BC scenes' object yaw:
+    "paper", the default, static cells within 45 deg of the demonstration and AV cells over the full range as
+    the paper evaluates, so the two share position and occluders but not the yaw; "static": AV cells too
+    within the static range, so both cells of an episode place the object alike: a paired comparison beside
+    the paper's).
     Where: out (folder of episodes.jsonl, table.md, success.png, summary.json, run.json); batch_size
     (episodes of one cell whose physics runs as one rollout; 1: one at a time); progress (a tqdm bar);
     paper (the paper's numbers in the table); report (run nothing: write the outputs from ``out``'s store);
@@ -56,7 +65,13 @@ class EvalConfig:
     share it; None: none; not a run setting, since a hit continues exactly as a miss would); policy (BC:
     the folder holding one ``obact train`` output per cell, ``<task>_<camera>/``; a run setting); physics
     (TT's open-loop execution: "mujoco", the default and faster on a CPU, or "mjx", the scene's MJX variant,
-    ``sim.tasks.rollout_mjx``; a run setting).
+    ``sim.tasks.rollout_mjx``; a run setting); executor (where the batches run:
+    ``obact_jax.executor.SerialExecutor()``, the default, this process, or a ``RayExecutor``; not a run
+    setting: the records are the same).
+    Media (``evaluate.media``, not run settings): video (an MP4 of each episode's execution from the
+    observer's wrist camera, OUT/videos/<cell>/<episode>.mp4, linked from table.md), save_views (the viewer
+    data of each AV plan this run computes, OUT/viewer/<cell>/<episode>/, for ``obact view OUT``; a view
+    cache hit has no plan to save).
     """
 
     out: str = "results/eval"
@@ -82,7 +97,13 @@ class EvalConfig:
     pipeline_config: Any = None  # active.pipeline.PipelineConfig | None
     view_cache: str | None = "auto"  # the view cache's folder (evaluate.plan_cache); "auto": views/ beside out
     policy: str | None = None  # BC: the folder of trained policies, <task>_<camera>/ each (evaluate.bc)
+    bc_yaw: str = "paper"  # BC scenes' yaw range (BC_YAW_MODES)
     physics: str = "mujoco"  # TT's open-loop execution: "mujoco" (C, mujoco.rollout) or "mjx" (sim.tasks.rollout_mjx)
+    executor: Any = SerialExecutor()  # obact_jax.executor: SerialExecutor | RayExecutor
+    # media beside the records (``evaluate.media``; not run settings: they change nothing an episode does):
+    # an MP4 per episode of the execution from the observer's camera; the AV plans' viewer data
+    video: bool = False
+    save_views: bool = False
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen: normalise once here)
@@ -106,7 +127,8 @@ class EvalConfig:
                 or not 0 <= shard[0] < shard[1]):
             raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {self.shard!r}")
         set_("shard", shard)
-        for k in ("paired", "progress", "paper", "report", "perfect_calibration", "reassign_actor"):
+        for k in ("paired", "progress", "paper", "report", "perfect_calibration", "reassign_actor", "video",
+                  "save_views"):
             if not isinstance(getattr(self, k), bool):
                 raise ValueError(f"{k} must be a bool, got {getattr(self, k)!r}")
         if self.roles not in ROLE_METHODS:
@@ -120,10 +142,23 @@ class EvalConfig:
             raise ValueError(f"policy must be None or a non-empty path string, got {self.policy!r}")
         if self.distractors not in DISTRACTOR_MODES:
             raise ValueError(f"distractors must be one of {DISTRACTOR_MODES}, got {self.distractors!r}")
-        if self.physics not in ("mujoco", "mjx"):
-            raise ValueError(f"physics must be 'mujoco' or 'mjx', got {self.physics!r}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"physics must be one of {PHYSICS}, got {self.physics!r}")
         if self.physics != "mujoco" and "bc" in self.methods:
             raise ValueError("physics: BC's closed loop runs on C MuJoCo only; 'mjx' is for TT's open-loop execution")
+        if self.bc_yaw not in BC_YAW_MODES:
+            raise ValueError(f"bc_yaw must be one of {BC_YAW_MODES}, got {self.bc_yaw!r}")
+        if not callable(getattr(self.executor, "run", None)):
+            raise ValueError(f"executor must be an obact_jax.executor executor (SerialExecutor, RayExecutor), "
+                             f"got {self.executor!r}")
+
+    @property
+    def media(self):
+        """The ``evaluate.media.Media`` of ``video`` and ``save_views`` (None when both are off)."""
+        if not (self.video or self.save_views):
+            return None
+        from obact_jax.evaluate.media import Media
+        return Media(self.out, video=self.video, views=self.save_views)
 
     @property
     def view_cache_dir(self) -> str | None:
@@ -131,6 +166,12 @@ class EvalConfig:
         if self.view_cache == "auto":
             return os.path.join(os.path.dirname(os.path.normpath(self.out)), "views")
         return self.view_cache
+
+    def absolute(self) -> "EvalConfig":
+        """This config with its paths (out, the view cache, policy) absolute, for a worker process that may
+        start in another directory (the same run settings)."""
+        ab = lambda p: None if p is None else os.path.abspath(p)  # noqa: E731
+        return dataclasses.replace(self, out=ab(self.out), view_cache=ab(self.view_cache_dir), policy=ab(self.policy))
 
     def robot_of(self, episode: int) -> int:
         """The robot (0..robots-1) of episode ``episode`` of every cell: episode mod robots (paired cells
@@ -149,7 +190,8 @@ class EvalConfig:
                 "perfect_calibration": self.perfect_calibration, "reassign_actor": self.reassign_actor,
                 "roles": self.roles, "sensor_noise": self.sensor_noise, "robots": self.robots,
                 "distractors": self.distractors, "pipeline_config": repr(self.pipeline_config),
-                "policy": None if self.policy is None else os.path.abspath(self.policy), "physics": self.physics}
+                "policy": None if self.policy is None else os.path.abspath(self.policy), "bc_yaw": self.bc_yaw,
+                "physics": self.physics}
 
 
 # run.json's keys with the value a run.json from before the key existed ran with: the keys the fair protocol
@@ -158,4 +200,4 @@ class EvalConfig:
 RUN_SETTINGS: dict = {**EvalConfig().run_settings(), "protocol": "pre-fair", "robots": 1, "distractors": "off",
                       "sensor_noise": "off", "policy": None}
 
-__all__ = ["DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PROTOCOL", "RUN_SETTINGS"]
+__all__ = ["BC_YAW_MODES", "DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PHYSICS", "PROTOCOL", "RUN_SETTINGS"]

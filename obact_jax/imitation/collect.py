@@ -11,6 +11,8 @@ dataset directory (the format of ``/work/bc_contract/CONTRACT.md``, read back by
                            (T, 10), action (T, 10), camera_pose (T, 9) float32; camera name "observer"
     DIR/episode_0000.json  the demo's sidecar: seeds, roles, view, key-part counts; truth only as truth_*
     DIR/failed_0000.json   a demo index whose every try failed (no episode; rare)
+    DIR/videos/episode_0000.mp4  with ``video``: the observer's wrist camera (exact, 320 x 240) at every
+                           frame of the demo (``sim.video``), named in the sidecar as ``video``
 
 **Cameras.**  ``av``: per demo the observer's camera goes to a demonstration view drawn uniformly around
 the task's v*_demo (the state's demo view, mirror side included, in the object frame): azimuth about the
@@ -63,7 +65,8 @@ Only successful oracle demos are kept: an unreachable view or a failed oracle mo
 **Files and resume.**  Every file is written atomically; a demo is done once its sidecar exists (the .npz
 is written first).  Rerunning with the same arguments skips the finished demos (nothing is rewritten when
 none is left); ``--demos`` may grow; any other difference from the stored dataset.json is a
-``DatasetMismatch`` naming the fields.
+``DatasetMismatch`` naming the fields.  The demos may be recorded elsewhere (``--executor ray``:
+``DemoWorker``s on Ray workers, ``obact_jax.executor``); this process alone writes the files.
 
 Host-side numpy (4, 4) float64 poses, as ``sim.tasks``; the kinematics in batched float32 JAX calls.  The one
 module of ``imitation`` that needs the simulator (MuJoCo): ``obact_jax.imitation`` does not import it, and
@@ -73,12 +76,14 @@ it imports ``evaluate`` (the robot population, the protocol name, the code versi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import glob
 import hashlib
 import json
 import math
 import os
 import time
+from typing import Any
 
 import jax.numpy as jnp
 import mujoco
@@ -86,6 +91,7 @@ import numpy as np
 
 from obact_jax import robot
 from obact_jax._io import atomic_write_bytes
+from obact_jax.executor import SerialExecutor
 from obact_jax.geometry import host
 from obact_jax.geometry.camera import gl_pose_to_cv_np
 from obact_jax.imitation.dataset import Episode, load_episode_npz, save_episode_npz
@@ -206,7 +212,9 @@ class CollectConfig:
     into ``out``.  seed: the run seed (demo scenes, the robot population); robots: K (demo d on robot
     d mod K); sensor_noise: 'd405' | 'off'; width x height: the policy image (default 128 x 96, 4:3);
     stride: control steps per policy step (5: 10 Hz); perfect_calibration: no calibration error (belief =
-    truth); max_tries: seeds tried per demo; progress: a tqdm bar."""
+    truth); max_tries: seeds tried per demo; progress: a tqdm bar; executor: where the demos are recorded
+    (``obact_jax.executor``: ``SerialExecutor()``, this process, or a ``RayExecutor``; not part of the
+    dataset's identity: the same files either way)."""
 
     out: str
     task: str
@@ -221,6 +229,8 @@ class CollectConfig:
     perfect_calibration: bool = False
     max_tries: int = MAX_TRIES
     progress: bool = True
+    executor: Any = SerialExecutor()
+    video: bool = False  # an MP4 of each demo recorded in this run, from the observer's camera (DIR/videos/; not data)
 
     def __post_init__(self):
         if not isinstance(self.out, (str, os.PathLike)) or not os.fspath(self.out):
@@ -238,12 +248,15 @@ class CollectConfig:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
             object.__setattr__(self, name, int(v))
-        for name in ("perfect_calibration", "progress"):
+        for name in ("perfect_calibration", "progress", "video"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
             object.__setattr__(self, name, bool(getattr(self, name)))
         if self.width > 1280 or self.height > 960:
             raise ValueError(f"width x height must be at most 1280 x 960, got {self.width} x {self.height}")
+        if not callable(getattr(self.executor, "run", None)):
+            raise ValueError(f"executor must be an obact_jax.executor executor (SerialExecutor, RayExecutor), "
+                             f"got {self.executor!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -339,7 +352,8 @@ class DemoRecord:
     gripper_command: (T,); key_hidden: (T,) bool; key_visibility: (T,) float (truth: key-part masks);
     actor_gripper_pixels: (T,) int (the actor's gripper in the segmentation); progress: the task's at the
     end; truth_T_world_cam: (T, 4, 4) the camera's true pose; truth_T_world_ee: (T, 4, 4) the actor's true
-    end-effector (ee site); truth_T_world_obj: (4, 4) the object at the reset; wall_s: recording time."""
+    end-effector (ee site); truth_T_world_obj: (4, 4) the object at the reset; wall_s: recording time;
+    truth_qpos: (T, nq) the physics' positions at each frame (what a video films)."""
 
     episode: Episode
     actor: str
@@ -358,6 +372,7 @@ class DemoRecord:
     truth_T_world_ee: np.ndarray
     truth_T_world_obj: np.ndarray
     wall_s: float
+    truth_qpos: np.ndarray | None = None
 
     @property
     def key_hidden_fraction(self) -> float:
@@ -399,7 +414,7 @@ def record_demo(task: Task, ts: TaskScene, state: TaskState, calib: noise.Calibr
     actor_labels = np.array([sc.label_id(f"{actor}/{p}") for p in ("arm", "gripper", "camera")])
     grip_label = sc.label_id(f"{actor}/gripper")
     rec: dict[str, list] = {k: [] for k in ("steps", "rgb", "q_actor", "q_observer", "finger", "hidden", "vis",
-                                            "grip_px", "T_cam", "T_ee")}
+                                            "grip_px", "T_cam", "T_ee", "qpos")}
 
     def observe(i: int, t: float, data: mujoco.MjData, action: np.ndarray) -> None:
         if i % stride:
@@ -415,6 +430,7 @@ def record_demo(task: Task, ts: TaskScene, state: TaskState, calib: noise.Calibr
         shown = np.isin(full.geom, key_ids) & key
         by_actor = key & np.isin(full.seg, actor_labels)
         rec["steps"].append(i)
+        rec["qpos"].append(data.qpos.copy())
         rec["rgb"].append(full.rgb)
         rec["q_actor"].append(data.qpos[sc.arm_qpos_adr[actor]].copy())
         rec["q_observer"].append(data.qpos[sc.arm_qpos_adr[observer]].copy())
@@ -454,7 +470,7 @@ def record_demo(task: Task, ts: TaskScene, state: TaskState, calib: noise.Calibr
         gripper_command=np.asarray(g_command, np.float64), key_hidden=np.asarray(rec["hidden"], bool),
         key_visibility=np.asarray(rec["vis"], np.float64), actor_gripper_pixels=np.asarray(rec["grip_px"], np.int64),
         progress=float(res.progress), truth_T_world_cam=np.stack(rec["T_cam"]), truth_T_world_ee=np.stack(rec["T_ee"]),
-        truth_T_world_obj=T_world_obj0, wall_s=time.perf_counter() - t_start)
+        truth_T_world_obj=T_world_obj0, wall_s=time.perf_counter() - t_start, truth_qpos=np.stack(rec["qpos"]))
 
 
 def _view_of(task: Task, state: TaskState, camera: str, seed: int) -> tuple[np.ndarray, dict]:
@@ -502,6 +518,11 @@ def _sidecar(rec: DemoRecord, *, demo: int, seed: int, robot_index: int, tries: 
 # ------------------------------------------------------------------------------------------ the dataset
 def _episode_path(out: str, demo: int, ext: str) -> str:
     return os.path.join(out, f"episode_{demo:04d}.{ext}")
+
+
+def video_path(demo: int) -> str:
+    """A demo's video relative to the dataset folder: videos/episode_XXXX.mp4."""
+    return os.path.join("videos", f"episode_{demo:04d}.mp4")
 
 
 def _failed_path(out: str, demo: int) -> str:
@@ -579,14 +600,77 @@ def _open(config: CollectConfig) -> DatasetInfo:
     return info
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class DemoOutcome:
+    """What one demo index came to, as a worker returns it for ``collect`` to write: ``demo``; ``episode``
+    (the ``Episode`` to store, None when every try failed); ``record`` (the sidecar JSON of a kept demo, else
+    the failed_XXXX.json record)."""
+
+    demo: int
+    episode: Episode | None
+    record: dict
+
+
+class DemoWorker:
+    """Records demo indices of ``config``: ``worker(demos: list[int]) -> list[DemoOutcome]``, built once in
+    each process that records (the task's scene, one renderer per robot, kept; ``close()`` releases them).
+    It writes no dataset file: ``collect``, the one writer, stores what it returns (with ``config.video``, each
+    demo's MP4, a file of its own, is written here, under ``config.out``: give an absolute path)."""
+
+    def __init__(self, config: CollectConfig):
+        from obact_jax.evaluate.grid import code_version
+        self.config = config
+        self.task = get_task(config.task)
+        self.cfg = task_config(config.camera)
+        self.ts = self.task.build(self.cfg)
+        self.code = code_version()
+        self.renderers: dict[int, SceneRenderer] = {}
+
+    def demo(self, d: int) -> DemoOutcome:
+        """Demo ``d``: up to ``max_tries`` seeds until the oracle succeeds (a ``DemoFailed`` try moves on)."""
+        from obact_jax.evaluate.tt_context import run_calibration
+
+        config, task, ts = self.config, self.task, self.ts
+        r = d % config.robots
+        calib = run_calibration(config.seed, config.perfect_calibration, robot=r)
+        if r not in self.renderers:
+            self.renderers[r] = SceneRenderer(ts.scene, sensor_preset(config.sensor_noise, seed=config.seed + r))
+        failed = []
+        for a in range(config.max_tries):
+            s = demo_seed(config.seed, config.task, config.camera, d, a)
+            state = task.randomise(s, self.cfg)
+            T_world_cam, view = _view_of(task, state, config.camera, s)
+            try:
+                rec = record_demo(task, ts, state, calib, T_world_cam, renderer=self.renderers[r], width=config.width,
+                                  height=config.height, stride=config.stride, ik_seed=s)
+            except DemoFailed as e:
+                failed.append(dict(attempt=a, seed=s, reason=str(e)))
+                continue
+            side = _sidecar(rec, demo=d, seed=s, robot_index=r, tries=a, failed=failed, view=view, calib=calib,
+                            code=self.code)
+            if config.video:  # filmed here, where the scene is: the video is this demo's own file
+                from obact_jax.sim.video import film_to_mp4
+                side["video"] = video_path(d)
+                side["video_s"] = film_to_mp4(os.path.join(config.out, side["video"]), ts.renderer, rec.truth_qpos,
+                                              rec.observer, fps=aloha.CONTROL_HZ / config.stride)
+            return DemoOutcome(d, rec.episode, side)
+        return DemoOutcome(d, None, dict(demo=d, robot_seed=r, failed_tries=failed, code=self.code))
+
+    def __call__(self, demos: list[int]) -> list[DemoOutcome]:
+        return [self.demo(int(d)) for d in demos]
+
+    def close(self) -> None:
+        for rd in self.renderers.values():
+            rd.close()
+        self.renderers = {}
+
+
 def collect(config: CollectConfig) -> DatasetInfo:
     """Record ``config.demos`` demonstrations into ``config.out`` (resuming what is there) and return the
-    dataset's info as written to dataset.json.  Raises ``DatasetMismatch`` when ``out`` holds another
-    dataset (the message names the differing fields)."""
+    dataset's info as written to dataset.json.  The demos are recorded by ``DemoWorker``s on
+    ``config.executor`` (one demo a batch); this process writes every file, each demo's as it returns.
+    Raises ``DatasetMismatch`` when ``out`` holds another dataset (the message names the differing fields)."""
     from tqdm import tqdm
-
-    from obact_jax.evaluate.grid import code_version
-    from obact_jax.evaluate.tt_context import run_calibration
 
     if not isinstance(config, CollectConfig):
         raise ValueError(f"config must be a CollectConfig, got {type(config).__name__}")
@@ -595,43 +679,28 @@ def collect(config: CollectConfig) -> DatasetInfo:
     info_path = os.path.join(out, "dataset.json")
     todo = [d for d in range(config.demos)
             if not os.path.exists(_episode_path(out, d, "json")) and not os.path.exists(_failed_path(out, d))]
-    task = get_task(config.task)
-    cfg = task_config(config.camera)
-    ts = task.build(cfg)
-    code = code_version() if todo else ""
-    renderers: dict[int, SceneRenderer] = {}
     bar = tqdm(total=config.demos, initial=config.demos - len(todo), disable=not config.progress,
                desc=f"collect {config.task} {config.camera}", unit="demo")
-    try:
-        for d in todo:
-            r = d % config.robots
-            calib = run_calibration(config.seed, config.perfect_calibration, robot=r)
-            if r not in renderers:
-                renderers[r] = SceneRenderer(ts.scene, sensor_preset(config.sensor_noise, seed=config.seed + r))
-            failed = []
-            for a in range(config.max_tries):
-                s = demo_seed(config.seed, config.task, config.camera, d, a)
-                state = task.randomise(s, cfg)
-                T_world_cam, view = _view_of(task, state, config.camera, s)
-                try:
-                    rec = record_demo(task, ts, state, calib, T_world_cam, renderer=renderers[r], width=config.width,
-                                      height=config.height, stride=config.stride, ik_seed=s)
-                except DemoFailed as e:
-                    failed.append(dict(attempt=a, seed=s, reason=str(e)))
-                    continue
-                save_episode_npz(_episode_path(out, d, "npz"), rec.episode)
-                _write_json(_episode_path(out, d, "json"), _sidecar(
-                    rec, demo=d, seed=s, robot_index=r, tries=a, failed=failed, view=view, calib=calib, code=code))
-                break
+
+    def on_result(_, outcomes: list[DemoOutcome]) -> None:
+        nonlocal info
+        for o in outcomes:
+            if os.path.exists(_episode_path(out, o.demo, "json")) or os.path.exists(_failed_path(out, o.demo)):
+                continue  # stored already: a demo is never written twice
+            if o.episode is not None:
+                save_episode_npz(_episode_path(out, o.demo, "npz"), o.episode)  # the .npz first: done = sidecar
+                _write_json(_episode_path(out, o.demo, "json"), o.record)
             else:
-                _write_json(_failed_path(out, d), dict(demo=d, robot_seed=r, failed_tries=failed, code=code))
+                _write_json(_failed_path(out, o.demo), o.record)
             info = _with_results(info, out)
             _write_json(info_path, info.to_json())
             bar.update(1)
+
+    try:
+        worker = functools.partial(DemoWorker, dataclasses.replace(config, out=os.path.abspath(out)))
+        config.executor.run(worker, [[d] for d in todo], on_result)
     finally:
         bar.close()
-        for rd in renderers.values():
-            rd.close()
     final = _with_results(info, out)
     if final.to_json() != _read_json(info_path, "dataset info"):  # e.g. grown demos, or an interrupted update
         _write_json(info_path, final.to_json())
@@ -669,6 +738,7 @@ def load_dataset(path: str | os.PathLike) -> tuple[DatasetInfo, list[Episode]]:
     return info, episodes
 
 
-__all__ = ["CAMERAS", "CollectConfig", "DatasetInfo", "DatasetMismatch", "DemoFailed", "DemoRecord", "FORMAT",
+__all__ = ["CAMERAS", "CollectConfig", "DatasetInfo", "DatasetMismatch", "DemoFailed", "DemoOutcome", "DemoRecord",
+           "DemoWorker", "FORMAT",
            "av_view", "collect", "demo_seed", "load_dataset", "record_demo", "setup_record", "static_camera",
            "summary", "task_config"]

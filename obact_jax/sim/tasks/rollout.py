@@ -86,44 +86,79 @@ def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None, *, ph
     job order.  nthread: rollout threads (default: the cores this process may use; 0 or 1 runs on the calling
     thread).  physics: 'mujoco' (C MuJoCo, ``mujoco.rollout``) or 'mjx' (``execute_many_mjx``; mjx_config:
     its ``MjxConfig``, default ``MjxConfig()``)."""
-    if physics not in PHYSICS:
-        raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
-    if physics == "mjx":
-        return [(e.result, e.data) for e in execute_many_mjx(jobs, nthread, mjx_config)]
-    if mjx_config is not None:
-        raise ValueError("mjx_config is for physics='mjx'")
-    jobs = list(jobs)
-    for i, job in enumerate(jobs):
-        _check_job(i, job)
-    if not jobs:
-        return []
-    plans = [j.task.plan_execution(j.ts, j.state, j.traj, j.data, j.encoder_offset) for j in jobs]
-    return _execute_planned(jobs, plans, nthread)
+    return _dispatch(jobs, nthread, 0, physics, mjx_config)[0]
+
+
+def execute_many_traced(jobs: Sequence[ExecutionJob], nthread: int | None = None, *, every: int = 5,
+                        physics: str = "mujoco", mjx_config=None
+                        ) -> tuple[list[tuple[RolloutResult, mujoco.MjData]], list[np.ndarray]]:
+    """``execute_many`` that also returns each job's trace: (F, nq) qpos before control steps 0, every,
+    2 every, ... and after the last one (the states a video films; the rollout computes them anyway).  The
+    results are ``execute_many``'s, on either ``physics``."""
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ValueError(f"every must be an int >= 1, got {every!r}")
+    return _dispatch(jobs, nthread, every, physics, mjx_config)
 
 
 def execute_many_mjx(jobs: Sequence[ExecutionJob], nthread: int | None = None, config=None) -> list:
     """``execute_many`` on MJX, with what happened to each job: a list of ``rollout_mjx.MjxExecution``
     (result, data, fallback: None, or why the job ran on C MuJoCo instead, with ``nthread`` threads)."""
+    return _execute_mjx(jobs, nthread, config, 0)[0]
+
+
+def _dispatch(jobs, nthread, every: int, physics: str, mjx_config):
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
+    if physics == "mjx":
+        runs, traces = _execute_mjx(jobs, nthread, mjx_config, every)
+        return [(e.result, e.data) for e in runs], traces
+    if mjx_config is not None:
+        raise ValueError("mjx_config is for physics='mjx'")
+    return _execute(jobs, nthread, every)
+
+
+def _trace_step(every: int, trace: list):
+    """A ``Task.step_plan`` before_step keeping qpos every ``every`` control steps into ``trace``."""
+    def before(i, t, data, action):
+        if i % every == 0:
+            trace.append(np.array(data.qpos, np.float64))
+    return before
+
+
+def _planned(jobs) -> tuple[list, list]:
+    jobs = list(jobs)
+    for i, job in enumerate(jobs):
+        _check_job(i, job)
+    return jobs, [j.task.plan_execution(j.ts, j.state, j.traj, j.data, j.encoder_offset) for j in jobs]
+
+
+def _execute(jobs, nthread, every: int):
+    return _execute_planned(*_planned(jobs), nthread, every)
+
+
+def _execute_mjx(jobs, nthread, config, every: int):
+    """(MjxExecution per job, traces): MJX's runs, and C MuJoCo's for the jobs MJX handed back."""
     from obact_jax.sim.mjx_model import MjxConfig
     from obact_jax.sim.tasks import rollout_mjx
 
     config = MjxConfig() if config is None else config
     if not isinstance(config, MjxConfig):
         raise ValueError(f"mjx_config must be an MjxConfig, got {type(config).__name__}")
-    jobs = list(jobs)
-    for i, job in enumerate(jobs):
-        _check_job(i, job)
-    plans = [j.task.plan_execution(j.ts, j.state, j.traj, j.data, j.encoder_offset) for j in jobs]
-    out = rollout_mjx.run_mjx(jobs, plans, config) if jobs else []
+    jobs, plans = _planned(jobs)
+    out, traces = rollout_mjx.run_mjx(jobs, plans, config, every) if jobs else ([], [])
     again = [i for i, o in enumerate(out) if isinstance(o, str)]
     if again:
-        redo = _execute_planned([jobs[i] for i in again], [plans[i] for i in again], nthread)
-        for i, (res, d) in zip(again, redo):
-            out[i] = rollout_mjx.MjxExecution(res, d, out[i])
-    return out
+        redo, redo_traces = _execute_planned([jobs[i] for i in again], [plans[i] for i in again], nthread, every)
+        for i, (res, d), tr in zip(again, redo, redo_traces):
+            out[i], traces[i] = rollout_mjx.MjxExecution(res, d, out[i]), tr
+    return out, traces
 
 
-def _execute_planned(jobs: list, plans: list, nthread: int | None) -> list:
+def _execute_planned(jobs: list, plans: list, nthread: int | None, every: int):
+    """(results, traces) of ``jobs`` with their ``plans`` on C MuJoCo (``mujoco.rollout``)."""
+    traces: list = [[] for _ in jobs]
+    if not jobs:
+        return [], []
     # the cores this process may run on (a shard pinned to one core gets one thread), not the machine's
     nthread = len(os.sched_getaffinity(0)) if nthread is None else int(nthread)
     out: list = [None] * len(jobs)
@@ -157,9 +192,14 @@ def _execute_planned(jobs: list, plans: list, nthread: int | None) -> list:
             t_end = d.time + n * m.opt.timestep
             # a rollout stopped by a warning holds its state from then on: its time falls short
             if not np.isclose(states[r, n - 1, 0], t_end, rtol=0.0, atol=0.25 * m.opt.timestep):
-                job.task.step_plan(job.ts, plan, d)  # one by one from the untouched data, the plan reused
+                # one by one from the untouched data, the plan reused
+                job.task.step_plan(job.ts, plan, d, _trace_step(every, traces[i]) if every else None)
                 out[i] = (job.task.finish_execution(job.ts, plan, d), d)
+                if every:
+                    traces[i].append(np.array(d.qpos, np.float64))
                 continue
+            if every:
+                traces[i] = _rollout_trace(m, state0[r], states[r], plan.num_steps, n_sub, every)
             # execute's loop leaves the last control applied and mj_step's derived quantities from the start
             # of the last step: put that pre-step state in, mj_forward, then the end state
             mujoco.mj_setState(m, d, control[r, n - 1], CONTROL_SPEC)
@@ -170,7 +210,19 @@ def _execute_planned(jobs: list, plans: list, nthread: int | None) -> list:
             mujoco.mj_forward(m, d)
             mujoco.mj_setState(m, d, states[r, n - 1], FULL)
             out[i] = (job.task.finish_execution(job.ts, plan, d), d)
+    return out, [np.stack(t) if len(t) else np.zeros((0, j.ts.model.nq)) for t, j in zip(traces, jobs)]
+
+
+def _rollout_trace(m: mujoco.MjModel, state0: np.ndarray, states: np.ndarray, steps: int, n_sub: int,
+                   every: int) -> list[np.ndarray]:
+    """qpos before control steps 0, every, ... (< steps) and after the last, from a rollout's full states
+    (row k n_sub - 1: after control step k)."""
+    d = mujoco.MjData(m)
+    out = []
+    for k in list(range(0, steps, every)) + [steps]:
+        mujoco.mj_setState(m, d, state0 if k == 0 else states[k * n_sub - 1], FULL)
+        out.append(d.qpos.copy())
     return out
 
 
-__all__ = ["ExecutionJob", "execute_many", "execute_many_mjx", "CONTROL_SPEC", "PHYSICS"]
+__all__ = ["ExecutionJob", "execute_many", "execute_many_mjx", "execute_many_traced", "CONTROL_SPEC", "PHYSICS"]

@@ -13,8 +13,9 @@ model.  An episode whose MJX run turned non-finite or may have lost a touching c
 (``contact_overflow``) is run again on C MuJoCo (``fallback`` says which and why), so no record rests on a
 dropped contact or a NaN.
 
-Compilation: one per (scene, batch size rounded up to a power of two, steps rounded up to 25); minutes on a
-CPU.  Equality with the C backend: ``tests/test_sim_mjx.py`` (the tolerance and its reasoning are there).
+``execute_many_traced(physics="mjx")`` (a video's states) also takes qpos before every control step out of
+the scan, in a runner of its own.  Compilation: one per (scene, batch size rounded up to a power of two,
+steps rounded up to 25, traced or not); minutes on a CPU.  Equality with the C backend: ``tests/test_sim_mjx.py`` (the tolerance and its reasoning are there).
 """
 
 from __future__ import annotations
@@ -50,20 +51,20 @@ _CACHE: dict = {}
 _LOCK = threading.Lock()
 
 
-def mjx_variant(scene, config: MjxConfig) -> tuple[MjxModel, object]:
+def mjx_variant(scene, config: MjxConfig, trace: bool = False) -> tuple[MjxModel, object]:
     """(MjxModel, jitted batch runner) of an ``AlohaScene``, built once per scene and config (the scene
-    is held by the cache, so its id stays its own)."""
-    key = (id(scene), config)
+    is held by the cache, so its id stays its own).  trace: the runner also returns qpos before every
+    control step (a video's states; a runner of its own, so untraced runs carry no such output)."""
     with _LOCK:
-        hit = _CACHE.get(key)
+        hit = _CACHE.get((id(scene), config))
         if hit is None:
-            mm = build_mjx_model(scene, config)
-            hit = (scene, mm, _runner(mm, scene.config.n_substeps))
-            _CACHE[key] = hit
-    return hit[1], hit[2]
+            hit = _CACHE[(id(scene), config)] = {"scene": scene, "mm": build_mjx_model(scene, config)}
+        if trace not in hit:
+            hit[trace] = _runner(hit["mm"], scene.config.n_substeps, trace)
+    return hit["mm"], hit[trace]
 
 
-def _runner(mm: MjxModel, n_sub: int):
+def _runner(mm: MjxModel, n_sub: int, trace: bool):
     from mujoco import mjx
 
     def snap(d):
@@ -83,17 +84,18 @@ def _runner(mm: MjxModel, n_sub: int):
         def control(carry, x):
             d, pre, end, ovf = carry
             k, c, e = x
+            qpos = d.qpos  # before this control step: what a video films
             d = d.replace(ctrl=c, eq_active=e)
             d, before, o = jax.lax.fori_loop(0, n_sub, physics, (d, snap(d), jnp.zeros((), bool)))
             last = k == n - 1
             pre = jax.tree_util.tree_map(lambda a, b: jnp.where(last, b, a), pre, before)
             end = jax.tree_util.tree_map(lambda a, b: jnp.where(last, b, a), end, snap(d))
-            return (d, pre, end, ovf | (o & (k < n))), None
+            return (d, pre, end, ovf | (o & (k < n))), (qpos if trace else None)
 
         z = snap(d)
         steps = jnp.arange(ctrl.shape[0])
-        (_, pre, end, ovf), _ = jax.lax.scan(control, (d, z, z, jnp.zeros((), bool)), (steps, ctrl, eq))
-        return pre, end, ovf
+        (_, pre, end, ovf), filmed = jax.lax.scan(control, (d, z, z, jnp.zeros((), bool)), (steps, ctrl, eq))
+        return pre, end, ovf, filmed
 
     return jax.jit(jax.vmap(one))
 
@@ -102,11 +104,14 @@ def _bucket_batch(b: int) -> int:
     return 1 << max(0, (b - 1).bit_length())
 
 
-def run_mjx(jobs: Sequence, plans: Sequence[ExecutionPlan], config: MjxConfig) -> list[MjxExecution | str]:
+def run_mjx(jobs: Sequence, plans: Sequence[ExecutionPlan], config: MjxConfig, every: int = 0
+            ) -> tuple[list[MjxExecution | str], list[np.ndarray]]:
     """MJX runs of ``jobs`` (``rollout.ExecutionJob``) with their ``plans``: an ``MjxExecution`` per job, or
-    the reason ('non-finite', 'overflow') to run it on C MuJoCo instead (its data untouched).  Jobs of one
-    ``AlohaScene`` run as one batch."""
+    the reason ('non-finite', 'overflow') to run it on C MuJoCo instead (its data untouched), and per job
+    its trace (every > 0: (F, nq) float64 qpos before control steps 0, every, ... and after the last, as
+    ``rollout.execute_many_traced``; else (0, nq)).  Jobs of one ``AlohaScene`` run as one batch."""
     out: list = [None] * len(jobs)
+    traces: list = [np.zeros((0, j.ts.model.nq)) for j in jobs]
     groups: dict[int, list[int]] = {}
     for i, job in enumerate(jobs):
         m = job.ts.model
@@ -115,7 +120,7 @@ def run_mjx(jobs: Sequence, plans: Sequence[ExecutionPlan], config: MjxConfig) -
         groups.setdefault(id(job.ts.scene), []).append(i)
     for idx in groups.values():
         sc = jobs[idx[0]].ts.scene
-        mm, run = mjx_variant(sc, config)
+        mm, run = mjx_variant(sc, config, trace=every > 0)
         m, n_sub = sc.model, sc.config.n_substeps
         b = _bucket_batch(len(idx))
         n = np.array([plans[i].num_steps for i in idx], np.int32)
@@ -133,7 +138,7 @@ def run_mjx(jobs: Sequence, plans: Sequence[ExecutionPlan], config: MjxConfig) -
                 f32([d.qacc_warmstart for d in datas]), f32([d.mocap_pos for d in datas]),
                 f32([d.mocap_quat for d in datas]), f32(ctrl), jnp.asarray(eq),
                 jnp.asarray(np.concatenate([n, np.full(b - len(idx), n[0])]), jnp.int32))
-        pre, end, ovf = jax.device_get(run(*args))
+        pre, end, ovf, filmed = jax.device_get(run(*args))
         for r, i in enumerate(idx):
             job, plan = jobs[i], plans[i]
             if not all(np.isfinite(a[r]).all() for a in (*pre, *end)):
@@ -152,7 +157,9 @@ def run_mjx(jobs: Sequence, plans: Sequence[ExecutionPlan], config: MjxConfig) -
             mujoco.mj_forward(m, d)
             _set(d, end, r, t0 + steps * m.opt.timestep)
             out[i] = MjxExecution(job.task.finish_execution(job.ts, plan, d), d, None)
-    return out
+            if every:
+                traces[i] = np.concatenate([filmed[r, :plan.num_steps:every], end[0][r][None]]).astype(np.float64)
+    return out, traces
 
 
 def _set(d: mujoco.MjData, s, r: int, time: float) -> None:
