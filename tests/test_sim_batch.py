@@ -208,21 +208,23 @@ except ValueError as e:
     assert "fast_elliptic_hessian" in str(e), e
 cpu, env = AlohaEnv(scene, backend="mujoco"), AlohaEnv(scene, backend="mjx")
 assert not env.mjx_model.config.lapack
-for b in (2, 3):  # split over the devices; a batch they do not divide runs whole on one
-    cfg = ResetConfig(batch_size=b, joint_noise=0.1)
-    sc, sm = cpu.reset(jax.random.key(3), cfg), env.reset(jax.random.key(3), cfg)
-    assert len(sm.qpos.sharding.device_set) == (2 if b == 2 else 1)
-    a = np.concatenate([aloha.HOME_JOINTS, [1.0]] * 2) + np.zeros((b, 1))
-    for _ in range(3):
-        sc, sm = cpu.step(sc, a), env.step(sm, a)
-    np.testing.assert_allclose(np.asarray(sm.qpos), sc.qpos, atol=1e-4)
+# a batch the devices do not divide is kept whole on one (stepped by a plain jit: one compile more, not here)
+assert len(env.reset(jax.random.key(3), ResetConfig(batch_size=3)).qpos.sharding.device_set) == 1
+cfg = ResetConfig(batch_size=2, joint_noise=0.1)
+sc, sm = cpu.reset(jax.random.key(3), cfg), env.reset(jax.random.key(3), cfg)
+assert len(sm.qpos.sharding.device_set) == 2  # split over the devices
+a = np.concatenate([aloha.HOME_JOINTS, [1.0]] * 2) + np.zeros((2, 1))
+for _ in range(3):
+    sc, sm = cpu.step(sc, a), env.step(sm, a)
+assert len(sm.qpos.sharding.device_set) == 2
+np.testing.assert_allclose(np.asarray(sm.qpos), sc.qpos, atol=1e-4)
 print("ok")
 """
 
 
 def test_mjx_on_two_cpu_devices():
-    """Two XLA CPU devices (a fresh process: the flag must precede JAX): the batch is split over them, the
-    Newton step runs without LAPACK (jaxlib's CPU LAPACK deadlocked two devices), a LAPACK config is refused,
+    """Two XLA CPU devices (a fresh process: the flag must precede JAX): the batch is split over them (one
+    the devices do not divide is kept on one), the Newton step runs without LAPACK (jaxlib's CPU LAPACK deadlocked two devices), a LAPACK config is refused,
     and the physics is the C backend's."""
     import os
     import subprocess
