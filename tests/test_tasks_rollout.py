@@ -145,3 +145,31 @@ def test_traced_rollout_films_what_execute_steps_through():
     assert np.abs(traces[0][-1] - traces[0][0]).max() > 0.1
     with pytest.raises(ValueError, match="every"):
         execute_many_traced(jobs, every=0)
+
+
+def test_jobs_mjx_hands_back_run_on_c_with_their_traces(monkeypatch):
+    """``physics='mjx'``: a job the MJX run hands back (here all of them: 'overflow', as a full contact cap
+    would) runs on C MuJoCo, with the C run's result, data and trace, and says why (``fallback``).  MJX
+    itself is in tests/test_sim_mjx.py (its compilation takes minutes)."""
+    from obact_jax.sim.tasks import rollout_mjx
+    from obact_jax.sim.tasks.rollout import execute_many_mjx
+
+    task, ts, st, jobs, twins = _sound_and_blown_up_jobs()
+    ref, ref_traces = execute_many_traced([ExecutionJob(task, ts, st, j.traj, t) for j, t in zip(jobs, twins)],
+                                          nthread=0, every=5)
+    handed_back = []
+
+    def run_mjx(jobs, plans, config, every=0):
+        handed_back.append(len(jobs))
+        return ["overflow"] * len(jobs), [np.zeros((0, j.ts.model.nq)) for j in jobs]
+
+    monkeypatch.setattr(rollout_mjx, "run_mjx", run_mjx)
+    many, traces = execute_many_traced(jobs, nthread=0, every=5, physics="mjx")
+    assert handed_back == [2]
+    for (r1, d1), (r2, d2), t1, t2 in zip(ref, many, ref_traces, traces):
+        assert (r2.success, r2.stable, r2.progress) == (r1.success, r1.stable, r1.progress)
+        np.testing.assert_allclose(d2.qpos, d1.qpos, rtol=0, atol=1e-9)
+        assert t2.shape == t1.shape and len(t2) > 2
+        np.testing.assert_allclose(t2, t1, rtol=0, atol=1e-9)
+    _, _, _, jobs, _ = _sound_and_blown_up_jobs()
+    assert [e.fallback for e in execute_many_mjx(jobs, nthread=0)] == ["overflow", "overflow"]
