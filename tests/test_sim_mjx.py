@@ -148,18 +148,21 @@ def test_contact_overflow_flags_a_full_cap():
 
 @pytest.mark.slow
 def test_mjx_task_execution_matches_mujoco():
-    """Open-loop executions (each task's oracle, 2 scenes) on MJX equal C MuJoCo's within tolerance.
+    """Open-loop executions (each task's oracle, 2 scenes) on MJX equal C MuJoCo's within tolerance, and the
+    traced form (a video's states) films the same motion.
 
     Tolerance: success and stability agree on every episode; the object's final position within 10 mm and
-    progress within 0.1.  Why 10 mm: MJX differs from the C model by float32 arithmetic, 16-sided prisms for
-    cylinders (+-0.97 % radius) and a plane table, and grasp / release / insertion events amplify any such
-    difference; C MuJoCo on the same variant model (only the colliders changed) already moves the Insert Coin
-    coin by up to 45 mm of qpos (a free joint's quaternion included) from the C model, while every success
-    agrees (benchmarks/measured/2026-12-17/README.md).  Success agreement is the criterion that matters to
-    the records; the position bound catches an execution that went elsewhere.
+    progress within 0.1; the traces have the same frames and the robot's joints in them agree to 2 mrad.
+    Why: MJX differs from the C model by float32 arithmetic, 16-sided prisms for cylinders (+-0.97 % radius),
+    a plane table and an 8-step line search, and grasp / release / insertion events amplify any such
+    difference.  On these scenes (no occluders) MJX lands within 0.01 mm of C; on scenes where the oracle's
+    contacts are chaotic, C MuJoCo itself, started from the state rounded to float32, moves the mug by up to
+    75 mm, and MJX stays within that spread with every success agreeing
+    (``benchmarks/mjx_equality.py``, benchmarks/measured/2026-12-18/README.md).  Success agreement is the
+    criterion that matters to the records; the position bound catches an execution that went elsewhere.
     """
     from obact_jax.sim.tasks import TASKS, TaskConfig
-    from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many, execute_many_mjx
+    from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many_mjx, execute_many_traced
 
     for name, cls in TASKS.items():
         task = cls()
@@ -171,12 +174,20 @@ def test_mjx_task_execution_matches_mujoco():
             tr = task.oracle(ts, st)
             jc.append(ExecutionJob(task, ts, st, tr, task.reset(ts, st)))
             jm.append(ExecutionJob(task, ts, st, tr, task.reset(ts, st)))
-        for (rc, dc), e in zip(execute_many(jc), execute_many_mjx(jm)):
+        (c_runs, c_traces) = execute_many_traced(jc, every=5)
+        for (rc, dc), e in zip(c_runs, execute_many_mjx(jm)):
             assert e.fallback is None, (name, e.fallback)
             assert e.result.success == rc.success and e.result.stable == rc.stable, name
             assert abs(e.result.progress - rc.progress) <= 0.1, name
             pc, pm = task.object_pose(ts, dc), task.object_pose(ts, e.data)
             assert np.linalg.norm(pc[:3, 3] - pm[:3, 3]) < 0.010, name
+        if name == "pick_mug":  # the traced MJX runner, once
+            arms = np.concatenate([ts.scene.arm_qpos_adr[a] for a in ("left", "right")])
+            jt = [ExecutionJob(j.task, j.ts, j.state, j.traj, task.reset(ts, j.state)) for j in jm]
+            (m_runs, m_traces) = execute_many_traced(jt, every=5, physics="mjx")
+            for (rc, _), (rm, _), tc_, tm in zip(c_runs, m_runs, c_traces, m_traces):
+                assert rm.success == rc.success and tm.shape == tc_.shape, name
+                np.testing.assert_allclose(tm[:, arms], tc_[:, arms], rtol=0, atol=2e-3)
 
 
 def test_cholesky_solve_without_lapack():
