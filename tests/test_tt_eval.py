@@ -407,3 +407,27 @@ def test_new_record_fields_round_trip_through_json():
                       "episode": 0, "seed": 1})
         back = store.records()[0]
     assert {k: back[k] for k in want} == want
+
+
+def test_physics_is_checked_before_any_work(perfect):
+    ctx, _ = perfect
+    spec = EpisodeSpec(Cell("tt", "static", False, TASK), 0, 0)
+    with pytest.raises(ValueError, match="physics"):
+        tt.tt_episode(spec, ctx, physics="warp")
+    with pytest.raises(ValueError, match="physics"):
+        tt.tt_episodes([spec], ctx, physics="warp")
+
+
+@pytest.mark.slow
+def test_tt_episodes_on_mjx_match_mujoco(perfect):
+    """The same two static episodes with the open-loop execution on MJX: everything before the execution is
+    the same record, and the execution agrees within ``test_sim_mjx``'s tolerance (success, stability)."""
+    ctx, demo = perfect
+    cell = Cell("tt", "static", False, TASK)
+    specs = [EpisodeSpec(cell, i, episode_seed(0, cell, i)) for i in range(2)]
+    c = [r.to_json() for r in tt.tt_episodes(specs, ctx, demo=demo)]
+    m = [r.to_json() for r in tt.tt_episodes(specs, ctx, demo=demo, physics="mjx")]
+    for a, b in zip(c, m):
+        assert (a["success"], a["stable"]) == (b["success"], b["stable"])
+        assert a["pose_valid"] == b["pose_valid"] and a["delta_err_m"] == b["delta_err_m"]
+        assert abs(a["progress"] - b["progress"]) <= 0.1
