@@ -54,7 +54,8 @@ def test_eval_options_become_one_eval_config():
     assert eval_config(a).run_settings() == {"protocol": "fair-v1", "seed": 3, "paired": True,
                                              "perfect_calibration": True, "reassign_actor": False, "roles": "match",
                                              "sensor_noise": "d405", "robots": 5, "distractors": "half",
-                                             "pipeline_config": "None", "policy": None, "bc_yaw": "paper"}
+                                             "pipeline_config": "None", "policy": None, "bc_yaw": "paper",
+                                             "physics": "mujoco"}
     # the fair protocol's population, sensor noise and distractors are the defaults; each has its off switch
     b = build_parser().parse_args(["eval", "--robots", "1", "--sensor-noise", "off", "--distractors", "off"])
     cb = eval_config(b)
@@ -69,3 +70,12 @@ def test_eval_options_become_one_eval_config():
     assert eval_config(build_parser().parse_args(["eval", "--bc-yaw", "static"])).bc_yaw == "static"
     with pytest.raises(SystemExit):
         build_parser().parse_args(["eval", "--bc-yaw", "full"])
+    # TT's open-loop execution on MJX is an option (C MuJoCo is the default: faster on a CPU); BC refuses it
+    assert eval_config(build_parser().parse_args(["eval", "--physics", "mjx"])).run_settings()["physics"] == "mjx"
+    with pytest.raises(ValueError, match="physics"):
+        EvalConfig(methods=("bc",), physics="mjx")
+    with pytest.raises(ValueError, match="physics"):
+        EvalConfig(physics="warp")
+    from obact_jax.evaluate.config import PHYSICS
+    from obact_jax.sim.tasks.rollout import PHYSICS as ROLLOUT_PHYSICS
+    assert PHYSICS == ROLLOUT_PHYSICS  # the config names what the rollout runs (kept apart: no MuJoCo import)

@@ -167,8 +167,84 @@ def test_inserted_object_rests_on_table():
         aloha.ObjectSpec("a/b", (aloha.GeomSpec("sphere", (0.1,)),))
 
 
-def test_mjx_rejects_unsupported_collision_pairs_clearly():
-    can = aloha.ObjectSpec("can", (aloha.GeomSpec("cylinder", (0.03, 0.05)),), pos=(0.0, 0.5, 0.05))
+def test_mjx_backend_options_are_checked():
+    """mjx_config only with backend 'mjx'; the MJX variant carries the scene's cylinders (as prisms)."""
+    from obact_jax.sim.mjx_model import MjxConfig
+
+    scene = aloha.build_scene(aloha.SceneConfig(table=False, cone="pyramidal"))
+    with pytest.raises(ValueError, match="mjx_config"):
+        AlohaEnv(scene, backend="mujoco", mjx_config=MjxConfig())
+    with pytest.raises(ValueError, match="mjx_chunk"):
+        AlohaEnv(scene, backend="mjx", mjx_chunk=-1)
+    env = AlohaEnv(scene, backend="mjx", mjx_config=MjxConfig(ls_iterations=4))
+    assert env.mjx_model.model.opt.ls_iterations == 4 and scene.model.opt.ls_iterations == 50
+    s = env.reset(jax.random.key(0), ResetConfig(batch_size=2))
+    assert s.overflow.dtype == bool and not np.asarray(s.overflow).any() and np.asarray(s.valid).all()
+
+
+def test_mjx_chunked_batch_matches_cpu():
+    """A batch stepped as a sequence of chunks (lax.map) is the same physics: against the C backend."""
+    scene = aloha.build_scene(aloha.SceneConfig(table=False, cone="pyramidal"))
+    cpu, env = AlohaEnv(scene, backend="mujoco"), AlohaEnv(scene, backend="mjx", mjx_chunk=2)
+    cfg = ResetConfig(batch_size=4, joint_noise=0.1)
+    sc, sm = cpu.reset(jax.random.key(3), cfg), env.reset(jax.random.key(3), cfg)
+    for a in _actions(5, 4, seed=2):
+        sc, sm = cpu.step(sc, a), env.step(sm, a)
+    np.testing.assert_allclose(np.asarray(sm.qpos), sc.qpos, atol=1e-4)
+    cpu.close()
+
+
+_TWO_DEVICES = """
+import jax, numpy as np
+from obact_jax.sim import aloha
+from obact_jax.sim.batch import AlohaEnv, ResetConfig
+from obact_jax.sim.mjx_model import MjxConfig
+assert len(jax.local_devices()) == 2
+scene = aloha.build_scene(aloha.SceneConfig(table=False, cone="pyramidal"))
+try:
+    AlohaEnv(scene, backend="mjx", mjx_config=MjxConfig(fast_elliptic_hessian=False))
+    raise SystemExit("a LAPACK config on two CPU devices was accepted")
+except ValueError as e:
+    assert "fast_elliptic_hessian" in str(e), e
+cpu, env = AlohaEnv(scene, backend="mujoco"), AlohaEnv(scene, backend="mjx")
+assert not env.mjx_model.config.lapack
+# a batch the devices do not divide is kept whole on one (stepped by a plain jit: one compile more, not here)
+assert len(env.reset(jax.random.key(3), ResetConfig(batch_size=3)).qpos.sharding.device_set) == 1
+cfg = ResetConfig(batch_size=2, joint_noise=0.1)
+sc, sm = cpu.reset(jax.random.key(3), cfg), env.reset(jax.random.key(3), cfg)
+assert len(sm.qpos.sharding.device_set) == 2  # split over the devices
+a = np.concatenate([aloha.HOME_JOINTS, [1.0]] * 2) + np.zeros((2, 1))
+for _ in range(3):
+    sc, sm = cpu.step(sc, a), env.step(sm, a)
+assert len(sm.qpos.sharding.device_set) == 2
+np.testing.assert_allclose(np.asarray(sm.qpos), sc.qpos, atol=1e-4)
+print("ok")
+"""
+
+
+def test_mjx_on_two_cpu_devices():
+    """Two XLA CPU devices (a fresh process: the flag must precede JAX): the batch is split over them (one
+    the devices do not divide is kept on one), the Newton step runs without LAPACK (jaxlib's CPU LAPACK deadlocked two devices), a LAPACK config is refused,
+    and the physics is the C backend's."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"))
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES], env=env, capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stdout[-2000:] + r.stderr[-4000:]
+
+
+@pytest.mark.slow
+def test_mjx_steps_a_standing_cylinder():
+    """A can (cylinder: a convex prism in the MJX variant) stands on the table under MJX as under C MuJoCo."""
+    can = aloha.ObjectSpec("can", (aloha.GeomSpec("cylinder", (0.03, 0.05), pos=(0, 0, 0.05), mass=0.1),),
+                           pos=(0.0, 0.5, 0.001))
     scene = aloha.build_scene(objects=[can])
-    with pytest.raises(ValueError, match="mjx"):
-        AlohaEnv(scene, backend="mjx")
+    err, sc, sm = _agreement(scene, 25, 2)
+    adr = scene.object_qpos_adr["can"]
+    np.testing.assert_allclose(np.asarray(sm.qpos)[:, adr + 2], 0.0, atol=1.5e-3)
+    np.testing.assert_allclose(np.asarray(sm.qpos)[:, adr + 3], 1.0, atol=1e-3)  # upright
+    assert np.asarray(sm.valid).all()

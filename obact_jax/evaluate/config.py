@@ -12,6 +12,7 @@ from obact_jax.executor import SerialExecutor
 
 OCCLUSION_NAMES: dict[str, bool] = {"off": False, "on": True}
 ROLE_METHODS = ("location", "match", "reach")  # as active.roles.TRAJECTORY_ROLE_METHODS (not imported: JAX)
+PHYSICS = ("mujoco", "mjx")  # TT's open-loop execution, as sim.tasks.rollout.PHYSICS (not imported: MuJoCo)
 SENSOR_NOISE = ("off", "d405")  # sim.sensor.sensor_preset names
 DISTRACTOR_MODES = ("off", "half", "all")  # which episodes' scenes get the two distractors
 # BC scenes' object yaw: "paper" (static cells within 45 deg of the demo, AV cells the full range, as the paper
@@ -62,9 +63,11 @@ class EvalConfig:
     view_cache (a folder: stages 1-3 of every scene, shared by the TT and BC grids and the ablations,
     ``evaluate.plan_cache``; "auto", the default: ``views`` beside ``out``, so grids written side by side
     share it; None: none; not a run setting, since a hit continues exactly as a miss would); policy (BC:
-    the folder holding one ``obact train`` output per cell, ``<task>_<camera>/``; a run setting); executor
-    (where the batches run: ``obact_jax.executor.SerialExecutor()``, the default, this process, or a
-    ``RayExecutor``; not a run setting: the records are the same).
+    the folder holding one ``obact train`` output per cell, ``<task>_<camera>/``; a run setting); physics
+    (TT's open-loop execution: "mujoco", the default and faster on a CPU, or "mjx", the scene's MJX variant,
+    ``sim.tasks.rollout_mjx``; a run setting); executor (where the batches run:
+    ``obact_jax.executor.SerialExecutor()``, the default, this process, or a ``RayExecutor``; not a run
+    setting: the records are the same).
     Media (``evaluate.media``, not run settings): video (an MP4 of each episode's execution from the
     observer's wrist camera, OUT/videos/<cell>/<episode>.mp4, linked from table.md), save_views (the viewer
     data of each AV plan this run computes, OUT/viewer/<cell>/<episode>/, for ``obact view OUT``; a view
@@ -98,6 +101,7 @@ class EvalConfig:
     # the calibration sweep (``obact ablate calibration``): every robot's errors of exactly this size
     # (``sim.noise.CalibrationErrorSize``), directions still per robot; None: the sampled population
     calibration_error: Any = None
+    physics: str = "mujoco"  # TT's open-loop execution: "mujoco" (C, mujoco.rollout) or "mjx" (sim.tasks.rollout_mjx)
     executor: Any = SerialExecutor()  # obact_jax.executor: SerialExecutor | RayExecutor
     # media beside the records (``evaluate.media``; not run settings: they change nothing an episode does):
     # an MP4 per episode of the execution from the observer's camera; the AV plans' viewer data
@@ -141,6 +145,10 @@ class EvalConfig:
             raise ValueError(f"policy must be None or a non-empty path string, got {self.policy!r}")
         if self.distractors not in DISTRACTOR_MODES:
             raise ValueError(f"distractors must be one of {DISTRACTOR_MODES}, got {self.distractors!r}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"physics must be one of {PHYSICS}, got {self.physics!r}")
+        if self.physics != "mujoco" and "bc" in self.methods:
+            raise ValueError("physics: BC's closed loop runs on C MuJoCo only; 'mjx' is for TT's open-loop execution")
         if self.bc_yaw not in BC_YAW_MODES:
             raise ValueError(f"bc_yaw must be one of {BC_YAW_MODES}, got {self.bc_yaw!r}")
         if self.calibration_error is not None:
@@ -195,7 +203,8 @@ class EvalConfig:
                 "distractors": self.distractors, "pipeline_config": repr(self.pipeline_config),
                 "policy": None if self.policy is None else os.path.abspath(self.policy), "bc_yaw": self.bc_yaw,
                 "calibration_error": (None if self.calibration_error is None
-                                      else dataclasses.asdict(self.calibration_error))}
+                                      else dataclasses.asdict(self.calibration_error)),
+                "physics": self.physics}
 
 
 # run.json's keys with the value a run.json from before the key existed ran with: the keys the fair protocol
@@ -204,4 +213,4 @@ class EvalConfig:
 RUN_SETTINGS: dict = {**EvalConfig().run_settings(), "protocol": "pre-fair", "robots": 1, "distractors": "off",
                       "sensor_noise": "off", "policy": None}
 
-__all__ = ["BC_YAW_MODES", "DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PROTOCOL", "RUN_SETTINGS"]
+__all__ = ["BC_YAW_MODES", "DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PHYSICS", "PROTOCOL", "RUN_SETTINGS"]

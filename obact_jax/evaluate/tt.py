@@ -58,7 +58,7 @@ from obact_jax.sim import aloha, noise
 from obact_jax.sim.sensor import SensorNoiseConfig, sensor_preset
 from obact_jax.sim.tasks import Task, TaskConfig, TaskScene, TaskState, Trajectory, get_task
 from obact_jax.sim.tasks.base import keyframes_feasible
-from obact_jax.sim.tasks.rollout import ExecutionJob, execute_many, execute_many_traced
+from obact_jax.sim.tasks.rollout import PHYSICS, ExecutionJob, execute_many, execute_many_traced
 from obact_jax.sim.video import film_every
 from obact_jax.vision import SiftMatcher, relative_object_pose
 
@@ -382,7 +382,7 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
                camera_mode: str | None = None, occlusion: bool | None = None, demo: TTDemo | None = None,
                pipeline_config=None, num_hypotheses: int = 256, matcher=None, reassign_actor: bool = False,
                roles_method: str = "location", distractors: bool = False,
-               view_cache: ViewCache | None = None, media: Media | None = None) -> TTRecord:
+               view_cache: ViewCache | None = None, media: Media | None = None, physics: str = "mujoco") -> TTRecord:
     """One trajectory-transfer rollout for ``spec`` (a ``grid.EpisodeSpec``); ``.to_json()`` is its
     episodes.jsonl record.
 
@@ -399,8 +399,12 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
     test scene has the two distractors (``TaskConfig.distractors``).  view_cache: a
     ``plan_cache.ViewCache`` holding stages 1-3 of scenes already run (by TT or BC): a hit continues from
     the stored physics, a miss computes and stores them (``scene_view``).  media: what to write beside the
-    records (``evaluate.media``: the execution's video, the AV plan's viewer data; None: nothing).
+    records (``evaluate.media``: the execution's video, the AV plan's viewer data; None: nothing).  physics:
+    the open-loop execution on "mujoco" (``Task.execute``) or "mjx" (``sim.tasks.rollout.execute_many``'s
+    MJX path; its video's states come out of the MJX scan).
     """
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
     ctx, own = _context(context, calib, camera, sensor)
     try:
         rec, job = _prepare(spec, ctx, camera_mode=camera_mode, occlusion=occlusion, demo=demo,
@@ -417,11 +421,18 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
             if i % every == 0:
                 trace.append(np.array(data.qpos, np.float64))
         t0 = time.perf_counter()
-        res, d = job.task.execute(job.ts, job.state, job.traj, data=job.data, encoder_offset=job.encoder_offset,
-                                  before_step=keep if filming else None)
+        if physics == "mjx":
+            if filming:
+                ((res, d),), (filmed,) = execute_many_traced([job], every=every, physics="mjx")
+            else:
+                (res, d), = execute_many([job], physics="mjx")
+        else:
+            res, d = job.task.execute(job.ts, job.state, job.traj, data=job.data, encoder_offset=job.encoder_offset,
+                                      before_step=keep if filming else None)
+            filmed = trace + [np.array(d.qpos, np.float64)]
         rec = _finish(rec, res, time.perf_counter() - t0)
         if filming:
-            rec = _with_video(rec, media, spec, job, trace + [np.array(d.qpos, np.float64)])
+            rec = _with_video(rec, media, spec, job, filmed)
         return rec
     finally:
         if own:
@@ -429,13 +440,16 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
 
 
 def tt_episodes(specs, context=None, *, nthread: int | None = None, calib=None, camera=None, sensor=None,
-                distractors=False, **kwargs) -> list[TTRecord]:
+                distractors=False, physics: str = "mujoco", **kwargs) -> list[TTRecord]:
     """``tt_episode`` for each of ``specs`` (same keyword arguments), the open-loop executions of all of them
     run as one batch (``sim.tasks.rollout.execute_many``, ``nthread`` threads; default the cores this process
     may use), with the same records as one by one.  times["execute"] is each episode's share of the batch's
     execution time.  context: one ``TTContext`` for all, or a sequence of one per spec (a batch may mix the
     robots of a population: each job carries its robot's encoder error); distractors: a bool for all, or
-    one per spec; media (keyword): as ``tt_episode``'s, the batch's states traced by the rollout."""
+    one per spec; media (keyword): as ``tt_episode``'s, the batch's states traced by the rollout; physics:
+    the batch's execution on "mujoco" or "mjx" (``execute_many``)."""
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
     specs = list(specs)
     many = context is not None and not isinstance(context, TTContext)
     if many:
@@ -458,9 +472,9 @@ def tt_episodes(specs, context=None, *, nthread: int | None = None, calib=None, 
         t0 = time.perf_counter()
         jobs = [prepared[i][1] for i in todo]
         if filming:
-            results, traces = execute_many_traced(jobs, nthread=nthread, every=film_every())
+            results, traces = execute_many_traced(jobs, nthread=nthread, every=film_every(), physics=physics)
         else:
-            results, traces = execute_many(jobs, nthread=nthread), [None] * len(jobs)
+            results, traces = execute_many(jobs, nthread=nthread, physics=physics), [None] * len(jobs)
         share = (time.perf_counter() - t0) / max(1, len(todo))
         out = [rec for rec, _ in prepared]
         for i, (res, _), trace in zip(todo, results, traces):
@@ -618,7 +632,7 @@ class TTWorker:
         self.kw = dict(pipeline_config=config.pipeline_config, reassign_actor=config.reassign_actor,
                        roles_method=config.roles,
                        view_cache=None if config.view_cache_dir is None else ViewCache(config.view_cache_dir),
-                       media=config.media)
+                       media=config.media, physics=config.physics)
 
     def robot_of(self, spec) -> TTContext:
         r = self.config.robot_of(spec.episode)

@@ -11,6 +11,10 @@ The result equals ``Task.execute``'s: the same physics steps from the same input
 derived quantities from the start of the last step, as ``mj_step`` leaves them).  ``mujoco.rollout``
 stops a rollout at the first simulator warning; such an episode (e.g. a NaN acceleration, which
 ``execute`` scores as unstable) is stepped again one by one (``Task.step_plan``), so it is scored the same way.
+
+``physics="mjx"`` runs the batch on MJX instead (``rollout_mjx``: the scene's MJX variant, float32; an
+episode that turned non-finite or may have lost a contact to MJX's caps runs again here on C MuJoCo).  It
+pays with large batches on a GPU; on a CPU the C rollout is faster (benchmarks/bench_sim.py).
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ import mujoco
 import numpy as np
 
 from obact_jax.sim.tasks.base import ExecutionPlan, RolloutResult, Task, TaskScene, TaskState, Trajectory
+
+PHYSICS = ("mujoco", "mjx")
 
 _S = mujoco.mjtState
 FULL = int(_S.mjSTATE_FULLPHYSICS)
@@ -73,21 +79,41 @@ def _check_job(i: int, job: ExecutionJob) -> None:
         raise ValueError(f"jobs[{i}].data has non-zero qfrc_applied / xfrc_applied, which execute_many does not carry")
 
 
-def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None) -> list[tuple[RolloutResult, mujoco.MjData]]:
+def execute_many(jobs: Sequence[ExecutionJob], nthread: int | None = None, *, physics: str = "mujoco",
+                 mjx_config=None) -> list[tuple[RolloutResult, mujoco.MjData]]:
     """Run every job as ``job.task.execute(job.ts, job.state, job.traj, data=job.data,
     encoder_offset=job.encoder_offset)`` would, the physics batched; returns [(RolloutResult, MjData)] in
     job order.  nthread: rollout threads (default: the cores this process may use; 0 or 1 runs on the calling
-    thread)."""
-    return _execute(jobs, nthread, 0)[0]
+    thread).  physics: 'mujoco' (C MuJoCo, ``mujoco.rollout``) or 'mjx' (``execute_many_mjx``; mjx_config:
+    its ``MjxConfig``, default ``MjxConfig()``)."""
+    return _dispatch(jobs, nthread, 0, physics, mjx_config)[0]
 
 
-def execute_many_traced(jobs: Sequence[ExecutionJob], nthread: int | None = None, *, every: int = 5
+def execute_many_traced(jobs: Sequence[ExecutionJob], nthread: int | None = None, *, every: int = 5,
+                        physics: str = "mujoco", mjx_config=None
                         ) -> tuple[list[tuple[RolloutResult, mujoco.MjData]], list[np.ndarray]]:
     """``execute_many`` that also returns each job's trace: (F, nq) qpos before control steps 0, every,
     2 every, ... and after the last one (the states a video films; the rollout computes them anyway).  The
-    results are ``execute_many``'s."""
+    results are ``execute_many``'s, on either ``physics``."""
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise ValueError(f"every must be an int >= 1, got {every!r}")
+    return _dispatch(jobs, nthread, every, physics, mjx_config)
+
+
+def execute_many_mjx(jobs: Sequence[ExecutionJob], nthread: int | None = None, config=None) -> list:
+    """``execute_many`` on MJX, with what happened to each job: a list of ``rollout_mjx.MjxExecution``
+    (result, data, fallback: None, or why the job ran on C MuJoCo instead, with ``nthread`` threads)."""
+    return _execute_mjx(jobs, nthread, config, 0)[0]
+
+
+def _dispatch(jobs, nthread, every: int, physics: str, mjx_config):
+    if physics not in PHYSICS:
+        raise ValueError(f"physics must be one of {PHYSICS}, got {physics!r}")
+    if physics == "mjx":
+        runs, traces = _execute_mjx(jobs, nthread, mjx_config, every)
+        return [(e.result, e.data) for e in runs], traces
+    if mjx_config is not None:
+        raise ValueError("mjx_config is for physics='mjx'")
     return _execute(jobs, nthread, every)
 
 
@@ -99,16 +125,42 @@ def _trace_step(every: int, trace: list):
     return before
 
 
-def _execute(jobs, nthread, every: int):
+def _planned(jobs) -> tuple[list, list]:
     jobs = list(jobs)
     for i, job in enumerate(jobs):
         _check_job(i, job)
+    return jobs, [j.task.plan_execution(j.ts, j.state, j.traj, j.data, j.encoder_offset) for j in jobs]
+
+
+def _execute(jobs, nthread, every: int):
+    return _execute_planned(*_planned(jobs), nthread, every)
+
+
+def _execute_mjx(jobs, nthread, config, every: int):
+    """(MjxExecution per job, traces): MJX's runs, and C MuJoCo's for the jobs MJX handed back."""
+    from obact_jax.sim.mjx_model import MjxConfig
+    from obact_jax.sim.tasks import rollout_mjx
+
+    config = MjxConfig() if config is None else config
+    if not isinstance(config, MjxConfig):
+        raise ValueError(f"mjx_config must be an MjxConfig, got {type(config).__name__}")
+    jobs, plans = _planned(jobs)
+    out, traces = rollout_mjx.run_mjx(jobs, plans, config, every) if jobs else ([], [])
+    again = [i for i, o in enumerate(out) if isinstance(o, str)]
+    if again:
+        redo, redo_traces = _execute_planned([jobs[i] for i in again], [plans[i] for i in again], nthread, every)
+        for i, (res, d), tr in zip(again, redo, redo_traces):
+            out[i], traces[i] = rollout_mjx.MjxExecution(res, d, out[i]), tr
+    return out, traces
+
+
+def _execute_planned(jobs: list, plans: list, nthread: int | None, every: int):
+    """(results, traces) of ``jobs`` with their ``plans`` on C MuJoCo (``mujoco.rollout``)."""
     traces: list = [[] for _ in jobs]
     if not jobs:
         return [], []
     # the cores this process may run on (a shard pinned to one core gets one thread), not the machine's
     nthread = len(os.sched_getaffinity(0)) if nthread is None else int(nthread)
-    plans = [j.task.plan_execution(j.ts, j.state, j.traj, j.data, j.encoder_offset) for j in jobs]
     out: list = [None] * len(jobs)
     groups: dict[tuple, list[int]] = {}
     for i, job in enumerate(jobs):
@@ -173,4 +225,4 @@ def _rollout_trace(m: mujoco.MjModel, state0: np.ndarray, states: np.ndarray, st
     return out
 
 
-__all__ = ["ExecutionJob", "execute_many", "execute_many_traced", "CONTROL_SPEC"]
+__all__ = ["ExecutionJob", "execute_many", "execute_many_mjx", "execute_many_traced", "CONTROL_SPEC", "PHYSICS"]
