@@ -55,7 +55,7 @@ def test_eval_options_become_one_eval_config():
                                              "perfect_calibration": True, "reassign_actor": False, "roles": "match",
                                              "sensor_noise": "d405", "robots": 5, "distractors": "half",
                                              "pipeline_config": "None", "policy": None, "bc_yaw": "paper",
-                                             "physics": "mujoco"}
+                                             "calibration_error": None, "physics": "mujoco"}
     # the fair protocol's population, sensor noise and distractors are the defaults; each has its off switch
     b = build_parser().parse_args(["eval", "--robots", "1", "--sensor-noise", "off", "--distractors", "off"])
     cb = eval_config(b)
