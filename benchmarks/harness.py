@@ -99,6 +99,7 @@ def machine_info() -> dict:
 def provenance() -> dict:
     """What a record needs to be rerun: the command line, the commit of this tree and whether tracked files
     differed from it (``dirty``), the load average at the time (the shared CPU's timings depend on it)."""
+    import shlex
     import subprocess
 
     here = os.path.dirname(os.path.abspath(__file__))
@@ -109,7 +110,7 @@ def provenance() -> dict:
         except (OSError, subprocess.SubprocessError):
             return ""
 
-    return {"command": " ".join([os.path.basename(sys.executable), *sys.argv]), "cwd": os.getcwd(),
+    return {"command": shlex.join([os.path.basename(sys.executable), *sys.argv]), "cwd": os.getcwd(),
             "commit": git("rev-parse", "HEAD") or "unknown", "dirty": bool(git("status", "--porcelain", "-uno")),
             "load_avg": list(os.getloadavg())}
 

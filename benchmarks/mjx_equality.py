@@ -24,7 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from harness import machine_info, provenance, write_json_atomic  # noqa: E402
+from harness import RESULTS_DIR, machine_info, provenance, write_json_atomic  # noqa: E402
 
 from obact_jax.sim.mjx_model import build_mjx_model  # noqa: E402
 from obact_jax.sim.tasks import TASKS, TaskConfig  # noqa: E402
@@ -85,10 +85,12 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--tasks", default="all")
     ap.add_argument("--occluders", action="store_true", help="occluders and distractors in the scenes")
-    ap.add_argument("--out-dir", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+    ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="mjx_equality")
     args = ap.parse_args()
     names = list(TASKS) if args.tasks == "all" else args.tasks.split(",")
+    if args.seeds < 1 or not names or any(n not in TASKS for n in names):
+        raise SystemExit(f"--seeds must be >= 1 and --tasks 'all' or names from {sorted(TASKS)}")
     tc = TaskConfig(occluders=args.occluders, distractors=args.occluders)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     report = {"benchmark": args.name, "provenance": provenance(), "machine": machine_info(), "seeds": seeds,
