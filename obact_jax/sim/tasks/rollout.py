@@ -13,8 +13,9 @@ stops a rollout at the first simulator warning; such an episode (e.g. a NaN acce
 ``execute`` scores as unstable) is stepped again one by one (``Task.step_plan``), so it is scored the same way.
 
 ``physics="mjx"`` runs the batch on MJX instead (``rollout_mjx``: the scene's MJX variant, float32; an
-episode that turned non-finite or may have lost a contact to MJX's caps runs again here on C MuJoCo).  It
-pays with large batches on a GPU; on a CPU the C rollout is faster (benchmarks/bench_sim.py).
+episode that turned non-finite or may have lost a contact to MJX's caps runs again here on C MuJoCo).  It is
+meant for large batches on a GPU (not measured there yet); on this 2-core CPU the C rollout is far faster
+(benchmarks/measured/2026-12-18/README.md).
 """
 
 from __future__ import annotations
