@@ -10,7 +10,8 @@
 # cores and of each MJX configuration, per batch; rewritten after every batch, so a cut run keeps what it
 # finished), sim_gpu.log, nvidia_smi.txt; with EXECUTE=1 also execute_gpu.json (open-loop task executions on
 # MJX against C MuJoCo, bench_execute.py --mjx).
-# Environment: BATCHES (default "1024 4096 16384"), CONFIGS (default "default fast"; see bench_sim.py),
+# Environment: BATCHES (default "16384 4096 1024": the aim's batch first, so a run cut short by the time limit
+# has measured it; each batch compiles its own programs, about a minute each on a CPU), CONFIGS (default "default fast"; see bench_sim.py),
 # LEGACY (batches of the pre-issue-26 MJX setup, default "1024"), REPEATS (default 5), EXECUTE (default 0),
 # EXEC_BATCH (default 64), PY (default python3), SKIP_INSTALL=1 (use the installed packages: a CPU check here),
 # SIM_TIMEOUT (seconds for bench_sim, default 540), NOTE (kept in the record).
@@ -33,7 +34,7 @@ nvidia-smi > "$OUT/nvidia_smi.txt" 2>&1 || echo "no nvidia-smi" > "$OUT/nvidia_s
 # SIM_TIMEOUT (default 540 s) ends bench_sim inside the lent machine's 600 s a command, so this script still
 # prints its summary; the JSON holds every batch finished by then
 # shellcheck disable=SC2086  # the lists split into arguments
-timeout "${SIM_TIMEOUT:-540}" "$PY" benchmarks/bench_sim.py --stepping-only --batches ${BATCHES:-1024 4096 16384} --mjx-configs ${CONFIGS:-default fast} \
+timeout "${SIM_TIMEOUT:-540}" "$PY" benchmarks/bench_sim.py --stepping-only --batches ${BATCHES:-16384 4096 1024} --mjx-configs ${CONFIGS:-default fast} \
   --legacy-batches ${LEGACY-1024} --nthread "$NCPU" --repeats "${REPEATS:-5}" --out-dir "$OUT" --name sim_gpu \
   --note "${NOTE:-mjx_gpu.sh}" > "$OUT/sim_gpu.log" 2>&1
 echo "bench_sim rc $?"
