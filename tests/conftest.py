@@ -38,3 +38,32 @@ def x64():
     """Run a test in float64 without leaking the setting into other tests."""
     with jax.enable_x64(True):
         yield
+
+
+@pytest.fixture
+def interrupted_during_step(monkeypatch):
+    """``with interrupted_during_step(k): train(...)``: the training's batch stream raises KeyboardInterrupt
+    when step k asks for its batch (the machine goes down there), so steps 1..k-1 ran; outside the ``with``
+    the stream is whole again."""
+    import contextlib
+
+    from obact_jax.imitation import dataset as D
+
+    batches = D.ChunkDataset.batches
+
+    @contextlib.contextmanager
+    def cut(step: int):
+        def dying(self, batch_size, seed, start=0):
+            for i, b in enumerate(batches(self, batch_size, seed, start)):
+                if start + i == step - 1:
+                    raise KeyboardInterrupt
+                yield b
+
+        monkeypatch.setattr(D.ChunkDataset, "batches", dying)
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                yield
+        finally:
+            monkeypatch.setattr(D.ChunkDataset, "batches", batches)
+
+    return cut

@@ -164,7 +164,7 @@ def test_train_loop_validates_and_keeps_best(episodes, tmp_path):
         assert ev["l1_z0"] != ev["l1"]
 
 
-def test_an_interrupted_train_run_resumes_to_the_uninterrupted_result(episodes, tmp_path, monkeypatch):
+def test_an_interrupted_train_run_resumes_to_the_uninterrupted_result(episodes, tmp_path, interrupted_during_step):
     train_eps, val_eps = D.split_episodes(episodes, 0.25, seed=0)
     tr = D.ChunkDataset(train_eps, CFG.chunk_size)
     va = D.ChunkDataset(val_eps, CFG.chunk_size, stats=tr.stats)
@@ -173,18 +173,8 @@ def test_an_interrupted_train_run_resumes_to_the_uninterrupted_result(episodes, 
     assert not (tmp_path / "whole" / T.RESUME_FILE).exists()  # removed once last.npz is written
 
     # the same run, killed at step 19 (after the evaluations of steps 8 and 16), then run again
-    batches = D.ChunkDataset.batches
-
-    def dies_at_19(self, batch_size, seed, start=0):
-        for i, b in enumerate(batches(self, batch_size, seed, start)):
-            if start + i == 18:
-                raise KeyboardInterrupt
-            yield b
-
-    monkeypatch.setattr(D.ChunkDataset, "batches", dies_at_19)
-    with pytest.raises(KeyboardInterrupt):
+    with interrupted_during_step(19):
         T.train_act(CFG, tcfg, tr, va, out_dir=tmp_path / "cut", progress=False)
-    monkeypatch.setattr(D.ChunkDataset, "batches", batches)
     assert (tmp_path / "cut" / T.RESUME_FILE).exists()
     again = T.train_act(CFG, tcfg, tr, va, out_dir=tmp_path / "cut", progress=False)
     assert again.resumed_from == 16 and whole.resumed_from == 0
@@ -197,10 +187,8 @@ def test_an_interrupted_train_run_resumes_to_the_uninterrupted_result(episodes, 
     assert not (tmp_path / "cut" / T.RESUME_FILE).exists()
 
     # another train config, or other data, in a folder with an interrupted run: an error, nothing overwritten
-    monkeypatch.setattr(D.ChunkDataset, "batches", dies_at_19)
-    with pytest.raises(KeyboardInterrupt):
+    with interrupted_during_step(19):
         T.train_act(CFG, tcfg, tr, va, out_dir=tmp_path / "other", progress=False)
-    monkeypatch.setattr(D.ChunkDataset, "batches", batches)
     with pytest.raises(T.ResumeMismatchError, match="interrupted run"):
         T.train_act(CFG, dataclasses.replace(tcfg, lr=2e-3), tr, va, out_dir=tmp_path / "other", progress=False)
     tr_less = D.ChunkDataset(train_eps[1:], CFG.chunk_size)

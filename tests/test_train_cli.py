@@ -126,26 +126,16 @@ def test_cli_trains_small_config_and_writes_a_loadable_checkpoint(dataset_dir, t
     assert chunk.shape == (2, 20, 10) and np.all(np.isfinite(chunk))
 
 
-def test_cli_continues_an_interrupted_run_and_refuses_other_settings(dataset_dir, tmp_path, capsys, monkeypatch):
+def test_cli_continues_an_interrupted_run_and_refuses_other_settings(dataset_dir, tmp_path, capsys, monkeypatch,
+                                                                    interrupted_during_step):
     from obact_jax.cli import main
-    from obact_jax.imitation import dataset as D
     from obact_jax.imitation.bc_train import read_train_record
 
     monkeypatch.setenv("OBACT_JAX_CACHE", os.environ.get("OBACT_TEST_JAX_CACHE", "off"))
     out = tmp_path / "ckpt"
     args = ["train", "--data", dataset_dir, "--out", str(out), "--steps", "30", "--batch-size", "4", "--no-progress"]
-    batches = D.ChunkDataset.batches
-
-    def dies_at_14(self, batch_size, seed, start=0):  # the machine goes down during step 14
-        for i, b in enumerate(batches(self, batch_size, seed, start)):
-            if start + i == 13:
-                raise KeyboardInterrupt
-            yield b
-
-    monkeypatch.setattr(D.ChunkDataset, "batches", dies_at_14)
-    with pytest.raises(KeyboardInterrupt):
+    with interrupted_during_step(14):  # after the validations of steps 6 and 12
         main(args)
-    monkeypatch.setattr(D.ChunkDataset, "batches", batches)
     assert "resume.npz" in os.listdir(out)
     with pytest.raises(SystemExit) as e:
         main(args[:-5] + ["--steps", "40", "--batch-size", "4", "--no-progress"])

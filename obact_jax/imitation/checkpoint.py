@@ -63,6 +63,21 @@ def save_checkpoint(path: str | os.PathLike, params: dict, config: ACTConfig, st
     atomic_write_bytes(path[:-4] + ".json", meta_json.encode("utf-8"))
 
 
+def _read_npz_with_meta(path: str, what: str) -> tuple[dict, dict]:
+    """The arrays of the ``.npz`` at ``path`` and its ``__meta__`` JSON (popped from the arrays); ValueError
+    naming ``what`` and the path when the file is corrupt or the metadata is missing or unreadable."""
+    data = load_npz(path, what)
+    if "__meta__" not in data:
+        raise ValueError(f"{what} {path!r} has no __meta__ entry (not written by obact_jax.imitation.checkpoint)")
+    try:
+        meta = json.loads(data.pop("__meta__").tobytes().decode("utf-8"))
+    except ValueError as e:
+        raise ValueError(f"{what} {path!r} has unreadable metadata: {e}") from e
+    if not isinstance(meta, dict):
+        raise ValueError(f"{what} {path!r} has unreadable metadata: not a JSON object")
+    return data, meta
+
+
 def load_checkpoint(path: str | os.PathLike):
     """Read a checkpoint -> (params, config, stats or None, extra).
 
@@ -71,11 +86,8 @@ def load_checkpoint(path: str | os.PathLike):
     config implies.
     """
     path = os.fspath(path)
-    data = load_npz(path, "checkpoint")
-    if "__meta__" not in data:
-        raise ValueError(f"checkpoint {path!r} has no __meta__ entry (not an obact_jax ACT checkpoint)")
+    data, meta = _read_npz_with_meta(path, "checkpoint")
     try:
-        meta = json.loads(data.pop("__meta__").tobytes().decode("utf-8"))
         config = ACTConfig.from_dict(meta["config"])
     except (ValueError, KeyError, TypeError) as e:
         raise ValueError(f"checkpoint {path!r} has unreadable metadata: {e}") from e
@@ -124,13 +136,7 @@ def load_train_state(path: str | os.PathLike, like):
     file's.  Raises ValueError naming the path when the file is truncated, of another format, or of
     another structure."""
     path = os.fspath(path)
-    data = load_npz(path, "train state")
-    if "__meta__" not in data:
-        raise ValueError(f"train state {path!r} has no __meta__ entry")
-    try:
-        meta = json.loads(data.pop("__meta__").tobytes().decode("utf-8"))
-    except ValueError as e:
-        raise ValueError(f"train state {path!r} has unreadable metadata: {e}") from e
+    data, meta = _read_npz_with_meta(path, "train state")
     if meta.pop("format", None) != FORMAT:
         raise ValueError(f"train state {path!r} is not of format {FORMAT}")
     want, treedef = jax.tree_util.tree_flatten(like)
