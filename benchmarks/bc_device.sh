@@ -6,10 +6,13 @@
 #   bash benchmarks/bc_device.sh start   install, start the work as a daemon (setsid: it outlives the call),
 #                                        then wait and pack like `wait`
 #   bash benchmarks/bc_device.sh wait    wait until the work is done or WAIT_S (default 540) have passed, then
-#                                        pack into $OUT what is finished: policies_N.tar (best.npz, best.json,
-#                                        train.json, curves.png of at most 3 policies each, < 16 MiB),
-#                                        datasets.tar (each dataset.json), hashes.json (per episode), logs.tar.gz,
-#                                        status.txt
+#                                        pack into $OUT what is finished (at most 8 files come back):
+#                                        policies_N.tar (best.npz, best.json, train.json, curves.png of at most
+#                                        3 policies each, < 16 MiB), records.tar.gz (status.txt, each dataset.json,
+#                                        hashes.json: per-episode array digests, the logs), tt_episodes.jsonl
+# Optional, on the cores the BC chains leave (12-15): TT_SHARDS > 0 `obact eval` CPU shards of the grid TT_ARGS
+# for TT_RUN_S seconds through benchmarks/device_session.sh (resuming from results/device_in/episodes.jsonl;
+# carry results/device_in); their merged episodes come back as tt_episodes.jsonl once they are done.
 # Carry .whl (cp312 wheels: mujoco, mujoco-core, trimesh, glfw, pyopengl) and .gl (EGL debs) on `start`.
 # Environment: TASKS (default all five), CAMERAS (default "static av"), DEMOS (70), STEPS (12000),
 # MEM_FRAC (each trainer's XLA memory cap, default 0.08), TRAIN_PLATFORM (default cuda), SKIP_INSTALL (1: no
@@ -50,20 +53,26 @@ if [ "$MODE" = start ]; then
   fi
   # The command may start pinned to one core (seen 2026-12-14): widen the affinity before pinning the jobs.
   taskset -a -p -c "0-$(($(python3 -c 'import os; print(os.cpu_count())') - 1))" $$ > /dev/null || echo "taskset -p failed"
-  rm -rf "$W"; mkdir -p "$W/logs" "$W/data" "$W/policies"; date -u +%FT%TZ > "$W/started"
+  rm -rf "$W"; mkdir -p "$W/logs" "$W/data" "$W/policies" "$W/tt"; date -u +%FT%TZ > "$W/started"
   nvidia-smi -L 2>/dev/null
   export -f work obact; export W
   setsid bash -c work > "$W/logs/work.log" 2>&1 < /dev/null &
+  if [ "${TT_SHARDS:-0}" -gt 0 ]; then
+    OUT=$W/tt SKIP_INSTALL=1 RUN_S=${TT_RUN_S:-1200} RASTER=0 GPU_SHARDS=0 CPU_SHARDS=$TT_SHARDS FIRST_CORE=12 \
+      EVAL_ARGS=${TT_ARGS:?TT_ARGS is needed with TT_SHARDS} setsid bash benchmarks/device_session.sh \
+      > "$W/logs/tt_session.log" 2>&1 < /dev/null &
+  fi
   MODE=wait
 fi
 [ "$MODE" = wait ] || { echo "mode must be start or wait"; exit 2; }
 T0=$SECONDS
 while [ ! -f "$W/finished" ] && [ $((SECONDS - T0)) -lt "${WAIT_S:-540}" ]; do sleep 10; done
 nvidia-smi --query-gpu=memory.used,utilization.gpu --format=csv 2>/dev/null
+R=$W/records; rm -rf "$R"; mkdir -p "$R"
 { echo "started $(cat "$W/started")  now $(date -u +%FT%TZ)"; echo "done:"; cat "$W/done" 2>/dev/null
   echo "failed:"; cat "$W/failed" 2>/dev/null; [ -f "$W/finished" ] && echo finished
-  for f in "$W"/logs/*.log; do echo "== $f: $(tail -c 400 "$f" | tr '\r' '\n' | tail -n 2)"; done; } > "$OUT/status.txt"
-cat "$OUT/status.txt"
+  for f in "$W"/logs/*.log; do echo "== $f: $(tail -c 400 "$f" | tr '\r' '\n' | tail -n 2)"; done; } > "$R/status.txt"
+cat "$R/status.txt"
 # finished policies only (train.json is written last), at most 3 a tar so each stays under 16 MiB
 cd "$W/policies" 2>/dev/null && {
   i=0; batch=()
@@ -74,10 +83,10 @@ cd "$W/policies" 2>/dev/null && {
   done
   [ ${#batch[@]} -gt 0 ] && tar cf "$OUT/policies_$i.tar" "${batch[@]}"
   cd - > /dev/null; }
-(cd "$W/data" && tar cf "$OUT/datasets.tar" */dataset.json) 2>/dev/null
+(cd "$W/data" && tar cf "$R/datasets.tar" */dataset.json) 2>/dev/null
 # per episode, digests of the arrays: compared with the datasets recorded here, they say which demos the GPU
 # machine's renderer and CPU recorded bit for bit the same (the policies are evaluated here)
-python3 - "$W/data" > "$OUT/hashes.json" <<'PY'
+python3 - "$W/data" > "$R/hashes.json" <<'PY'
 import glob, hashlib, json, os, sys
 import numpy as np
 out = {}
@@ -91,5 +100,7 @@ for d in sorted(glob.glob(os.path.join(sys.argv[1], "*"))):
     out[os.path.basename(d)] = eps
 json.dump(out, sys.stdout, indent=0)
 PY
-tar czf "$OUT/logs.tar.gz" -C "$W" logs
+[ -f "$W/tt/episodes.jsonl" ] && cp "$W/tt/episodes.jsonl" "$OUT/tt_episodes.jsonl" && cp "$W/tt/shard_times.json" "$R/" 2>/dev/null
+cp -r "$W/logs" "$R/"
+tar czf "$OUT/records.tar.gz" -C "$W" records
 ls -la "$OUT"

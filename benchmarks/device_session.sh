@@ -10,7 +10,7 @@
 # CPU-JAX and GPU-JAX shards on one host), pipeline_device.json if benched, logs.tar.gz.
 # Carry .whl (mujoco, mujoco-core, mujoco-mjx, trimesh, glfw, pyopengl cp312 wheels), .gl (EGL debs) and
 # results/device_in (an episodes.jsonl to resume from; may be empty).
-# Environment: SKIP_INSTALL (1: .whl is in /tmp/site already), RUN_S (seconds the jobs may run, default 500), EVAL_ARGS, CPU_SHARDS (default 8), GPU_SHARDS
+# Environment: SKIP_INSTALL (1: .whl is in /tmp/site already), FIRST_CORE (the first CPU shard's core, default 2), RUN_S (seconds the jobs may run, default 500), EVAL_ARGS, CPU_SHARDS (default 8), GPU_SHARDS
 # (default 8), MEM_FRAC (each GPU shard's XLA memory cap, default 0.11), BENCH_SCENES (default 0), RASTER (1: run the raster benchmark first; default 1),
 # GPU_BENCH (N > 0: bench_pipeline.py on the GPU, cores 0-1, N occluded + N unoccluded scenes, into pipeline_gpu.json;
 # give it GPU_SHARDS=0 and RASTER=0 so nothing else uses the GPU).
@@ -46,7 +46,7 @@ shard() {  # index, JAX platform, cores, seconds[, grid 2: its index, shard coun
     eval $args --shard $sh --out $dir --no-progress > $dir.log 2>&1
 }
 
-core=2
+core=${FIRST_CORE:-2}
 for i in $(seq 0 $((NC - 1))); do shard $i cpu $((core % NCPU)) "$RUN_S" & core=$((core + 1)); done
 NC2=${CPU2_SHARDS:-0}; [ "$NC2" -gt 0 ] && echo "grid 2 on $NC2 cpu shards: ${EVAL2_ARGS:?EVAL2_ARGS is needed with CPU2_SHARDS}"
 for i in $(seq 0 $((NC2 - 1))); do shard x cpu $((core % NCPU)) "$RUN_S" $i $NC2 & core=$((core + 1)); done
