@@ -178,3 +178,104 @@ def test_map_config_and_checker_inputs_are_checked(world):
         robot.PerceivedChecker(scene, calib).in_collision(np.zeros(3))
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         robot.OccupancyMap.empty().add(np.zeros((4, 2)), np.zeros((4, 2)))
+
+
+def _hammer_surface_points(ts, data, n_per_geom=200, seed=0):
+    """Points on the hammer's geoms where the physics holds it (truth: builds the test's input only)."""
+    import mujoco
+
+    m = ts.scene.model
+    b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hammer")
+    rng = np.random.default_rng(seed)
+    pts = []
+    for g in np.nonzero(m.geom_bodyid == b)[0]:
+        size = m.geom_size[g]
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+            p = rng.uniform(-1, 1, (n_per_geom, 3)) * size
+            k = rng.integers(0, 3, n_per_geom)
+            p[np.arange(n_per_geom), k] = np.sign(rng.uniform(-1, 1, n_per_geom)) * size[k]  # on a face
+        else:  # cylinder: on the side
+            a = rng.uniform(0, 2 * np.pi, n_per_geom)
+            p = np.stack([size[0] * np.cos(a), size[0] * np.sin(a), rng.uniform(-size[1], size[1], n_per_geom)], 1)
+        pts.append(p @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g])
+    return np.concatenate(pts)
+
+
+def test_a_held_tool_is_part_of_the_robot_for_the_self_filter():
+    """Hammer Nail: the hammer in the actor's gripper is filtered from the captures like the arm holding it (as
+    the robot knows the tool it was handed), so it never becomes map voxels inside that gripper's pads; without
+    ``held`` its surface lies outside the self-filter's margin and would enter the map."""
+    import mujoco
+
+    from obact_jax.sim.tasks import get_task
+    from obact_jax.sim.tasks.base import TaskConfig
+
+    task = get_task("hammer_nail")
+    ts = task.build(TaskConfig())
+    state = task.randomise(0, ts.config)
+    data = task.reset(ts, state)
+    mujoco.mj_forward(ts.scene.model, data)
+    calib = noise.sample_calibration(jax.random.PRNGKey(0))
+    held = robot.task_held_tool(task, ts, state.actor)
+    assert held.arm == state.actor and len(held.types) == 2  # handle box and head cylinder
+    plain = robot.PerceivedChecker(ts.scene, calib)
+    holding = robot.PerceivedChecker(ts.scene, calib, held=held)
+    qpos = plain.planning_qpos(data)
+    pts = _hammer_surface_points(ts, data)
+    margin = robot.MapConfig().self_margin
+    d_plain, d_held = plain.robot_distance(pts, qpos), holding.robot_distance(pts, qpos)
+    assert np.mean(d_plain > margin) > 0.5  # most of the hammer is no robot part without it
+    # with it every point is within the margin (the believed joints and base are off by the calibration error)
+    assert np.all(d_held <= margin), d_held.max()
+    assert np.all(d_held <= d_plain + 1e-12)
+    # the holding survives the checker's copies
+    for c in (holding.with_map(robot.OccupancyMap.empty()), holding.with_config(holding.config),
+              holding.allow_near(np.zeros((1, 3)), 0.01)):
+        assert c.held is held
+    # no tool, no HeldTool
+    assert robot.task_held_tool(get_task("pick_mug"), ts, "left") is None
+    assert robot.task_held_tool(task, ts, None) is None
+    with pytest.raises(ValueError, match="body"):
+        robot.held_tool(ts.scene, "no_such_body", "left", np.eye(4))
+    with pytest.raises(ValueError, match="arm"):
+        robot.held_tool(ts.scene, "hammer", "middle", np.eye(4))
+    with pytest.raises(ValueError, match="held must be a HeldTool"):
+        robot.PerceivedChecker(ts.scene, calib, held="hammer")
+
+
+def test_cylinder_signed_distance():
+    from obact_jax.robot.world import _geom_sdf
+
+    size = np.array([[0.02, 0.05, 0.0]])
+    pts = np.array([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [0.0, 0.0, 0.08], [0.03, 0.04, 0.09], [0.01, 0.0, 0.049]])
+    want = [-0.02, 0.01, 0.03, np.hypot(0.05 - 0.02, 0.04), -0.001]
+    got = _geom_sdf(np.array([int(__import__("mujoco").mjtGeom.mjGEOM_CYLINDER)]), size, pts[None])[0]
+    np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_hammer_nail_exploration_map_leaves_the_holding_gripper_free():
+    """The fair-v1 fault end to end (slow, about a minute): after Hammer Nail's exploration the actor's gripper,
+    holding the hammer, touched the map at the start state, so every observer configuration was in collision and
+    no candidate view was feasible.  With the held tool self-filtered it touches nothing, and the nail block is
+    still mapped (the filter takes the tool, not the scene)."""
+    from obact_jax.active.explore import explore
+    from obact_jax.sim.tasks import get_task
+    from obact_jax.sim.tasks.base import TaskConfig
+
+    task = get_task("hammer_nail")
+    ts = task.build(TaskConfig())
+    state = task.randomise(0, ts.config)
+    calib = noise.sample_calibration(jax.random.PRNGKey(0))
+    tools = robot.SceneTools.open(ts)
+    worlds = {}
+    for name, held in (("held", robot.task_held_tool(task, ts, state.actor)), ("plain", None)):
+        data = task.reset(ts, state)
+        ex = explore(task, ts, data, calib, CAM, renderer=tools.renderer, checker=tools.checker, held_tool=held)
+        world = robot.PerceivedChecker(ts.scene, calib, ex.occupancy, held=held)
+        worlds[name] = (world, world.contacts(world.planning_qpos(data)))
+    world, contacts = worlds["held"]
+    assert contacts == [], contacts
+    assert any(c[0] == f"{state.actor}/gripper" and c[1] == "occupancy" for c in worlds["plain"][1])
+    block = state.T_world_obj[:3, 3] + np.array([0.0, 0.0, 0.03])
+    assert world.occupancy.is_occupied(block[None] + np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.015]])).any()

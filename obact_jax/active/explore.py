@@ -75,7 +75,7 @@ def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibra
             renderer: SceneRenderer | None = None, checker: motion.CollisionChecker | None = None,
             seed: int = 0, planner_world: str = "perceived",
             map_config: robot.MapConfig = robot.MapConfig(), on_step=None,
-            views_per_arm: int = VIEWS_PER_ARM) -> Exploration:
+            views_per_arm: int = VIEWS_PER_ARM, held_tool: robot.HeldTool | None = None) -> Exploration:
     """Visit the six exploration poses (``data`` is advanced in place; the arms end at views 2 and 5), or
     ``views_per_arm`` poses per arm (``sim.tasks.base.exploration_poses``; the Fig. 5 ablation), two at a
     time (``view_pairs``).
@@ -84,7 +84,8 @@ def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibra
     planner_world: 'perceived' (default: the robot's model, the table and the map of the views so far) or
     'truth' (``checker``, the simulator's state); checker: the truth checker, and the motion settings of both
     (default: this scene's own); map_config: the occupancy map's settings; on_step: ``robot.drive``'s
-    (called with ``data`` after every control step of the moves).
+    (called with ``data`` after every control step of the moves); held_tool: the tool a gripper holds from
+    the start (``robot.task_held_tool``), self-filtered from the map like the arms.
     """
     t0 = time.perf_counter()
     if planner_world not in robot.PLANNER_WORLDS:
@@ -93,7 +94,8 @@ def explore(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calibra
         tools = robot.SceneTools.open(ts)
         renderer = tools.renderer if renderer is None else renderer
         checker = tools.checker if checker is None else checker
-    perceived = robot.PerceivedChecker(ts.scene, calib, robot.OccupancyMap.empty(map_config), checker.config)
+    perceived = robot.PerceivedChecker(ts.scene, calib, robot.OccupancyMap.empty(map_config), checker.config,
+                                       held=held_tool)
     poses, arms = exploration_poses(views_per_arm)
     nv = len(arms)
     # start IK at the nominal solutions: the believed calibration is close to it, and a far IK branch

@@ -628,7 +628,8 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
             say("exploring: six views, two at a time")
             exploration = explore(task, ts, data, calib, demo.camera, renderer=renderer, checker=checker, seed=seed,
                                   planner_world=config.planner_world, on_step=on_step,
-                                  views_per_arm=config.exploration_views)
+                                  views_per_arm=config.exploration_views,
+                                  held_tool=robot.task_held_tool(task, ts, force_actor))
     say("assigning observer and actor")
     with _timed(timings, "roles"):
         roles = choose_roles(jax.random.fold_in(key, 2), demo, exploration, config, roles, force_actor)

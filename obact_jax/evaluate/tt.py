@@ -125,7 +125,7 @@ def roles_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, *, roles_
     t0 = time.perf_counter()
     expl = explore(task, scene.ts, scene.data, context.calib, context.camera, renderer=scene.tools.renderer,
                    checker=scene.tools.checker, seed=scene.seed, planner_world=planner_world,
-                   views_per_arm=views_per_arm)
+                   views_per_arm=views_per_arm, held_tool=robot.task_held_tool(task, scene.ts, state.actor))
     times["explore"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     roles = exploration_roles(jax.random.fold_in(jax.random.PRNGKey(scene.seed), 2), demo.obs, expl,

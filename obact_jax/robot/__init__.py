@@ -28,12 +28,14 @@ from obact_jax.robot.kinematics import (
 from obact_jax.robot.motion import drive, plan_moves, planning_joints, planning_qpos, servo_targets
 from obact_jax.robot.observation import Observation, object_label_ids
 from obact_jax.robot.scene import SceneTools
-from obact_jax.robot.world import PLANNER_WORLDS, MapConfig, OccupancyMap, PerceivedChecker
+from obact_jax.robot.world import (
+    PLANNER_WORLDS, HeldTool, MapConfig, OccupancyMap, PerceivedChecker, held_tool, task_held_tool,
+)
 
 __all__ = [
     "Observation", "object_label_ids", "SceneTools",
     "IK_LOCAL", "camera_ik", "true_joints", "reported_camera_pose", "true_camera_pose", "believed_ee_base",
     "believed_base_to_base", "plan_moves", "drive", "capture", "DemoView", "DemoViewUnreachable", "record_demo_view",
     "planning_qpos", "planning_joints", "servo_targets", "PLANNER_WORLDS", "MapConfig", "OccupancyMap",
-    "PerceivedChecker",
+    "PerceivedChecker", "HeldTool", "held_tool", "task_held_tool",
 ]

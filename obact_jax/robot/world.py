@@ -14,6 +14,12 @@ through the *reported* camera poses (``Observation.T_world_cam_reported``).  Wha
   configuration (encoder readings, the believed base-to-base transform): a model-based self-filter, as a real
   robot's, not the simulator's segmentation.  The margin covers calibration error (mm) and flying pixels at
   the arm's silhouette.
+- the tool the robot holds (``HeldTool``: Hammer Nail's hammer, Insert Coin's coin, held by the actor's gripper
+  from the start): the same self-filter with the tool's geoms at the grasp it was handed, as a real robot
+  knows a tool in its hand (MoveIt's attached collision objects).  Without it the captured tool became voxels
+  inside its own gripper's pads, so every configuration of either arm was "in collision" with the map
+  (Hammer Nail: no feasible candidate view in 48 of 60 AV episodes of the fair-v1 grid).  The held tool is not
+  an obstacle in the contact checks (the other arm could be planned into it; the physics then decides).
 
 Voxel size 1.5 cm (``MapConfig.voxel``): the objects and occluders are 3-10 cm, the gripper pads 1.2 cm
 thick, and a path is checked every 0.02 rad (about 1 cm at the gripper), so a finer grid buys nothing the
@@ -184,7 +190,8 @@ def _voxelise(config: MapConfig, P: np.ndarray, O: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------- geometry
 def _geom_sdf(types: np.ndarray, sizes: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """Signed distance of geom-frame points local (G, N, 3) to boxes / capsules (G,) of sizes (G, 3): (G, N)."""
+    """Signed distance of geom-frame points local (G, N, 3) to boxes / capsules / cylinders (G,) of sizes (G, 3):
+    (G, N)."""
     out = np.empty(local.shape[:2])
     box = types == mujoco.mjtGeom.mjGEOM_BOX
     if box.any():
@@ -195,7 +202,16 @@ def _geom_sdf(types: np.ndarray, sizes: np.ndarray, local: np.ndarray) -> np.nda
         loc = local[cap]
         z = np.clip(loc[..., 2], -sizes[cap][:, None, 1], sizes[cap][:, None, 1])
         out[cap] = np.linalg.norm(loc - np.stack([0 * z, 0 * z, z], -1), axis=-1) - sizes[cap][:, None, 0]
+    cyl = types == mujoco.mjtGeom.mjGEOM_CYLINDER
+    if cyl.any():
+        loc = local[cyl]
+        q = np.stack([np.linalg.norm(loc[..., :2], axis=-1) - sizes[cyl][:, None, 0],
+                      np.abs(loc[..., 2]) - sizes[cyl][:, None, 1]], -1)
+        out[cyl] = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
     return out
+
+
+_SDF_TYPES = (int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_CYLINDER))
 
 
 def _surface_samples(gtype: int, size: np.ndarray, spacing: float) -> np.ndarray:
@@ -212,27 +228,81 @@ def _surface_samples(gtype: int, size: np.ndarray, spacing: float) -> np.ndarray
     return pts[(sd <= 1e-9) & (sd >= -spacing)]
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class HeldTool:
+    """A tool in one gripper as the robot knows it: the holding arm and the tool's geoms in that arm's gripper-link
+    frame (its shape and the grasp it was handed; never its simulated pose).  arm: 'left' or 'right';
+    types: (G,) MuJoCo geom types (box, capsule, cylinder); sizes: (G, 3) MuJoCo geom sizes;
+    T_link_geom: (G, 4, 4) each geom's pose in the gripper link frame."""
+
+    arm: str
+    types: np.ndarray
+    sizes: np.ndarray
+    T_link_geom: np.ndarray
+
+    def __post_init__(self):
+        if self.arm not in aloha.ARMS:
+            raise ValueError(f"arm must be one of {aloha.ARMS}, got {self.arm!r}")
+        g = len(self.types)
+        if np.shape(self.sizes) != (g, 3) or np.shape(self.T_link_geom) != (g, 4, 4) or g == 0:
+            raise ValueError(f"a HeldTool needs G >= 1 geoms: types (G,), sizes (G, 3), T_link_geom (G, 4, 4); got "
+                             f"{np.shape(self.types)}, {np.shape(self.sizes)}, {np.shape(self.T_link_geom)}")
+        bad = set(int(t) for t in self.types) - set(_SDF_TYPES)
+        if bad:
+            raise ValueError(f"held tool geoms must be boxes, capsules or cylinders, got geom types {sorted(bad)}")
+
+
+def held_tool(scene: AlohaScene, body: str, arm: str, T_link_body: np.ndarray) -> HeldTool:
+    """The ``HeldTool`` of the scene's object body ``body`` held by ``arm`` with the grasp ``T_link_body`` (4, 4),
+    the body's pose in the gripper link frame (a task's ``T_gripper_welded()``): every geom of that body as the
+    scene's model defines it (its shape, not its simulated pose)."""
+    m = scene.model
+    b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+    if b < 0:
+        raise ValueError(f"body: {body!r} is not a body of the scene")
+    geoms = np.nonzero(m.geom_bodyid == b)[0]
+    if len(geoms) == 0:
+        raise ValueError(f"body: {body!r} has no geoms")
+    T = np.asarray(T_link_body, np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_link_body must be a finite (4, 4) pose, got shape {T.shape}")
+    T_body_geom = np.stack([host.pose(host.quat_to_mat(m.geom_quat[g]), m.geom_pos[g]) for g in geoms])
+    return HeldTool(arm, m.geom_type[geoms].copy(), m.geom_size[geoms].copy(), T @ T_body_geom)
+
+
+def task_held_tool(task, ts, arm: str | None) -> HeldTool | None:
+    """The tool a task's actor holds from the start (``task.welded``, e.g. Hammer Nail's hammer) in ``arm``'s
+    gripper; None for tasks without one or when ``arm`` is None.  task: a ``sim.tasks`` Task; ts: its TaskScene."""
+    if not getattr(task, "welded", None) or arm is None:
+        return None
+    return held_tool(ts.scene, task.welded, arm, task.T_gripper_welded())
+
+
 class PerceivedChecker:
     """Robot contacts of believed configurations against the robot's own model, the table and ``occupancy``.
 
     scene: the task scene (its qpos layout; its objects' entries are ignored); calib: the robot's calibration
     (the believed right base places the second arm; the encoder readings map the physics' joints into
-    believed ones); occupancy: the map (None = empty: robot + table only); config: the planners' settings.
-    Holds a scratch MjData (not thread-safe).  ``with_map`` and ``allow_near`` return new checkers sharing
+    believed ones); occupancy: the map (None = empty: robot + table only); config: the planners' settings;
+    held: the tool a gripper holds (``HeldTool``), part of the robot for the captures' self-filter
+    (``observed_points``).  Holds a scratch MjData (not thread-safe).  ``with_map`` and ``allow_near`` return new checkers sharing
     the compiled model.
     """
 
     world = "perceived"
 
     def __init__(self, scene: AlohaScene, calib: noise.Calibration, occupancy: OccupancyMap | None = None,
-                 config: motion.MotionConfig = motion.MotionConfig(), *, _shared=None):
+                 config: motion.MotionConfig = motion.MotionConfig(), *, held: HeldTool | None = None, _shared=None):
         if not isinstance(scene, AlohaScene):
             raise ValueError(f"scene must be a sim.aloha.AlohaScene, got {type(scene).__name__}")
         if occupancy is not None and not isinstance(occupancy, OccupancyMap):
             raise ValueError(f"occupancy must be an OccupancyMap or None, got {type(occupancy).__name__}")
+        if held is not None and not isinstance(held, HeldTool):
+            raise ValueError(f"held must be a HeldTool or None, got {type(held).__name__}")
         self.scene = scene
         self.calib = calib
         self.config = config
+        self.held = held
         self.occupancy = OccupancyMap.empty() if occupancy is None else occupancy
         self._shared = self._compile(scene, calib) if _shared is None else _shared
         self._allowed = np.zeros(self.occupancy.config.shape, bool)
@@ -272,10 +342,10 @@ class PerceivedChecker:
 
     def with_map(self, occupancy: OccupancyMap) -> "PerceivedChecker":
         """The same robot with another map (the allowed region is reset)."""
-        return PerceivedChecker(self.scene, self.calib, occupancy, self.config, _shared=self._shared)
+        return PerceivedChecker(self.scene, self.calib, occupancy, self.config, held=self.held, _shared=self._shared)
 
     def with_config(self, config: motion.MotionConfig) -> "PerceivedChecker":
-        out = PerceivedChecker(self.scene, self.calib, self.occupancy, config, _shared=self._shared)
+        out = PerceivedChecker(self.scene, self.calib, self.occupancy, config, held=self.held, _shared=self._shared)
         out._allowed = self._allowed
         out._refresh()
         return out
@@ -286,7 +356,7 @@ class PerceivedChecker:
         pts = np.asarray(points, np.float64).reshape(-1, 3)
         if not (radius >= 0 and np.all(np.isfinite(pts))):
             raise ValueError("allow_near needs finite points (K, 3) and radius >= 0")
-        out = PerceivedChecker(self.scene, self.calib, self.occupancy, self.config, _shared=self._shared)
+        out = PerceivedChecker(self.scene, self.calib, self.occupancy, self.config, held=self.held, _shared=self._shared)
         centres = (np.argwhere(np.ones(self.occupancy.config.shape, bool)) + 0.5) * self.occupancy.config.voxel \
             + np.asarray(self.occupancy.config.lo)
         near = np.zeros(len(centres), bool)
@@ -373,12 +443,22 @@ class PerceivedChecker:
         return self.with_map(occ)
 
     def robot_distance(self, points: np.ndarray, qpos: np.ndarray) -> np.ndarray:
-        """(N,) m from world points (N, 3) to the nearest robot geom at believed configuration ``qpos`` (nq,)
-        (negative inside)."""
+        """(N,) m from world points (N, 3) to the nearest robot geom (and held tool geom) at believed
+        configuration ``qpos`` (nq,) (negative inside)."""
         xpos, xmat = self._pose(qpos)
         sh = self._shared
-        local = np.einsum("gij,gni->gnj", xmat, np.asarray(points, np.float64)[None] - xpos[:, None, :])
-        return _geom_sdf(sh["types"], sh["sizes"], local).min(0)
+        pts = np.asarray(points, np.float64)
+        local = np.einsum("gij,gni->gnj", xmat, pts[None] - xpos[:, None, :])
+        dist = _geom_sdf(sh["types"], sh["sizes"], local).min(0)
+        if self.held is not None:
+            # the tool's geoms ride on the holding arm's gripper link, posed by the same forward kinematics
+            m, d = sh["model"], sh["data"]
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{self.held.arm}/gripper_link")
+            T_link = host.pose(d.xmat[b].reshape(3, 3), d.xpos[b])
+            T = T_link @ self.held.T_link_geom
+            local = np.einsum("gij,gni->gnj", T[:, :3, :3], pts[None] - T[:, None, :3, 3])
+            dist = np.minimum(dist, _geom_sdf(self.held.types, self.held.sizes, local).min(0))
+        return dist
 
     def _pose(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         m, d = self._shared["model"], self._shared["data"]
@@ -456,4 +536,5 @@ def is_perceived(checker) -> bool:
     return isinstance(checker, PerceivedChecker)
 
 
-__all__ = ["PLANNER_WORLDS", "MapConfig", "OccupancyMap", "PerceivedChecker", "is_perceived"]
+__all__ = ["PLANNER_WORLDS", "HeldTool", "MapConfig", "OccupancyMap", "PerceivedChecker", "held_tool", "is_perceived",
+           "task_held_tool"]
