@@ -3,6 +3,7 @@
 import pytest
 
 from obact_jax.cli import build_parser, main
+from obact_jax.evaluate.config import PROTOCOL
 
 
 def test_help_and_version(capsys):
@@ -51,7 +52,7 @@ def test_eval_options_become_one_eval_config():
                                    "--episodes", "2", "--seed", "3", "--perfect-calibration", "--roles", "match"])
     assert eval_config(a) == EvalConfig(cameras=("av",), occlusions=(True,), tasks=("pick_mug",), episodes=2,
                                         seed=3, perfect_calibration=True, roles="match")
-    assert eval_config(a).run_settings() == {"protocol": "fair-v1", "seed": 3, "paired": True,
+    assert eval_config(a).run_settings() == {"protocol": PROTOCOL, "seed": 3, "paired": True,
                                              "perfect_calibration": True, "reassign_actor": False, "roles": "match",
                                              "sensor_noise": "d405", "robots": 5, "distractors": "half",
                                              "pipeline_config": "None", "policy": None, "bc_yaw": "paper",

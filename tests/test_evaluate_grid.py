@@ -10,6 +10,7 @@ import pytest
 
 from obact_jax.cli import add_eval_arguments, eval_config
 from obact_jax.evaluate import EvalConfig, paper
+from obact_jax.evaluate.config import PROTOCOL
 from obact_jax.evaluate.grid import (
     Cell, EpisodeSpec, code_version, episode_seed, episode_specs, eval_main, expand_grid, machine, run_grid,
 )
@@ -235,7 +236,7 @@ def test_rerun_with_other_settings_is_refused_and_the_same_settings_resume(tmp_p
     eval_main(_parse(base), fake_episode)
     lines = open(out / "episodes.jsonl").read().splitlines()
     run = json.load(open(out / "run.json"))
-    assert (run["sensor_noise"], run["robots"], run["distractors"], run["protocol"]) == ("d405", 5, "half", "fair-v1")
+    assert (run["sensor_noise"], run["robots"], run["distractors"], run["protocol"]) == ("d405", 5, "half", PROTOCOL)
     for extra, name in ((["--sensor-noise", "off"], "sensor_noise"), (["--roles", "match"], "roles"),
                         (["--unpaired"], "paired"), (["--reassign-actor"], "reassign_actor"),
                         (["--robots", "1"], "robots"), (["--distractors", "off"], "distractors")):
@@ -253,6 +254,15 @@ def test_rerun_with_other_settings_is_refused_and_the_same_settings_resume(tmp_p
         eval_main(_parse(["--tasks", "pick_mug", "--episodes", "3", "--out", str(legacy), "--no-progress",
                           "--camera", "av"]), lambda s: pytest.fail("resumed episodes rerun"))
     assert (legacy / "run.json").exists()
+    # ... but not when its records name another protocol (a shard's resume file of an older grid)
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    recs = [json.loads(x) for x in open(out / "episodes.jsonl").read().splitlines()]
+    (stale / "episodes.jsonl").write_text("".join(json.dumps({**r, "protocol": "fair-v1"}) + "\n" for r in recs))
+    with pytest.raises(ValueError, match="protocol fair-v1"):
+        eval_main(_parse(["--tasks", "pick_mug", "--episodes", "3", "--out", str(stale), "--no-progress",
+                          "--camera", "av"]), lambda s: pytest.fail("ran an episode of a mixed store"))
+    assert not (stale / "run.json").exists()
     # a run.json from before the fair protocol (no protocol, robots or distractors keys) is not resumed under it
     old = tmp_path / "old"
     old.mkdir()

@@ -67,7 +67,7 @@ def write_dataset(root, n_episodes=3, length=30, seed=0, camera_pose=True):
     os.makedirs(root, exist_ok=True)
     rng = np.random.default_rng(seed)
     info = {"format": "obact-bc-v1", "task": "synthetic", "camera": "av", "width": W, "height": H, "stride": 5,
-            "policy_hz": HZ, "seed": seed, "robots": 1, "sensor_noise": "off", "protocol": "fair-v1",
+            "policy_hz": HZ, "seed": seed, "robots": 1, "sensor_noise": "off", "protocol": "fair-v2",
             "code": "test", "demos": n_episodes}
     with open(os.path.join(root, "dataset.json"), "w") as f:
         json.dump(info, f)

@@ -20,6 +20,7 @@ from obact_jax.cli import add_eval_arguments, eval_config
 from obact_jax.geometry import host
 from obact_jax.geometry.host import pose_error
 from obact_jax.evaluate import EvalConfig, TTContext, TTRecord, tt
+from obact_jax.evaluate.config import PROTOCOL
 from obact_jax.evaluate.grid import Cell, EpisodeSpec, episode_seed
 from obact_jax.evaluate.tt_demo import MIN_OBJECT_PIXELS, record_tt_demo
 from obact_jax.evaluate.tt_record import failure_label
@@ -175,7 +176,7 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
     sweep = {"test_cam_err_m", "test_cam_err_deg", "exploration_sim_s"}  # and Table III's simulated motion time
     assert set(rec) == set(want) | {"times", "total_s"} | fair | sweep
     assert rec["test_cam_err_m"] < 1e-4 and rec["test_cam_err_deg"] < 0.02 and rec["exploration_sim_s"] > 1.0
-    assert (rec["protocol"], rec["robot_seed"], rec["distractors"], rec["planner_world"]) == ("fair-v1", 0, False,
+    assert (rec["protocol"], rec["robot_seed"], rec["distractors"], rec["planner_world"]) == (PROTOCOL, 0, False,
                                                                                               "truth")
     assert rec["demo_view_occluded"] is False and 0.0 < rec["demo_view_visibility"] <= 1.0
     # key-part visibility is truth measured through the wrist camera's frustum, which the one-wrist-camera
@@ -368,7 +369,7 @@ def test_robot_population_runs_episode_i_on_robot_i_mod_k_with_distractors_in_ha
         assert {(r["episode"], r["robot_seed"]) for r in recs} == {(i, i % 5) for i in range(10)}
         run = json.loads((tmp_path / batch / "run.json").read_text())
         assert (run["robots"], run["distractors"], run["sensor_noise"], run["protocol"]) == (5, "half", "d405",
-                                                                                           "fair-v1")
+                                                                                           PROTOCOL)
     # the switches: one robot, no distractors, no sensor noise
     seen.clear()
     assert tt.run_eval(_args(tmp_path / "off", "--episodes", "4")) == 0
@@ -396,10 +397,10 @@ def test_new_record_fields_round_trip_through_json():
                        decided_by="match", view_scores={"left": (0.0, 1.0, 2.0)}, exploration_reached=(True,) * 6,
                        exploration_visibility=(1.0,) * 6, static_view=0, yaw_rel_deg=3.0)
     rec = TTRecord(camera_mode="av", demo_seed=3, demo_observer="left", demo_actor="right", roles=roles,
-                   protocol="fair-v1", robot_seed=4, distractors=True, demo_view_occluded=True,
+                   protocol=PROTOCOL, robot_seed=4, distractors=True, demo_view_occluded=True,
                    demo_view_visibility=0.25, planner_world="perceived")
     out = json.loads(json.dumps(rec.to_json(), allow_nan=False))
-    want = {"protocol": "fair-v1", "robot_seed": 4, "distractors": True, "demo_view_occluded": True,
+    want = {"protocol": PROTOCOL, "robot_seed": 4, "distractors": True, "demo_view_occluded": True,
             "demo_view_visibility": 0.25, "planner_world": "perceived"}
     assert {k: out[k] for k in want} == want
     assert out["failure"] == "roles"

@@ -23,7 +23,7 @@ TASK = "pick_mug"
 
 
 def _key(**kw) -> ViewKey:
-    base = dict(task=TASK, scene="TaskConfig(occluders=True)", seed=7, camera_mode="av", protocol="fair-v1",
+    base = dict(task=TASK, scene="TaskConfig(occluders=True)", seed=7, camera_mode="av", protocol="fair-v2",
                 roles_method="location", robot="r0", pipeline="PipelineConfig()", demo="d0")
     return ViewKey(**{**base, **kw})
 
@@ -59,7 +59,7 @@ def test_round_trip_miss_and_key_mismatch(tmp_path):
     np.testing.assert_array_equal(got.physics, entry.physics)
     # every field of the key is part of it
     for field, value in (("seed", 8), ("roles_method", "match"), ("robot", "r1"), ("pipeline", "x"), ("demo", "d1"),
-                         ("scene", "TaskConfig(occluders=False)"), ("camera_mode", "static"), ("protocol", "fair-v2"),
+                         ("scene", "TaskConfig(occluders=False)"), ("camera_mode", "static"), ("protocol", "fair-v1"),
                          ("scene", "TaskConfig(max_yaw_deg=45.0)")):
         assert cache.get(dataclasses.replace(key, **{field: value})) is None, field
     # an entry under another key's name is refused, naming the file

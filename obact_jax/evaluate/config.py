@@ -21,7 +21,10 @@ BC_YAW_MODES = ("paper", "static")
 # The evaluation protocol the episodes run under, named on every record and in run.json.  "fair-v1" (issue 21):
 # occluders placed without the demonstration, the tool arm drawn at random among the feasible ones, a
 # population of robots (calibration per episode), d405 sensor noise and distractors in half of the scenes.
-PROTOCOL = "fair-v1"
+# "fair-v2": the same, with the tool a gripper holds from the start (Hammer Nail, Insert Coin) self-filtered
+# from the exploration's occupancy map (``robot.world.HeldTool``); under v1 the captured tool sat in its own
+# gripper's pads as map voxels, so every candidate view of those tasks was "in collision".
+PROTOCOL = "fair-v2"
 
 
 def _names(name: str, value, choices) -> tuple:

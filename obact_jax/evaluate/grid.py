@@ -326,6 +326,13 @@ def check_run_settings(out: str, settings: Mapping, store: EpisodeStore) -> None
                              f"or the same settings to resume")
         return
     if len(store):
+        # each record names its protocol: a store copied without its run.json (a shard's resume file) must
+        # not slip episodes of another protocol into this grid
+        other = sorted({str(r["protocol"]) for r in store.records(unique=False)
+                        if "protocol" in r and r["protocol"] != settings["protocol"]})
+        if other:
+            raise ValueError(f"--out {out}: {store.path} holds episodes of protocol {', '.join(other)}, this run is "
+                             f"{settings['protocol']!r}: use another --out")
         warnings.warn(f"{out} has episodes but no {RUN_FILE}: assuming they ran with the current settings",
                       RuntimeWarning, stacklevel=3)
     atomic_write_bytes(path, (json.dumps(dict(settings), indent=1) + "\n").encode())

@@ -164,7 +164,7 @@ class TTRecord:
     demo_observer: str  # the demo's observer arm
     demo_actor: str  # the demo's actor arm
     roles: RolesStage
-    protocol: str  # the evaluation protocol (``evaluate.config.PROTOCOL``, e.g. "fair-v1")
+    protocol: str  # the evaluation protocol (``evaluate.config.PROTOCOL``, e.g. "fair-v2")
     robot_seed: int  # the robot of the run's population (0..K-1): its calibration error and its demo
     distractors: bool  # the test scene has the two distractors
     demo_view_occluded: bool  # truth: an occluder crosses v*_demo's sight lines to the key part (this scene)
