@@ -10,7 +10,11 @@ Programs (shapes of the active-vision loop, ``PipelineConfig()``):
   4000 Gaussians, tile capacity 1024) on a synthetic textured floor seen from three cameras.
 Each program is lowered once and compiled at each level (``Lowered.compile(compiler_options=...)``), so the
 compile times compare the same HLO; the run time is the median of ``--repeats`` calls after one warm call.
-Writes ``results/compile.json`` with compile and run seconds per level and the level-2 / level-1 ratios.
+Writes ``results/compile.json`` (``--name``) with compile and run seconds per setting and the level-2 / level-1
+ratios.  ``--variant NAME`` times one setting in this process (run each in a fresh process with
+``OBACT_JAX_CACHE=off`` to compare settings without order effects); ``no_fusion_emitters`` is XLA's older
+elemental emitters (``measured/2026-12-18/compile_fusion_emitters_cpu.json``: the fit compiles 0.7x as long
+but runs 1.15x as long).
 Measured idle on 2026-12-17 (``measured/2026-12-17/compile_levels_cpu.json``): level 1 compiled no faster (IK
 2.9 vs 2.7 s, fit 8.4 vs 9.4 s) at the same run time, so obact_jax keeps XLA's level; the earlier 30-40 %
 gains came from a loaded machine and from timing the default level's compile first in a process.
@@ -38,7 +42,9 @@ from obact_jax.sim import ik  # noqa: E402
 from obact_jax.splat import Gaussians, render  # noqa: E402
 from obact_jax.splat import fit as F  # noqa: E402
 
-LEVELS = {"level2": {"xla_backend_optimization_level": 2}, "level1": {"xla_backend_optimization_level": 1}}
+# compiler settings compared (Lowered.compile(compiler_options=...)); "level2" is XLA's default
+LEVELS = {"level2": {"xla_backend_optimization_level": 2}, "level1": {"xla_backend_optimization_level": 1},
+          "no_fusion_emitters": {"xla_cpu_use_fusion_emitters": False}}
 
 
 def ik_program(n: int):
@@ -93,22 +99,32 @@ def measure(lowered, args, options: dict, repeats: int) -> tuple[float, Timing]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--variant", choices=tuple(LEVELS), default=None,
+                    help="compile with this setting only (one fresh process a setting: no order effects or "
+                         "in-process caches between settings); default: every setting, level2 and level1 compared")
+    ap.add_argument("--name", default="compile")
     args = ap.parse_args()
     if args.repeats < 1:
         ap.error("--repeats must be >= 1")
-    bench = Bench("compile", config={"repeats": args.repeats, "xla_flags": os.environ.get("XLA_FLAGS", "")})
+    bench = Bench(args.name, config={"repeats": args.repeats, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                                     "variant": args.variant})
+    variants = {args.variant: LEVELS[args.variant]} if args.variant else LEVELS
+    # the process's one-time compiler set-up, paid before any timed compile
+    jax.jit(lambda x: jnp.sin(x) * 2.0).lower(jnp.ones(3)).compile(
+        compiler_options=next(iter(variants.values())))
     programs = {"ik8": lambda: ik_program(8), "ik256": lambda: ik_program(256), "fit": fit_program}
     summary = {}
     for name, make in programs.items():
         lowered, call_args = make()
-        for level, options in LEVELS.items():
+        for level, options in variants.items():
             compile_s, run = measure(lowered, call_args, options, args.repeats)
             bench.add(f"{name}_{level}", run, program=name)
             summary[f"{name}_{level}"] = {"compile_s": compile_s, "run_median_s": run.median_s}
             print(f"{name:6s} {level}: compile {compile_s:6.2f} s, run {run.median_s:.4f} s", flush=True)
-        summary[f"{name}_compile_ratio_level2_over_level1"] = (summary[f"{name}_level2"]["compile_s"]
-                                                               / summary[f"{name}_level1"]["compile_s"])
-        bench.ratio(f"{name}_level2", f"{name}_level1", label="run time level2/level1", program=name)
+        if args.variant is None:
+            summary[f"{name}_compile_ratio_level2_over_level1"] = (summary[f"{name}_level2"]["compile_s"]
+                                                                   / summary[f"{name}_level1"]["compile_s"])
+            bench.ratio(f"{name}_level2", f"{name}_level1", label="run time level2/level1", program=name)
     bench.finish(extra={"summary": summary})
 
 
