@@ -285,8 +285,8 @@ class PerceivedChecker:
     (the believed right base places the second arm; the encoder readings map the physics' joints into
     believed ones); occupancy: the map (None = empty: robot + table only); config: the planners' settings;
     held: the tool a gripper holds (``HeldTool``), part of the robot for the captures' self-filter
-    (``observed_points``).  Holds a scratch MjData (not thread-safe).  ``with_map`` and ``allow_near`` return new checkers sharing
-    the compiled model.
+    (``observed_points``).  Holds a scratch MjData (not thread-safe).  ``with_map`` and ``allow_near`` return
+    new checkers sharing the compiled model.
     """
 
     world = "perceived"
