@@ -356,7 +356,8 @@ class PerceivedChecker:
         pts = np.asarray(points, np.float64).reshape(-1, 3)
         if not (radius >= 0 and np.all(np.isfinite(pts))):
             raise ValueError("allow_near needs finite points (K, 3) and radius >= 0")
-        out = PerceivedChecker(self.scene, self.calib, self.occupancy, self.config, held=self.held, _shared=self._shared)
+        out = PerceivedChecker(self.scene, self.calib, self.occupancy, self.config, held=self.held,
+                               _shared=self._shared)
         centres = (np.argwhere(np.ones(self.occupancy.config.shape, bool)) + 0.5) * self.occupancy.config.voxel \
             + np.asarray(self.occupancy.config.lo)
         near = np.zeros(len(centres), bool)
