@@ -123,3 +123,24 @@ def test_render_bad_input(rig):
         r.render(q[:-1], "left/wrist")
     with pytest.raises(ValueError, match="label"):
         r.render(q, "left/wrist", width=16, height=12).mask("cup")
+
+
+def test_one_gl_context_renders_every_size_as_a_renderer_of_that_size(rig):
+    """SceneRenderer keeps one GL context a scene and changes only the viewport between image sizes: each size's
+    RGB, depth and segmentation equal, bit for bit, those of a fresh renderer that only ever rendered that size,
+    in an order that goes up, down and back (the viewport of the size before must not leak)."""
+    scene, r = rig
+    data = __import__("mujoco").MjData(scene.model)
+    data.qpos[:] = scene.home_qpos()
+    __import__("mujoco").mj_forward(scene.model, data)
+    sizes = [(128, 96), (320, 240), (112, 84), (320, 240), (128, 96)]
+    shared = [r.render(data, "left/wrist", intrinsics=aloha.wrist_camera(w, h)) for w, h in sizes]
+    assert len(r._renderers) == 1
+    for (w, h), got in zip(sizes, shared):
+        with SceneRenderer(scene) as fresh:
+            want = fresh.render(data, "left/wrist", intrinsics=aloha.wrist_camera(w, h))
+        assert got.rgb.shape == (h, w, 3) and got.depth.shape == (h, w)
+        np.testing.assert_array_equal(got.rgb, want.rgb, err_msg=f"{w}x{h}")
+        np.testing.assert_array_equal(got.depth, want.depth, err_msg=f"{w}x{h}")
+        np.testing.assert_array_equal(got.seg, want.seg, err_msg=f"{w}x{h}")
+    assert (got.seg == scene.label_id("ball")).sum() > 0 or (got.seg > 0).sum() > 0  # it drew something

@@ -88,7 +88,7 @@ class SceneRenderer:
         self.scene = scene
         self.sensor = active(sensor)
         self._data = mujoco.MjData(scene.model)
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._renderers: dict[str, mujoco.Renderer] = {}  # "gl": the one context, made on the first render
         self._option = mujoco.MjvOption()
         mujoco.mjv_defaultOption(self._option)
         self._group_options: dict[int, mujoco.MjvOption] = {}
@@ -100,13 +100,20 @@ class SceneRenderer:
         ow, oh = self.scene.config.offscreen
         if width > ow or height > oh:
             raise ValueError(f"width x height must be at most {ow} x {oh} (SceneConfig.offscreen), got {width} x {height}")
-        key = (int(width), int(height))
-        if key not in self._renderers:
+        r = self._renderers.get("gl")
+        if r is None:
             r = mujoco.Renderer(self.scene.model, height=int(height), width=int(width))
             r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
             r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-            self._renderers[key] = r
-        return self._renderers[key]
+            self._renderers["gl"] = r
+        # One GL context serves every image size.  A mujoco.Renderer draws into the viewport (0, 0, W, H) of its
+        # context's offscreen buffer, which is SceneConfig.offscreen whatever W x H, and reads that viewport back;
+        # so another size is another viewport, the same pixels as a renderer made at that size (tested).  One
+        # context a size cost about 55 MB each with Mesa: a grid's 20 scene configs at three sizes held 3.3 GB.
+        if (r._width, r._height) != (int(width), int(height)):
+            r._width, r._height = int(width), int(height)
+            r._rect = mujoco.MjrRect(0, 0, int(width), int(height))
+        return r
 
     @staticmethod
     def _close_all(renderers: dict) -> None:
@@ -116,10 +123,10 @@ class SceneRenderer:
 
     def with_sensor(self, sensor: SensorNoiseConfig | None) -> "SceneRenderer":
         """A renderer of the same scene with ``sensor``'s noise (None or ``off()``: exact) that renders through
-        this one's GL contexts and scratch data.  A population of robots, each with its own camera noise, so
-        holds one set of contexts per scene instead of one per robot (about 50 MB a context and image size
-        with Mesa; a 5-robot grid grew by gigabytes).  Its ``close()`` frees nothing; this one's frees the
-        shared contexts (a later render opens them again).  Not thread-safe, with this one included."""
+        this one's GL context and scratch data.  A population of robots, each with its own camera noise, so
+        holds one context per scene instead of one per robot (about 55 MB a context with Mesa; a 5-robot grid
+        grew by gigabytes).  Its ``close()`` frees nothing; this one's frees the shared context (a later
+        render opens it again).  Not thread-safe, with this one included."""
         if sensor is not None and not isinstance(sensor, SensorNoiseConfig):
             raise ValueError(f"sensor must be a SensorNoiseConfig or None, got {type(sensor).__name__}")
         other = object.__new__(SceneRenderer)
