@@ -273,7 +273,7 @@ def held_tool(scene: AlohaScene, body: str, arm: str, T_link_body: np.ndarray) -
 def task_held_tool(task, ts, arm: str | None) -> HeldTool | None:
     """The tool a task's actor holds from the start (``task.welded``, e.g. Hammer Nail's hammer) in ``arm``'s
     gripper; None for tasks without one or when ``arm`` is None.  task: a ``sim.tasks`` Task; ts: its TaskScene."""
-    if not getattr(task, "welded", None) or arm is None:
+    if task.welded is None or arm is None:
         return None
     return held_tool(ts.scene, task.welded, arm, task.T_gripper_welded())
 
@@ -453,8 +453,7 @@ class PerceivedChecker:
         dist = _geom_sdf(sh["types"], sh["sizes"], local).min(0)
         if self.held is not None:
             # the tool's geoms ride on the holding arm's gripper link, posed by the same forward kinematics
-            m, d = sh["model"], sh["data"]
-            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{self.held.arm}/gripper_link")
+            d, b = sh["data"], self.scene.model.body(f"{self.held.arm}/gripper_link").id
             T_link = host.pose(d.xmat[b].reshape(3, 3), d.xpos[b])
             T = T_link @ self.held.T_link_geom
             local = np.einsum("gij,gni->gnj", T[:, :3, :3], pts[None] - T[:, None, :3, 3])
