@@ -120,3 +120,25 @@ def test_ik_bad_input():
         ik.solve_ik(jax.random.key(0), SE3(jnp.full((2, 7), jnp.nan)), params)
     with pytest.raises(ValueError, match="arm"):
         K.arm_params("middle")
+
+
+def test_ik_batches_past_the_largest_bucket_run_in_chunks_with_the_same_result(monkeypatch):
+    """80 targets x 8 seeds = 640 rows run as two 512-row calls of the one compiled program; one 1024-row call
+    (a bucket that large) gives the same joints and residuals: the rows descend independently."""
+    params = K.arm_params("right")
+    rng = np.random.default_rng(3)
+    q = jnp.asarray(aloha.HOME_JOINTS + rng.uniform(-0.3, 0.3, (80, 6)), jnp.float32)
+    targets = K.fk_ee(q, params)
+    assert ik.IKConfig().n_seeds == 8
+    calls = []
+    solve_rows = ik._solve_rows
+    monkeypatch.setattr(ik, "_solve_rows", lambda *a: calls.append(a[0].shape[0]) or solve_rows(*a))
+    chunked = ik.solve_ik(jax.random.key(2), targets, params)
+    assert calls == [512, 512]
+    monkeypatch.setattr(ik, "ROW_BUCKETS", (64, 1024))
+    whole = ik.solve_ik(jax.random.key(2), targets, params)
+    assert calls == [512, 512, 1024]
+    np.testing.assert_allclose(np.asarray(chunked.q), np.asarray(whole.q), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(chunked.pos_err), np.asarray(whole.pos_err), atol=1e-7)
+    assert np.asarray(chunked.feasible).mean() >= 0.95
+    np.testing.assert_array_equal(np.asarray(chunked.feasible), np.asarray(whole.feasible))

@@ -374,7 +374,7 @@ def _feasible_fn(calib, arm, checker, data, config: PipelineConfig):
 
     def fn(T: SE3):
         M = host.to_matrix(T)
-        # any batch size: the IK pads its rows to a few buckets itself (sim.ik.ROW_BUCKETS)
+        # any batch size: the IK pads its rows to two buckets itself (sim.ik.ROW_BUCKETS)
         q, ok, _, _ = robot.camera_ik(calib, arm, M, config=config.candidate_ik)
         qj = robot.planning_joints(checker, arm, robot.true_joints(calib, arm, q))
         out = np.zeros(len(M), bool)

@@ -2,8 +2,9 @@
 
 Every target is solved from several seeds at once (the caller's configuration first, the rest uniform in
 the joint limits): each (target, seed) pair is one row, and all rows descend in one jitted call, vmapped,
-with joint limits enforced by clipping each step.  The rows are padded to one of a few sizes
-(``ROW_BUCKETS``) and the ``IKConfig`` numbers are traced, so every caller shares a few compiled programs.
+with joint limits enforced by clipping each step.  The rows are padded to one of two sizes (``ROW_BUCKETS``;
+larger batches run in chunks of the larger) and the ``IKConfig`` numbers are traced, so every caller shares
+two compiled programs.
 The kept solution per target (chosen on the host) is the feasible seed closest to ``q_init`` (or the
 smallest residual when no seed is feasible); ``feasible`` says whether it meets the tolerances.
 """
@@ -112,13 +113,17 @@ def _solve_one(q0, target_pos, target_rot_inv, T_ee_tool: SE3, knobs):
     return q, pos_err, rot_err
 
 
-# Rows (targets x seeds) are padded to one of these sizes (then to multiples of the largest), so the IK of
-# every caller and IKConfig shares a few compiled programs: a cold ``obact demo`` compiled six, ~4.7 s each.
-ROW_BUCKETS = (64, 512, 4096)
+# Rows (targets x seeds) are padded to one of these sizes, and a batch larger than the largest runs as
+# chunks of it, so the IK of every caller and IKConfig shares two compiled programs (a cold ``obact demo``
+# compiled six at first, ~4.7 s each; then three, 64 / 512 / 4096 rows, 8.0 s in all: measured with
+# ``benchmarks/profile_compiles.py``).  Chunks cost no run time: 4096 rows took 780 ms as one call and 645 ms
+# as eight calls of 512 (medians of 5, idle, 2026-12-18).
+ROW_BUCKETS = (64, 512)
 _LO, _HI = aloha.JOINT_LIMITS[:, 0].astype(np.float32), aloha.JOINT_LIMITS[:, 1].astype(np.float32)  # host side
 
 
 def _row_bucket(rows: int) -> int:
+    """The padded row count of a batch of ``rows``: a bucket, or a multiple of the largest (run in chunks)."""
     for b in ROW_BUCKETS:
         if rows <= b:
             return b
@@ -153,9 +158,12 @@ def _solve_batch(key, T_base_tool: np.ndarray, T_ee_tool: np.ndarray, q_init: np
     targets = np.repeat(T_base_tool, s, axis=0)
     pad = lambda x: np.concatenate([x, np.broadcast_to(x[:1], (rows - n * s, *x.shape[1:]))])  # noqa: E731
     knobs = np.array([config.n_iters, config.damping, config.max_step, config.rot_weight], np.float32)
-    q, pe, re = _solve_rows(pad(seeds), SE3(pad(targets)), SE3(T_ee_tool), knobs)
-    q = np.asarray(q)[: n * s].reshape(n, s, 6)
-    pe, re = np.asarray(pe)[: n * s].reshape(n, s), np.asarray(re)[: n * s].reshape(n, s)
+    seeds, targets, tool = pad(seeds), pad(targets), SE3(T_ee_tool)
+    chunk = min(rows, ROW_BUCKETS[-1])
+    parts = [_solve_rows(seeds[i:i + chunk], SE3(targets[i:i + chunk]), tool, knobs) for i in range(0, rows, chunk)]
+    q, pe, re = (np.concatenate([np.asarray(p[j]) for p in parts]) for j in range(3))
+    q = q[: n * s].reshape(n, s, 6)
+    pe, re = pe[: n * s].reshape(n, s), re[: n * s].reshape(n, s)
     ok = (pe <= np.float32(config.pos_tol)) & (re <= np.float32(math.radians(config.rot_tol_deg)))
     dist = np.sum((q - q_init[:, None, :]) ** 2, axis=-1)
     score = np.where(ok, dist, np.float32(1e6) + pe + np.float32(config.rot_weight) * re)
