@@ -130,6 +130,26 @@ def test_same_result_under_jit_and_vmap_over_keys(scene):
         assert dt < 2e-5 and dr < 1e-4
 
 
+def test_depth_padding_to_the_bucket_changes_no_result(scene):
+    """A test image smaller than the capture (the pipeline's work renders) is zero-padded to DEPTH_BUCKET with
+    its camera so that every size shares one RANSAC program: the result is that of the unpadded program."""
+    from dataclasses import replace
+
+    from obact_jax.vision import registration as R
+
+    matches, depth_d, depth_t, _, _, _ = scene
+    crop, cam_crop = depth_t[:150, :200], replace(CAM, width=200, height=150)  # matches past the crop: no depth
+    key = jax.random.PRNGKey(4)
+    got = relative_object_pose(key, matches, depth_d, crop, CAM, cam_crop, **FAST)
+    m = matches.pad(FAST["max_matches"])
+    ref = R._relative_pose_jit(key, m.uv_a, m.uv_b, m.confidence, m.valid, jnp.asarray(depth_d), jnp.asarray(crop),
+                               CAM, cam_crop, FAST["num_hypotheses"], 4, 0.005, jnp.int32(6), "nearest", 0.01, 2)
+    assert bool(got.valid) and int(got.num_lifted) < int(relative_object_pose(key, matches, depth_d, depth_t, CAM,
+                                                                              CAM, **FAST).num_lifted)
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(ref)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_degenerate_inputs_give_invalid_not_nan(scene):
     matches, depth_d, depth_t, _, _, _ = scene
     key = jax.random.PRNGKey(0)

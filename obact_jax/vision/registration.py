@@ -125,6 +125,19 @@ def _relative_pose_impl(key, uv_a, uv_b, conf, mvalid, depth_demo, depth_test, c
 
 _relative_pose_jit = jax.jit(_relative_pose_impl, static_argnums=(9, 10, 11, 13, 14, 15))
 
+# Depth images are zero-padded at the bottom and right up to multiples of this (the wrist camera's capture
+# size, H x W), so the captures (roles, trajectory transfer) and the pipeline's smaller work renders
+# (registration) share one compiled RANSAC program instead of one per image size (~3 s of XLA compile each
+# on this CPU).  Zero depth reads as "no reading" and the intrinsics do not change, so no lifted point moves.
+DEPTH_BUCKET = (240, 320)
+
+
+def _pad_depth(depth: Array, camera: Camera, shape: tuple[int, int]) -> tuple[Array, Camera]:
+    """(H, W) depth and its camera -> the depth zero-padded to ``shape`` and the camera of that size."""
+    h, w = depth.shape
+    depth = jnp.pad(depth, ((0, shape[0] - h), (0, shape[1] - w)))
+    return depth, dataclasses.replace(camera, width=shape[1], height=shape[0])
+
 
 def relative_object_pose(key: Array, matches: Matches, depth_demo: Array, depth_test: Array, camera_demo: Camera,
                          camera_test: Camera, *, num_hypotheses: int = 256, inlier_threshold: float = 0.005,
@@ -141,8 +154,9 @@ def relative_object_pose(key: Array, matches: Matches, depth_demo: Array, depth_
     size so repeated calls reuse one compiled program; None keeps the given size (then
     the matches must already be fixed-size for jit reuse).  ``valid`` is False with
     fewer than ``min_inliers`` inliers (no matches, no depth, or no consensus); the pose
-    is then the identity.  Nothing raises for degenerate data; bad shapes and arguments
-    raise ValueError.  Returns RelativePose.
+    is then the identity.  Both depths are zero-padded to a common multiple of ``DEPTH_BUCKET`` (no result
+    changes) so that calls at every image size share one program.  Nothing raises for degenerate data; bad
+    shapes and arguments raise ValueError.  Returns RelativePose.
     """
     depth_demo, depth_test = jnp.asarray(depth_demo), jnp.asarray(depth_test)
     for name, dep, cam in (("depth_demo", depth_demo, camera_demo), ("depth_test", depth_test, camera_test)):
@@ -174,6 +188,11 @@ def relative_object_pose(key: Array, matches: Matches, depth_demo: Array, depth_
     elif matches.uv_a.shape[0] < sample_size:
         # Too few rows to even draw a sample: pad so RANSAC runs and reports valid=False.
         matches = matches.pad(sample_size)
+    bh, bw = DEPTH_BUCKET
+    shape = (-(-max(depth_demo.shape[0], depth_test.shape[0]) // bh) * bh,
+             -(-max(depth_demo.shape[1], depth_test.shape[1]) // bw) * bw)
+    depth_demo, camera_demo = _pad_depth(depth_demo, camera_demo, shape)
+    depth_test, camera_test = _pad_depth(depth_test, camera_test, shape)
     return _relative_pose_jit(
         key, jnp.asarray(matches.uv_a, jnp.float32), jnp.asarray(matches.uv_b, jnp.float32),
         jnp.asarray(matches.confidence, jnp.float32), jnp.asarray(matches.valid, bool), depth_demo, depth_test,
