@@ -132,7 +132,8 @@ def test_same_result_under_jit_and_vmap_over_keys(scene):
 
 def test_depth_padding_to_the_bucket_changes_no_result(scene):
     """A test image smaller than the capture (the pipeline's work renders) is zero-padded to DEPTH_BUCKET with
-    its camera so that every size shares one RANSAC program: the result is that of the unpadded program."""
+    its camera so that every size shares one RANSAC program: the result is that of the unpadded program, and
+    other sizes and thresholds compile nothing new."""
     from dataclasses import replace
 
     from obact_jax.vision import registration as R
@@ -148,6 +149,11 @@ def test_depth_padding_to_the_bucket_changes_no_result(scene):
                                                                               CAM, **FAST).num_lifted)
     for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(ref)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # another image size and another inlier threshold reuse the program (roles at 5 mm, registration at 8 mm)
+    programs = R._relative_pose_jit._cache_size()
+    small, cam_small = depth_t[:96, :128], replace(CAM, width=128, height=96)
+    relative_object_pose(key, matches, depth_d, small, CAM, cam_small, inlier_threshold=0.008, **FAST)
+    assert R._relative_pose_jit._cache_size() == programs
 
 
 def test_degenerate_inputs_give_invalid_not_nan(scene):

@@ -127,7 +127,8 @@ def procrustes_ransac(
         raise ValueError(f"procrustes_ransac: sample_size must be >= 3, got {sample_size}")
     if num_hypotheses < 1:
         raise ValueError(f"procrustes_ransac: num_hypotheses must be >= 1, got {num_hypotheses}")
-    if not inlier_threshold > 0:
+    # traced inside a caller's jit (relative_object_pose, which checked it): one program serves every threshold
+    if not isinstance(inlier_threshold, jax.core.Tracer) and not inlier_threshold > 0:
         raise ValueError(f"procrustes_ransac: inlier_threshold must be positive, got {inlier_threshold}")
     n = src.shape[0]
     if mask is None:
@@ -188,4 +189,4 @@ def _ransac_impl(key, src, dst, mask, num_hypotheses, sample_size, inlier_thresh
     return t_out, inl, num_inliers, valid
 
 
-_ransac_jit = jax.jit(_ransac_impl, static_argnums=(4, 5, 6, 7))
+_ransac_jit = jax.jit(_ransac_impl, static_argnums=(4, 5, 7))  # the threshold is traced: no recompile per value

@@ -123,7 +123,8 @@ def _relative_pose_impl(key, uv_a, uv_b, conf, mvalid, depth_demo, depth_test, c
     return RelativePose(t, n_inl, jnp.sum(mask.astype(jnp.int32)), inl, rmse, valid)
 
 
-_relative_pose_jit = jax.jit(_relative_pose_impl, static_argnums=(9, 10, 11, 13, 14, 15))
+# the inlier threshold and count are traced: roles (5 mm) and the registration (8 mm) share one program
+_relative_pose_jit = jax.jit(_relative_pose_impl, static_argnums=(9, 10, 13, 14, 15))
 
 # Depth images are zero-padded at the bottom and right up to multiples of this (the wrist camera's capture
 # size, H x W), so the captures (roles, trajectory transfer) and the pipeline's smaller work renders
@@ -196,7 +197,7 @@ def relative_object_pose(key: Array, matches: Matches, depth_demo: Array, depth_
     return _relative_pose_jit(
         key, jnp.asarray(matches.uv_a, jnp.float32), jnp.asarray(matches.uv_b, jnp.float32),
         jnp.asarray(matches.confidence, jnp.float32), jnp.asarray(matches.valid, bool), depth_demo, depth_test,
-        camera_demo, camera_test, int(num_hypotheses), int(sample_size), float(inlier_threshold),
+        camera_demo, camera_test, int(num_hypotheses), int(sample_size), jnp.float32(inlier_threshold),
         jnp.int32(min_inliers),
         interpolation, float(max_depth_step), int(refine_iterations))
 
