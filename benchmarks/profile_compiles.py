@@ -40,12 +40,18 @@ PHASES = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
 CACHE_HIT = "/jax/compilation_cache/cache_hits"
 
 
+# the Lie-group and camera helpers are leaves that every module calls eagerly: a compile is charged to the
+# line that called them, which is the one to change
+LEAVES = ("/obact_jax/geometry/se3.py", "/obact_jax/geometry/camera.py")
+
+
 def _caller() -> str:
-    """``file:line`` of the innermost frame of this project (obact_jax, tests, examples) on the stack: where
-    an eager operation or a jitted call asked for the compile."""
+    """``file:line`` of the innermost frame of this project (obact_jax, tests, examples) outside ``LEAVES`` on
+    the stack: where an eager operation or a jitted call asked for the compile."""
     for fr in reversed(traceback.extract_stack()[:-3]):
         f = fr.filename.replace(os.sep, "/")
-        if "/site-packages/" not in f and any(k in f for k in ("/obact_jax/", "/tests/", "/examples/", "/kernels/")):
+        if "/site-packages/" not in f and not f.endswith(LEAVES) and \
+                any(k in f for k in ("/obact_jax/", "/tests/", "/examples/", "/kernels/")):
             return f"{f.rsplit('/', 2)[-2]}/{f.rsplit('/', 1)[-1]}:{fr.lineno}"
     return "?"
 
