@@ -72,6 +72,12 @@ class CompileProfile:
         jax.monitoring.register_event_duration_secs_listener(self._on_duration)
         jax.monitoring.register_event_listener(self._on_event)
 
+    def uninstall(self) -> None:
+        from jax._src import monitoring  # the public module has no unregister (jax 0.10)
+
+        monitoring.unregister_event_duration_listener(self._on_duration)
+        monitoring.unregister_event_listener(self._on_event)
+
     def _on_event(self, event: str, **kw) -> None:
         if event == CACHE_HIT:
             self._hit.pending = True  # the next backend "compile" of this thread is the cache's load

@@ -58,3 +58,33 @@ def test_the_command_turns_the_cache_on_before_its_work(monkeypatch):
     with pytest.raises(SystemExit):  # a bad option: main stops after the cache is on, before any work
         cli.main(["eval", "--method", "tt", "--episodes", "0"])
     assert calls == [((), {})]
+
+
+def test_compile_profile_names_each_program_its_compiles_and_the_asking_line():
+    """benchmarks/profile_compiles.py's listener: a new program is one compile of its name, charged to the
+    test line that called it; a second call with the same shapes compiles nothing; another shape does."""
+    import jax.numpy as jnp
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+    from profile_compiles import CompileProfile
+
+    def profiled_program_xyz(x):
+        return jnp.sin(x) * 3.0 + jnp.cumsum(x)
+
+    f = jax.jit(profiled_program_xyz)
+    prof = CompileProfile()
+    prof.install()
+    try:
+        f(jnp.ones(7)), f(jnp.ones(7)), f(jnp.ones(9))
+    finally:
+        prof.uninstall()
+    rep = prof.report(1.0)
+    row = next(p for p in rep["programs"] if p["name"] == "jit(profiled_program_xyz)")
+    assert row["compiles"] == 2 and row["compile_s"] + row["cache_load_s"] > 0
+    assert list(row["callers_s"]) == [f"tests/test_compilation.py:{_line_of('f(jnp.ones(7)), f(jnp.ones(7))')}"]
+    assert rep["totals"]["total_s"] >= row["total_s"]
+
+
+def _line_of(text: str) -> int:
+    with open(__file__) as fh:
+        return next(i for i, line in enumerate(fh, 1) if text in line and "_line_of" not in line)
