@@ -13,8 +13,8 @@ compile times compare the same HLO; the run time is the median of ``--repeats`` 
 Writes ``results/compile.json`` (``--name``) with compile and run seconds per setting and the level-2 / level-1
 ratios.  ``--variant NAME`` times one setting in this process (run each in a fresh process with
 ``OBACT_JAX_CACHE=off`` to compare settings without order effects); ``no_fusion_emitters`` is XLA's older
-elemental emitters (``measured/2026-12-18/compile_fusion_emitters_cpu.json``: the fit compiles 0.7x as long
-but runs 1.15x as long).
+elemental emitters (``measured/2026-12-18/compile_fusion_emitters/``: the fit compiles in 0.64x the time but
+runs 1.34x as long).
 Measured idle on 2026-12-17 (``measured/2026-12-17/compile_levels_cpu.json``): level 1 compiled no faster (IK
 2.9 vs 2.7 s, fit 8.4 vs 9.4 s) at the same run time, so obact_jax keeps XLA's level; the earlier 30-40 %
 gains came from a loaded machine and from timing the default level's compile first in a process.

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import os
 import sys
 import threading
@@ -32,7 +31,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
-from harness import RESULTS_DIR  # noqa: E402
+from harness import RESULTS_DIR, provenance, write_json_atomic  # noqa: E402
 
 PHASES = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
@@ -159,13 +158,11 @@ def main(argv: list[str] | None = None) -> int:
 
         rc = obact(rest) or 0
         report = prof.report(time.perf_counter() - t0)
-    report.update(command=("pytest " if args.pytest else "obact ") + " ".join(rest), rc=int(rc))
+    report.update(command=("pytest " if args.pytest else "obact ") + " ".join(rest), rc=int(rc),
+                  provenance=provenance())
     os.makedirs(RESULTS_DIR, exist_ok=True)
     path = os.path.join(RESULTS_DIR, f"{args.name}.json")
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(report, f, indent=1)
-    os.replace(tmp, path)
+    write_json_atomic(path, report)
     t = report["totals"]
     print(f"\nwall {report['wall_s']:.1f} s; {report['compiles']} compiles of {report['distinct_programs']} programs: "
           f"trace {t['trace_s']:.1f} s, lower {t['lower_s']:.1f} s, XLA {t['compile_s']:.1f} s, "

@@ -130,9 +130,11 @@ def test_one_gl_context_renders_every_size_as_a_renderer_of_that_size(rig):
     RGB, depth and segmentation equal, bit for bit, those of a fresh renderer that only ever rendered that size,
     in an order that goes up, down and back (the viewport of the size before must not leak)."""
     scene, r = rig
-    data = __import__("mujoco").MjData(scene.model)
+    import mujoco
+
+    data = mujoco.MjData(scene.model)
     data.qpos[:] = scene.home_qpos()
-    __import__("mujoco").mj_forward(scene.model, data)
+    mujoco.mj_forward(scene.model, data)
     sizes = [(128, 96), (320, 240), (112, 84), (320, 240), (128, 96)]
     shared = [r.render(data, "left/wrist", intrinsics=aloha.wrist_camera(w, h)) for w, h in sizes]
     assert len(r._renderers) == 1
