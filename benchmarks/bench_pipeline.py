@@ -242,6 +242,8 @@ def main() -> None:
                     help="PipelineConfig.planner_world (truth: the records before 2026-12-17)")
     ap.add_argument("--actor-rule", choices=("random", "travel"), default="random",
                     help="TaskConfig.actor_rule (travel: the records before 2026-12-17)")
+    ap.add_argument("--fit-steps", type=int, default=None, help="FitConfig.steps (default: the config's)")
+    ap.add_argument("--num-gaussians", type=int, default=None, help="FitConfig.num_gaussians (default: the config's)")
     ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="pipeline")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
@@ -251,6 +253,9 @@ def main() -> None:
     config = PipelineConfig.fast() if args.fast else PipelineConfig()
     config = dataclasses.replace(config, roles=args.roles, mask_arms=not args.no_mask_arms,
                                  planner_world=args.planner_world)
+    fit = {k: v for k, v in (("steps", args.fit_steps), ("num_gaussians", args.num_gaussians)) if v is not None}
+    if fit:
+        config = dataclasses.replace(config, fit=dataclasses.replace(config.fit, **fit))
     task = get_task(args.task)
     scenes, skipped = [], []
     meta = {"task": args.task, "fast": args.fast, "roles": args.roles, "sensor_noise": args.sensor_noise,

@@ -138,7 +138,8 @@ def test_ik_batches_past_the_largest_bucket_run_in_chunks_with_the_same_result(m
     monkeypatch.setattr(ik, "ROW_BUCKETS", (64, 1024))
     whole = ik.solve_ik(jax.random.key(2), targets, params)
     assert calls == [512, 512, 1024]
-    np.testing.assert_allclose(np.asarray(chunked.q), np.asarray(whole.q), atol=1e-6)
+    # float32 rounding of 60 descent steps compiled for two row counts: agreement to a few 1e-6 rad
+    np.testing.assert_allclose(np.asarray(chunked.q), np.asarray(whole.q), atol=1e-5)
     np.testing.assert_allclose(np.asarray(chunked.pos_err), np.asarray(whole.pos_err), atol=1e-7)
     assert np.asarray(chunked.feasible).mean() >= 0.95
     np.testing.assert_array_equal(np.asarray(chunked.feasible), np.asarray(whole.feasible))

@@ -95,9 +95,11 @@ def hemisphere_candidates(centre, config: CandidateConfig = CandidateConfig()) -
     )
     r, el, az = r.ravel(), el.ravel(), az.ravel()
     direction = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
-    c = jnp.asarray(centre, dtype)
-    eye = c + jnp.asarray(r[:, None] * direction, dtype)
-    poses = look_at(eye, jnp.broadcast_to(c, eye.shape), up=(0.0, 0.0, 1.0))
+    # NumPy in the working dtype (the same IEEE sums as jnp's): eager jnp operations here compiled on a cold run
+    c = np.asarray(centre, dtype)
+    eye = c + np.asarray(r[:, None] * direction, dtype)
+    poses = look_at(eye, np.broadcast_to(c, eye.shape), up=(0.0, 0.0, 1.0))
+    eye = jnp.asarray(eye)
     return Candidates(
         T_world_cam=poses, eye=eye, radius=jnp.asarray(r, dtype), elevation=jnp.asarray(el, dtype),
         azimuth=jnp.asarray(az, dtype), feasible=jnp.ones((r.shape[0],), bool),

@@ -332,7 +332,8 @@ class ViewPlan:
 
 # ---------------------------------------------------------------------------------------------- helpers
 def _stack_cameras(cams: list[Camera]) -> Camera:
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]), *cams)
+    # stacked in NumPy: jnp.stack compiled a program per leaf and count on a cold run
+    return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x, np.float32) for x in xs])), *cams)
 
 
 def demo_window(demo: robot.Observation, size: tuple[int, int]) -> DemoWindow:
@@ -343,12 +344,23 @@ def demo_window(demo: robot.Observation, size: tuple[int, int]) -> DemoWindow:
                       win.camera(demo.camera))
 
 
+# jitted: eagerly, each frame change compiled a dozen single operations per batch size on a cold run
+@jax.jit
+def _recon_from_robot(T_robot_recon, T_robot_cam: SE3) -> SE3:
+    return T_robot_recon.inverse().transform_pose(T_robot_cam)
+
+
+@jax.jit
+def _robot_from_recon(T_robot_recon, T_recon_cam: SE3) -> SE3:
+    return T_robot_recon.transform_pose(T_recon_cam)
+
+
 def _to_recon(fit: FitResult, T_robot_cam: np.ndarray) -> SE3:
-    return fit.T_robot_recon.inverse().transform_pose(host.to_se3(T_robot_cam))
+    return _recon_from_robot(fit.T_robot_recon, host.to_se3(T_robot_cam))
 
 
 def _to_robot(fit: FitResult, T_recon_cam: SE3) -> np.ndarray:
-    return host.to_matrix(fit.T_robot_recon.transform_pose(T_recon_cam))
+    return host.to_matrix(_robot_from_recon(fit.T_robot_recon, T_recon_cam))
 
 
 def _render_view(fit: FitResult, camera: Camera, T_robot_cam: np.ndarray, render: RenderConfig):
@@ -541,7 +553,7 @@ def refine_stage(fit: FitResult, init: Initialisation, feasible, config: Pipelin
     """Stage 7: eq. 7 from ``init.starts`` in the reconstruction frame (feasibility judged in the robot frame
     by ``feasible``), and the 3DGS pictures at the initial and refined views."""
     def feasible_recon(T_recon: SE3):
-        return feasible(fit.T_robot_recon.transform_pose(T_recon))
+        return feasible(_robot_from_recon(fit.T_robot_recon, T_recon))
 
     ref = refine_views(fit.gaussians, init.work_camera, _to_recon(fit, init.starts), init.demo.rgb, init.demo.mask,
                        init.grip_mask, config=config.refine, feasible_fn=feasible_recon)

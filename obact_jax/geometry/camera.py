@@ -161,13 +161,18 @@ def depth_to_points(depth: Array, camera: Camera, mask: Array | None = None):
 def batch_cameras(camera: Camera, n: int) -> Camera:
     """One Camera with (n,) float32 leaves: a single camera is shared by all n views; a batched one (e.g. a
     crop window per view, ``Camera.crop``) must already have one entry per view."""
-    fx = jnp.asarray(camera.fx)
-    if fx.ndim == 0:
-        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (n,)), camera)
-    if fx.shape != (n,):
+    shape = np.shape(camera.fx)
+    if shape not in ((), (n,)):
         raise ValueError(f"camera must be one Camera or a batch of {n} (one per view), got leaves of shape "
-                         f"{fx.shape}")
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), camera)
+                         f"{shape}")
+
+    def leaf(x):
+        if isinstance(x, jax.core.Tracer):
+            return jnp.broadcast_to(jnp.asarray(x, jnp.float32), (n,))
+        # concrete leaves in NumPy: an eager broadcast compiled a program per count on a cold run
+        return jnp.asarray(np.broadcast_to(np.asarray(x, np.float32), (n,)))
+
+    return jax.tree_util.tree_map(leaf, camera)
 
 
 def depth_normals(pts: Array, valid: Array, max_ratio: float = 3.0, max_jump: float = 0.3):

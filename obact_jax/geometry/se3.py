@@ -478,6 +478,11 @@ def look_at(eye: Array, target: Array, up: Array = (0.0, 0.0, 1.0)) -> SE3:
     check_shape("target", target, (..., 3))
     check_finite("eye", eye)
     check_finite("target", target)
+    return _look_at(eye, target, up)
+
+
+@jax.jit  # one program per shape; eagerly, ~20 operations each compiled on a cold run
+def _look_at(eye, target, up) -> SE3:
     eye = jnp.asarray(eye, jnp.result_type(float))
     target = jnp.asarray(target, eye.dtype)
     up = jnp.broadcast_to(jnp.asarray(up, eye.dtype), jnp.broadcast_shapes(eye.shape, target.shape))

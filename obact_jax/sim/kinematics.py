@@ -57,6 +57,8 @@ def arm_params(arm: str) -> ArmParams:
     return ArmParams(base_pose(arm), T_ee_cam())
 
 
+# jitted: called from host code, the chain ran as ~100 eagerly compiled operations (about 2 s of a cold demo)
+@jax.jit
 def fk_links(q: Array) -> SE3:
     """Link poses in the base frame. q: (..., 6) radians -> SE3 (..., 7): the six links, then ee."""
     q = jnp.asarray(q)
@@ -74,21 +76,25 @@ def fk_links(q: Array) -> SE3:
     return SE3(jnp.stack(out, axis=-2))
 
 
+@jax.jit
 def fk_ee_base(q: Array) -> SE3:
     """End-effector pose in the arm's base frame. q: (..., 6) -> SE3 (...,)."""
     return SE3(fk_links(q).wxyz_xyz[..., 6, :])
 
 
+@jax.jit
 def fk_ee(q: Array, params: ArmParams) -> SE3:
     """End-effector pose in the world. q: (..., 6) -> SE3 (...,)."""
     return params.T_world_base @ fk_ee_base(q)
 
 
+@jax.jit
 def fk_camera(q: Array, params: ArmParams) -> SE3:
     """Wrist camera pose T_world_cam (OpenCV axes). q: (..., 6) -> SE3 (...,)."""
     return params.T_world_base @ fk_ee_base(q) @ params.T_ee_cam
 
 
+@jax.jit
 def fk_camera_base(q: Array, params: ArmParams) -> SE3:
     """Wrist camera pose in the arm's base frame T_base_cam. q: (..., 6) -> SE3 (...,)."""
     return fk_ee_base(q) @ params.T_ee_cam

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -67,11 +68,17 @@ def perfect_calibration() -> Calibration:
     return Calibration(true, dict(true), {a: jnp.zeros(6, jnp.float32) for a in aloha.ARMS})
 
 
-def _calibration(key: Array, hand_eye, base, encoders) -> Calibration:
+def _true_arms() -> dict:
+    """{'left': ArmParams, 'right': ArmParams}, the true calibration; built outside any jit (its constants are
+    cached, and a cache filled inside a trace would hold tracers)."""
+    return {a: arm_params(a) for a in aloha.ARMS}
+
+
+def _calibration(key: Array, true: dict, hand_eye, base, encoders) -> Calibration:
     """The calibration of one draw of errors: ``hand_eye(key, T_ee_cam)`` and ``base(key, T_world_base)`` give
     an arm's believed poses (the base only for the right arm: the left base defines the robot's world),
-    ``encoders(key)`` its (6,) encoder offsets; the keys are split from ``key`` in one fixed order."""
-    true = {a: arm_params(a) for a in aloha.ARMS}
+    ``encoders(key)`` its (6,) encoder offsets; the keys are split from ``key`` in one fixed order; ``true``:
+    ``_true_arms()``."""
     k_he, k_enc, k_base = jax.random.split(key, 3)
     he_keys = jax.random.split(k_he, len(aloha.ARMS))
     enc_keys = jax.random.split(k_enc, len(aloha.ARMS))
@@ -85,10 +92,18 @@ def _calibration(key: Array, hand_eye, base, encoders) -> Calibration:
     return Calibration(true, believed, offsets)
 
 
+# jitted, as is calibration_of_size: eagerly, one draw compiled about 60 single operations on a cold run
 def sample_calibration(key: Array, config: CalibrationNoiseConfig = CalibrationNoiseConfig()) -> Calibration:
     """A seeded calibration error.  key: PRNG key; the same key gives the same errors."""
+    if not isinstance(config, CalibrationNoiseConfig):
+        raise ValueError(f"config must be a CalibrationNoiseConfig, got {type(config).__name__}")
+    return _sample_calibration(key, _true_arms(), config)
+
+
+@partial(jax.jit, static_argnames=("config",))
+def _sample_calibration(key: Array, true: dict, config: CalibrationNoiseConfig) -> Calibration:
     return _calibration(
-        key, lambda k, T: _perturb(k, T, config.hand_eye_trans_std, config.hand_eye_rot_std_deg),
+        key, true, lambda k, T: _perturb(k, T, config.hand_eye_trans_std, config.hand_eye_rot_std_deg),
         lambda k, T: _perturb(k, T, config.base_trans_std, config.base_rot_std_deg),
         lambda k: math.radians(config.encoder_offset_std_deg) * jax.random.normal(k, (6,), jnp.float32))
 
@@ -137,8 +152,13 @@ def calibration_of_size(key: Array, size: CalibrationErrorSize) -> Calibration:
     ``CalibrationErrorSize()`` (all zero) is ``perfect_calibration()`` to float32 rounding."""
     if not isinstance(size, CalibrationErrorSize):
         raise ValueError(f"size must be a CalibrationErrorSize, got {type(size).__name__}")
+    return _calibration_of_size(key, _true_arms(), size)
+
+
+@partial(jax.jit, static_argnames=("size",))
+def _calibration_of_size(key: Array, true: dict, size: CalibrationErrorSize) -> Calibration:
     return _calibration(
-        key, lambda k, T: _fixed_step(k, T, size.hand_eye_mm / 1000.0, size.hand_eye_deg),
+        key, true, lambda k, T: _fixed_step(k, T, size.hand_eye_mm / 1000.0, size.hand_eye_deg),
         lambda k, T: _fixed_step(k, T, size.base_mm / 1000.0, size.base_deg),
         lambda k: math.radians(size.encoder_deg)
         * jnp.where(jax.random.bernoulli(k, 0.5, (6,)), 1.0, -1.0).astype(jnp.float32))

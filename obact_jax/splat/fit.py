@@ -279,6 +279,8 @@ def align_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3) -> tuple[S
     return sim, well_posed
 
 
+# one program (eagerly, about 30 operations compiled one by one: about 2 s of a cold demo)
+@partial(jax.jit, static_argnames=("stride",))
 def align_scene_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3, depths: Array, camera: Camera,
                          stride: int = 8) -> tuple[Sim3, Array]:
     """Rigid transform taking reconstruction-frame points to the robot frame such that the surface each view
@@ -301,6 +303,16 @@ def align_scene_to_robot(T_world_cam_recon: SE3, T_world_cam_reported: SE3, dept
     c = jnp.where(w[:, None] > 0, src - jnp.sum(w[:, None] * src, 0) / jnp.maximum(jnp.sum(w), 1.0), 0.0)
     sv = jnp.linalg.svd(c, compute_uv=False)
     return sim, (jnp.sum(w) >= 3) & (sv[1] > 1e-3 * jnp.maximum(sv[0], 1e-12))
+
+
+@jax.jit
+def _prepare_views(images, depths, masks):
+    """(float images, depths with masked-out pixels 0, bool masks (all True when None))."""
+    depths = jnp.asarray(depths, jnp.float32)
+    if masks is None:
+        return _as_float_image(images), depths, jnp.ones(depths.shape, bool)
+    masks = jnp.asarray(masks, bool)
+    return _as_float_image(images), jnp.where(masks, depths, 0.0), masks
 
 
 def fit_gaussians(
@@ -339,14 +351,9 @@ def fit_gaussians(
             raise ValueError(f"T_world_cam_reported must be an SE3 batch of shape ({v},)")
         check_shape("T_world_cam_reported.wxyz_xyz", T_world_cam_reported.wxyz_xyz, (v, 7))
         check_finite("T_world_cam_reported", T_world_cam_reported.wxyz_xyz)
-    imgs = _as_float_image(images)
-    depths = jnp.asarray(depths, jnp.float32)
-    if masks is None:
-        masks = jnp.ones(depths.shape, bool)
-    else:
+    if masks is not None:
         check_shape("masks", masks, depths.shape)
-        masks = jnp.asarray(masks, bool)
-        depths = jnp.where(masks, depths, 0.0)
+    imgs, depths, masks = _prepare_views(images, depths, masks)
     g0 = init_from_rgbd(key, imgs, depths, T_world_cam, camera, labels, num_gaussians=config.num_gaussians,
                         init_opacity=config.init_opacity, scale_factor=config.scale_factor,
                         surfels=config.surfels)
