@@ -185,14 +185,17 @@ def test_static_episode_pose_within_bounds_and_succeeds(perfect):
     for k in ("exploration_visibility", "key_visibility"):
         assert np.all((np.asarray(rec[k]) >= 0.0) & (np.asarray(rec[k]) <= 1.0)), k
         want.pop(k)
+    # to float32 rounding (1e-5 relative, or 1e-6 absolute: a micrometre, a microdegree): fusing the host FK and
+    # calibration into jitted programs (bc482c1) moved transfer_err_m by 9e-8 m and transfer_err_deg by 2e-6
+    # deg; a change of behaviour moves these by orders more
     for k, v in want.items():
         got = json.loads(json.dumps(rec[k]))
         if isinstance(v, float):
-            assert got == pytest.approx(v, rel=1e-6, abs=1e-9), k
+            assert got == pytest.approx(v, rel=1e-5, abs=1e-6), k
         elif isinstance(v, dict) and any(isinstance(x, list) for x in v.values()):
-            assert set(got) == set(v) and all(np.allclose(got[a], v[a], rtol=1e-6) for a in v), k
+            assert set(got) == set(v) and all(np.allclose(got[a], v[a], rtol=1e-5) for a in v), k
         elif isinstance(v, list) and v and isinstance(v[0], float):
-            np.testing.assert_allclose(got, v, rtol=1e-6, atol=1e-12, err_msg=k)
+            np.testing.assert_allclose(got, v, rtol=1e-5, atol=1e-12, err_msg=k)
         else:
             assert got == v, k
     assert rec["pose_valid"] and rec["num_inliers"] >= 6
