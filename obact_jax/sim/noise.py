@@ -92,7 +92,6 @@ def _calibration(key: Array, true: dict, hand_eye, base, encoders) -> Calibratio
     return Calibration(true, believed, offsets)
 
 
-# jitted, as is calibration_of_size: eagerly, one draw compiled about 60 single operations on a cold run
 def sample_calibration(key: Array, config: CalibrationNoiseConfig = CalibrationNoiseConfig()) -> Calibration:
     """A seeded calibration error.  key: PRNG key; the same key gives the same errors."""
     if not isinstance(config, CalibrationNoiseConfig):
@@ -100,6 +99,7 @@ def sample_calibration(key: Array, config: CalibrationNoiseConfig = CalibrationN
     return _sample_calibration(key, _true_arms(), config)
 
 
+# one program, as is calibration_of_size's: eagerly, one draw compiled about 60 single operations on a cold run
 @partial(jax.jit, static_argnames=("config",))
 def _sample_calibration(key: Array, true: dict, config: CalibrationNoiseConfig) -> Calibration:
     return _calibration(
