@@ -77,24 +77,36 @@ def fk_links(q: Array) -> SE3:
 
 
 @jax.jit
+def _fk_between(q: Array, T_pre: SE3, T_post: SE3) -> SE3:
+    """T_pre @ (ee in base at q) @ T_post: the one FK program the four entry points below share (each
+    compiled the whole chain for itself, about 1.3 s of a cold run apiece); composing with the identity
+    is exact in floating point."""
+    return T_pre @ SE3(fk_links(q).wxyz_xyz[..., 6, :]) @ T_post
+
+
+def _identity_like(q) -> SE3:
+    """The identity SE3 () in q's float dtype, from NumPy (SE3.identity's scatter compiles when eager)."""
+    dtype = jnp.asarray(q).dtype
+    dtype = dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.float32
+    return SE3(jnp.asarray(np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dtype)))
+
+
 def fk_ee_base(q: Array) -> SE3:
     """End-effector pose in the arm's base frame. q: (..., 6) -> SE3 (...,)."""
-    return SE3(fk_links(q).wxyz_xyz[..., 6, :])
+    eye = _identity_like(q)
+    return _fk_between(q, eye, eye)
 
 
-@jax.jit
 def fk_ee(q: Array, params: ArmParams) -> SE3:
     """End-effector pose in the world. q: (..., 6) -> SE3 (...,)."""
-    return params.T_world_base @ fk_ee_base(q)
+    return _fk_between(q, params.T_world_base, _identity_like(q))
 
 
-@jax.jit
 def fk_camera(q: Array, params: ArmParams) -> SE3:
     """Wrist camera pose T_world_cam (OpenCV axes). q: (..., 6) -> SE3 (...,)."""
-    return params.T_world_base @ fk_ee_base(q) @ params.T_ee_cam
+    return _fk_between(q, params.T_world_base, params.T_ee_cam)
 
 
-@jax.jit
 def fk_camera_base(q: Array, params: ArmParams) -> SE3:
     """Wrist camera pose in the arm's base frame T_base_cam. q: (..., 6) -> SE3 (...,)."""
-    return fk_ee_base(q) @ params.T_ee_cam
+    return _fk_between(q, _identity_like(q), params.T_ee_cam)
