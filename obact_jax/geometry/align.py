@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from obact_jax._validate import check_finite, check_min_count, check_shape
+from obact_jax._validate import check_finite, check_min_count, check_shape, is_concrete
 from obact_jax.geometry.se3 import SE3, SO3, Sim3
 
 Array = jax.Array
@@ -128,7 +128,7 @@ def procrustes_ransac(
     if num_hypotheses < 1:
         raise ValueError(f"procrustes_ransac: num_hypotheses must be >= 1, got {num_hypotheses}")
     # traced inside a caller's jit (relative_object_pose, which checked it): one program serves every threshold
-    if not isinstance(inlier_threshold, jax.core.Tracer) and not inlier_threshold > 0:
+    if is_concrete(inlier_threshold) and not inlier_threshold > 0:
         raise ValueError(f"procrustes_ransac: inlier_threshold must be positive, got {inlier_threshold}")
     n = src.shape[0]
     if mask is None:

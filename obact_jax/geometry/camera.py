@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from obact_jax._validate import is_concrete
 from obact_jax.geometry.se3 import SE3, SO3
 
 Array = jax.Array
@@ -167,7 +168,7 @@ def batch_cameras(camera: Camera, n: int) -> Camera:
                          f"{shape}")
 
     def leaf(x):
-        if isinstance(x, jax.core.Tracer):
+        if not is_concrete(x):
             return jnp.broadcast_to(jnp.asarray(x, jnp.float32), (n,))
         # concrete leaves in NumPy: an eager broadcast compiled a program per count on a cold run
         return jnp.asarray(np.broadcast_to(np.asarray(x, np.float32), (n,)))

@@ -13,8 +13,9 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from obact_jax._validate import check_finite, check_shape
+from obact_jax._validate import check_finite, check_shape, is_concrete
 from obact_jax.geometry.align import procrustes_ransac
 from obact_jax.geometry.camera import Camera, unproject
 from obact_jax.geometry.se3 import SE3
@@ -136,7 +137,11 @@ DEPTH_BUCKET = (240, 320)
 def _pad_depth(depth: Array, camera: Camera, shape: tuple[int, int]) -> tuple[Array, Camera]:
     """(H, W) depth and its camera -> the depth zero-padded to ``shape`` and the camera of that size."""
     h, w = depth.shape
-    depth = jnp.pad(depth, ((0, shape[0] - h), (0, shape[1] - w)))
+    if (h, w) == tuple(shape):
+        return depth, camera
+    widths = ((0, shape[0] - h), (0, shape[1] - w))
+    # a concrete depth is padded in NumPy: jnp.pad compiled a program per image size on a cold run
+    depth = jnp.asarray(np.pad(np.asarray(depth), widths)) if is_concrete(depth) else jnp.pad(depth, widths)
     return depth, dataclasses.replace(camera, width=shape[1], height=shape[0])
 
 
