@@ -18,6 +18,7 @@ from typing import Union
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from obact_jax._validate import check_finite, check_shape, check_unit_quaternion
 
@@ -113,6 +114,13 @@ def project_to_rotation(m: Array) -> Array:
     return (u * fix[..., None, :]) @ vt
 
 
+def _constant(values: tuple, batch_shape: tuple[int, ...], dtype) -> Array:
+    """``values`` as a (*batch_shape, len(values)) array: the unit from NumPy (a transfer; eagerly, zeros and a
+    scatter compiled two programs per shape on a cold run), broadcast only when batched."""
+    unit = jnp.asarray(np.asarray(values, np.dtype(dtype)))
+    return unit if not tuple(batch_shape) else jnp.broadcast_to(unit, (*batch_shape, len(values)))
+
+
 @_pytree_dataclass
 class SO3:
     """A rotation. ``wxyz: (..., 4)`` unit quaternion, w first."""
@@ -122,8 +130,7 @@ class SO3:
     # -- constructors -------------------------------------------------------------
     @staticmethod
     def identity(batch_shape: tuple[int, ...] = (), dtype=jnp.float32) -> "SO3":
-        q = jnp.zeros((*batch_shape, 4), dtype).at[..., 0].set(1.0)
-        return SO3(q)
+        return SO3(_constant((1.0, 0.0, 0.0, 0.0), batch_shape, dtype))
 
     @staticmethod
     def from_quaternion_wxyz(wxyz: Array, *, normalize: bool = False) -> "SO3":
@@ -263,8 +270,7 @@ class SE3:
 
     @staticmethod
     def identity(batch_shape: tuple[int, ...] = (), dtype=jnp.float32) -> "SE3":
-        x = jnp.zeros((*batch_shape, 7), dtype).at[..., 0].set(1.0)
-        return SE3(x)
+        return SE3(_constant((1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), batch_shape, dtype))
 
     @staticmethod
     def from_rotation_translation(rotation: SO3, translation: Array) -> "SE3":
@@ -379,8 +385,7 @@ class Sim3:
 
     @staticmethod
     def identity(batch_shape: tuple[int, ...] = (), dtype=jnp.float32) -> "Sim3":
-        x = jnp.zeros((*batch_shape, 8), dtype).at[..., 0].set(1.0).at[..., 7].set(1.0)
-        return Sim3(x)
+        return Sim3(_constant((1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0), batch_shape, dtype))
 
     @staticmethod
     def from_scale_rotation_translation(scale: Array, rotation: SO3, translation: Array) -> "Sim3":

@@ -85,10 +85,9 @@ def _fk_between(q: Array, T_pre: SE3, T_post: SE3) -> SE3:
 
 
 def _identity_like(q) -> SE3:
-    """The identity SE3 () in q's float dtype, from NumPy (SE3.identity's scatter compiles when eager)."""
+    """The identity SE3 () in q's float dtype (float32 for integer q)."""
     dtype = jnp.asarray(q).dtype
-    dtype = dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.float32
-    return SE3(jnp.asarray(np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dtype)))
+    return SE3.identity((), dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.float32)
 
 
 def fk_ee_base(q: Array) -> SE3:
