@@ -45,6 +45,7 @@ def test_bad_options_fail_with_a_message(capsys, tmp_path):
 
 
 def test_eval_options_become_one_eval_config():
+    from obact_jax.active.pipeline import PipelineConfig
     from obact_jax.cli import eval_config
     from obact_jax.evaluate import EvalConfig
 
@@ -55,7 +56,8 @@ def test_eval_options_become_one_eval_config():
     assert eval_config(a).run_settings() == {"protocol": PROTOCOL, "seed": 3, "paired": True,
                                              "perfect_calibration": True, "reassign_actor": False, "roles": "match",
                                              "sensor_noise": "d405", "robots": 5, "distractors": "half",
-                                             "pipeline_config": "None", "policy": None, "bc_yaw": "paper",
+                                             "pipeline_config": repr(PipelineConfig()), "policy": None,
+                                             "bc_yaw": "paper",
                                              "calibration_error": None, "physics": "mujoco"}
     # the fair protocol's population, sensor noise and distractors are the defaults; each has its off switch
     b = build_parser().parse_args(["eval", "--robots", "1", "--sensor-noise", "off", "--distractors", "off"])

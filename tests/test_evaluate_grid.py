@@ -275,6 +275,32 @@ def test_rerun_with_other_settings_is_refused_and_the_same_settings_resume(tmp_p
                           "av"]), lambda s: pytest.fail("ran an episode under other settings"))
 
 
+def test_a_store_of_another_pipeline_default_is_not_resumed(tmp_path, monkeypatch):
+    """run.json holds the pipeline configuration the episodes ran with, not "None" for the default: a
+    changed default (here the fit's steps) and a store that said only "None" are both refused."""
+    import dataclasses
+
+    from obact_jax.active import pipeline
+
+    out = tmp_path / "eval"
+    base = ["--tasks", "pick_mug", "--episodes", "1", "--out", str(out), "--no-progress", "--camera", "av"]
+    eval_main(_parse(base), fake_episode)
+    assert json.load(open(out / "run.json"))["pipeline_config"] == repr(pipeline.PipelineConfig())
+    default = pipeline.PipelineConfig()
+    changed = dataclasses.replace(default, fit=dataclasses.replace(default.fit, steps=default.fit.steps + 1))
+    monkeypatch.setattr(pipeline, "PipelineConfig", lambda: changed)
+    with pytest.raises(ValueError, match="pipeline_config"):
+        eval_main(_parse(base[:3] + ["2"] + base[4:]), lambda s: pytest.fail("resumed under another default"))
+    monkeypatch.undo()
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "episodes.jsonl").write_text(open(out / "episodes.jsonl").read())
+    (old / "run.json").write_text(json.dumps({**json.load(open(out / "run.json")), "pipeline_config": "None"}))
+    with pytest.raises(ValueError, match="pipeline_config: 'None' there"):
+        eval_main(_parse(["--tasks", "pick_mug", "--episodes", "2", "--out", str(old), "--no-progress", "--camera",
+                          "av"]), lambda s: pytest.fail("resumed a store that did not say its pipeline"))
+
+
 def test_report_writes_tables_from_a_partial_store_without_running(tmp_path):
     out = tmp_path / "eval"
     args = _parse(["--tasks", "pick_mug", "--episodes", "4", "--first-episode", "2", "--out", str(out),

@@ -197,13 +197,20 @@ class EvalConfig:
         episodes ("half": exactly half of an even count, shared by the paired cells of one episode)."""
         return self.distractors == "all" or (self.distractors == "half" and int(episode) % 2 == 1)
 
-    def run_settings(self) -> dict:
+    def run_settings(self, *, resolve: bool = True) -> dict:
         """What changes what an episode does (not which episodes run), as run.json stores it (JSON values;
-        ``pipeline_config`` as its repr): a store's episodes are only resumed under the same values."""
+        ``pipeline_config`` as its repr): a store's episodes are only resumed under the same values.
+        resolve: store the pipeline configuration the episodes run with (``PipelineConfig()`` for None), so a
+        changed default cannot resume into a store of the old one; False keeps None as "None" (the stores
+        written before 2026-12-18, session 20, which did not say which default they ran with)."""
+        pipeline = self.pipeline_config
+        if pipeline is None and resolve:
+            from obact_jax.active.pipeline import PipelineConfig  # JAX: only when a run asks
+            pipeline = PipelineConfig()
         return {"protocol": PROTOCOL, "seed": self.seed, "paired": self.paired,
                 "perfect_calibration": self.perfect_calibration, "reassign_actor": self.reassign_actor,
                 "roles": self.roles, "sensor_noise": self.sensor_noise, "robots": self.robots,
-                "distractors": self.distractors, "pipeline_config": repr(self.pipeline_config),
+                "distractors": self.distractors, "pipeline_config": repr(pipeline),
                 "policy": None if self.policy is None else os.path.abspath(self.policy), "bc_yaw": self.bc_yaw,
                 "calibration_error": (None if self.calibration_error is None
                                       else dataclasses.asdict(self.calibration_error)),
@@ -213,7 +220,7 @@ class EvalConfig:
 # run.json's keys with the value a run.json from before the key existed ran with: the keys the fair protocol
 # added read as the protocol before it (one robot, no distractors; sensor noise was off by default then), so
 # such a store is never resumed under it
-RUN_SETTINGS: dict = {**EvalConfig().run_settings(), "protocol": "pre-fair", "robots": 1, "distractors": "off",
-                      "sensor_noise": "off", "policy": None}
+RUN_SETTINGS: dict = {**EvalConfig().run_settings(resolve=False), "protocol": "pre-fair", "robots": 1,
+                      "distractors": "off", "sensor_noise": "off", "policy": None}
 
 __all__ = ["BC_YAW_MODES", "DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PHYSICS", "PROTOCOL", "RUN_SETTINGS"]
