@@ -89,6 +89,9 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
     if init is not None:
         n = init.scores.renders.num_rendered  # the feasible candidates (the rest are not rendered)
         rec["candidate_renders_per_s"] = n / max(init.scores.render_seconds, 1e-9)
+        # the scoring's two halves (the rest of the stage: the registration and its renders)
+        rec["initialisation_render_s"] = float(init.scores.render_seconds)
+        rec["initialisation_match_s"] = float(init.scores.match_seconds)
     if plan.fit is not None and plan.heldout is not None:
         rec.update(heldout_psnrs(plan, config))
     if plan.fit is not None and len(set(plan.reconstruction.views)) >= 2:
@@ -219,6 +222,10 @@ def summarise(scenes: list, skipped: list, name: str, meta: dict, out_dir: str) 
                                                          if r.get("heldout_psnr_aligned_db") is not None),
         "candidate_renders_per_s_median": float(np.median([r["candidate_renders_per_s"] for r in scenes
                                                            if "candidate_renders_per_s" in r] or [np.nan])),
+        # steady state: the first plan of a process holds the compiles
+        **{f"{k}_median": (float(np.median([r[k] for r in scenes if k in r and not r.get("first_in_process")]))
+                           if any(k in r and not r.get("first_in_process") for r in scenes) else None)
+           for k in ("initialisation_render_s", "initialisation_match_s")},
         "paper_over_ours": ratios,
     }
     return bench, summary

@@ -10,6 +10,21 @@ from typing import Callable
 import numpy as np
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux says it (os.umask both sets and returns,
+    which for a moment would loosen it for every thread)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | os.PathLike, write: Callable) -> None:
     """Call ``write(binary_file)`` on a temp file next to ``path``, fsync, then rename it into place."""
     path = os.fspath(path)
@@ -17,6 +32,9 @@ def atomic_write(path: str | os.PathLike, write: Callable) -> None:
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=os.path.basename(path), dir=folder)
     try:
+        # mkstemp makes the file 0600; give it the mode a plain open() would, so results written
+        # atomically are readable like any other file
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()

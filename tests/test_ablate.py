@@ -233,7 +233,7 @@ def test_time_report_gives_each_stage_median_and_quartiles_from_stored_episodes(
         if i == 4:  # stopped after the reconstruction
             t = {"reconstruction": 50.0}
         store.append({"method": "tt", "camera": "av", "occlusion": True, "task": TASK, "episode": s.episode,
-                      "seed": s.seed, "success": i % 2 == 0, "machine": "cpu-x", "av_timings": t,
+                      "seed": s.seed, "success": i % 2 == 0, "machine": "cpu-x | 2 cores", "av_timings": t,
                       "times": {"explore": float(i + 1), "roles": 0.5}, "exploration_sim_s": 6.0})
     rep = A.ablate(dataclasses.replace(opts, report=True), say=lambda *a: None)
     rows = {r.row.split(" (")[0]: r for r in rep.stages}
@@ -242,7 +242,11 @@ def test_time_report_gives_each_stage_median_and_quartiles_from_stored_episodes(
     tot = rows["Total"]  # explore + reconstruction + centre + candidates + initialisation + refinement
     assert tot.episodes == 4 and tot.median_s == pytest.approx(np.median([(i + 1) + 10 * (i + 1) + 6.1 for i in range(4)]))
     assert tot.paper_s == 76.0 and rows["Six-view Exploration, simulated arm motion"].median_s == 6.0
-    assert {r.machine for r in rep.stages} == {"cpu-x"}
+    assert {r.machine for r in rep.stages} == {"cpu-x | 2 cores"}
     table = (tmp_path / "table.md").read_text()
     assert "| Total (the paper's components) |" in table and "30.0 [20.0, 40.0] | 43 |" in table
+    # the machine's own pipe is escaped: every row of the stage table has the header's six cells
+    stage_rows = [ln for ln in table.splitlines() if ln.startswith("| Table III row") or "| cpu-x" in ln]
+    assert len(stage_rows) == 1 + len(rep.stages)
+    assert {ln.replace("\\|", "").count("|") for ln in stage_rows} == {7}
     assert (tmp_path / "figure.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -96,3 +96,7 @@ def test_atomic_write_replaces_whole_file(tmp_path):
     atomic_write_bytes(p, b"two")
     assert p.read_bytes() == b"two"
     assert os.listdir(tmp_path) == ["t.md"]  # no temp file left
+    # the mode a plain open() gives (mkstemp's own is 0600)
+    plain = tmp_path / "plain.md"
+    plain.write_bytes(b"x")
+    assert os.stat(p).st_mode & 0o777 == os.stat(plain).st_mode & 0o777

@@ -714,7 +714,9 @@ def table_markdown(report: AblationReport) -> str:
         lines += ["", "| Table III row | our stages | machine | plans (cached) | median s [q25, q75] | paper s |",
                   "|:---|:---|:---|:---:|:---:|:---:|"]
         for s in report.stages:
-            lines.append(f"| {s.row} | {', '.join(s.stages)} | {s.machine} | {s.episodes} ({s.cached}) | "
+            # the machine's name has pipes of its own ("AMD EPYC | 2 cores | jax cpu"): escaped, one cell
+            lines.append(f"| {s.row} | {', '.join(s.stages)} | {s.machine.replace('|', chr(92) + '|')} | "
+                         f"{s.episodes} ({s.cached}) | "
                          f"{s.median_s:.1f} [{s.q25_s:.1f}, {s.q75_s:.1f}] | {_fmt(s.paper_s, 0)} |")
     if report.claims:
         lines += ["", "The paper's claims (its figure has no numbers in the text):"] + [f"- {c}" for c in report.claims]
