@@ -171,6 +171,44 @@ def test_plan_view_end_to_end_on_pick_mug(mug_plan):
     assert plan.max_render_overflow == 0, plan.render_overflow
 
 
+def test_grids_plan_without_the_heldout_evaluation_under_the_same_keys(mug, mug_plan, monkeypatch):
+    """PipelineConfig.heldout=False skips the held-out metrics (an evaluation the grids do not record) and
+    nothing else: the repr, so every stored key, is the defaults'; the plan is valid without them."""
+    from obact_jax.active import pipeline
+    from obact_jax.evaluate.config import EvalConfig, grid_pipeline_config
+
+    grid = grid_pipeline_config()
+    assert grid.heldout is False and PipelineConfig().heldout is True
+    assert repr(grid) == repr(PipelineConfig()) and grid_pipeline_config(PipelineConfig.fast()) == PipelineConfig.fast()
+    assert EvalConfig().run_settings()["pipeline_config"] == repr(PipelineConfig())
+    with pytest.raises(ValueError, match="heldout must be a bool"):
+        PipelineConfig(heldout=1)
+    task, ts, cfg, calib = mug
+    demo, state, renderer, done = mug_plan
+    monkeypatch.setattr(pipeline, "heldout_metrics", lambda *a, **k: pytest.fail("heldout=False evaluated"))
+    plan = plan_view(task, ts, task.reset(ts, state), calib, demo, exploration=done.exploration, roles=done.roles,
+                     config=dataclasses.replace(PipelineConfig.fast(), heldout=False), renderer=renderer)
+    assert plan.valid, plan.reason
+    assert plan.heldout is None and np.isnan(plan.heldout_psnr)
+    assert "heldout_eval" not in plan.timings and "heldout" not in plan.render_overflow
+
+
+@pytest.mark.slow
+def test_the_heldout_evaluation_changes_nothing_the_plan_decides(mug, mug_plan):
+    """The same scene, exploration and roles planned with and without the held-out metrics: the same
+    initial, refined and goal views, bit for bit."""
+    task, ts, cfg, calib = mug
+    demo, state, renderer, done = mug_plan
+    plans = [plan_view(task, ts, task.reset(ts, state), calib, demo, exploration=done.exploration, roles=done.roles,
+                       config=dataclasses.replace(PipelineConfig.fast(), heldout=h), renderer=renderer)
+             for h in (True, False)]
+    assert plans[0].heldout is not None and plans[1].heldout is None
+    first, second = ([np.asarray(x) for x in (p.initialisation.T_world_cam_init, p.refinement.T_world_cam,
+                                              p.move.T_world_cam_goal)] for p in plans)
+    for x, y in zip(first, second):
+        np.testing.assert_array_equal(x, y)
+
+
 @pytest.mark.slow
 def test_tile_overflow_reaches_the_plan_and_warns(mug, mug_plan):
     """A tiny tile capacity truncates the renders: each stage's largest overflow reaches the plan and

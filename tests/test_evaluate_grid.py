@@ -288,7 +288,7 @@ def test_a_store_of_another_pipeline_default_is_not_resumed(tmp_path, monkeypatc
     assert json.load(open(out / "run.json"))["pipeline_config"] == repr(pipeline.PipelineConfig())
     default = pipeline.PipelineConfig()
     changed = dataclasses.replace(default, fit=dataclasses.replace(default.fit, steps=default.fit.steps + 1))
-    monkeypatch.setattr(pipeline, "PipelineConfig", lambda: changed)
+    monkeypatch.setattr(pipeline, "PipelineConfig", lambda **kw: dataclasses.replace(changed, **kw))
     with pytest.raises(ValueError, match="pipeline_config"):
         eval_main(_parse(base[:3] + ["2"] + base[4:]), lambda s: pytest.fail("resumed under another default"))
     monkeypatch.undo()

@@ -134,6 +134,11 @@ class PipelineConfig:
     # reported poses, as the paper does with two.  Added after the config's repr was stored in keys (view
     # cache, run.json): named in the repr only away from its default (``_repr``)
     exploration_views: int = added(VIEWS_PER_ARM)
+    # compute the fit's held-out metrics (``ViewPlan.heldout``: an evaluation, after the reconstruction and
+    # outside ``compute_seconds``; it changes nothing the plan decides).  Not in the repr, so not in any stored
+    # key: plans with and without it are the same plan.  The grids leave it off (``evaluate.config.
+    # grid_pipeline_config``: their records do not keep the PSNR, and it costs about a fifth of a fresh plan)
+    heldout: bool = dataclasses.field(default=True, repr=False)
     __repr__ = stable_repr
 
     def __post_init__(self):
@@ -155,6 +160,8 @@ class PipelineConfig:
             except TypeError:
                 raise ValueError(f"{name} must be hashable (e.g. a frozen dataclass): PipelineConfig is a static "
                                  f"setting") from None
+        if not isinstance(self.heldout, bool):
+            raise ValueError(f"heldout must be a bool, got {self.heldout!r}")
         if not isinstance(self.heldout_align_steps, int) or self.heldout_align_steps < 0:
             raise ValueError(f"heldout_align_steps must be an int >= 0, got {self.heldout_align_steps!r}")
         if self.planner_world not in robot.PLANNER_WORLDS:
@@ -658,8 +665,10 @@ def plan_view(task: Task, ts: TaskScene, data: mujoco.MjData, calib: noise.Calib
     fit = rec.fit
     if not bool(fit.valid):
         return dataclasses.replace(plan, reason="the reconstruction failed (non-finite loss or ill-posed alignment)")
-    with _timed(timings, "heldout_eval"):  # an evaluation, not a stage: not in compute_seconds
-        held = heldout_metrics(fit, exploration, idx, roles.actor, config)
+    held = None
+    if config.heldout:
+        with _timed(timings, "heldout_eval"):  # an evaluation, not a stage: not in compute_seconds
+            held = heldout_metrics(fit, exploration, idx, roles.actor, config)
     if held is not None:
         _record_overflow(overflow, "heldout", held.num_overflow, config)
     with _timed(timings, "centre"):

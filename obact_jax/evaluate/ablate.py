@@ -41,7 +41,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from obact_jax.evaluate import paper as _paper
-from obact_jax.evaluate.config import EvalConfig
+from obact_jax.evaluate.config import EvalConfig, grid_pipeline_config
 from obact_jax.evaluate.results import EpisodeStore, atomic_write_bytes, record_key
 from obact_jax.evaluate.stats import Z95, Paired, paired_outcomes, sum_paired, wilson_interval
 from obact_jax.executor import SerialExecutor
@@ -253,14 +253,16 @@ def variants_of(opts: AblateOptions) -> list[Variant]:
             for n in _paper.FIG5_VIEWS:
                 name = f"{m}-{n}views"
                 vs.append(Variant(name, f"{n} views per arm" + (" (no frame alignment)" if n < 3 else ""), n,
-                                  f"{m}-3views", config(name, m, pipeline_config=PipelineConfig(exploration_views=n),
+                                  f"{m}-3views", config(name, m, pipeline_config=dataclasses.replace(
+                                      grid_pipeline_config(), exploration_views=n),
                                                          policy=opts.policy if m == "bc" else None),
                                   policy_root=opts.policy if m == "bc" else None))
     elif opts.name == "time":
         # fresh plans: a cache hit carries the times of the run that computed it, maybe on another machine
         vc = None if opts.view_cache == "auto" else opts.view_cache
-        vs.append(Variant("tt-av", "TT with AV", "av", "tt-av", dataclasses.replace(config("tt-av", "tt"),
-                                                                                    view_cache=vc)))
+        # PipelineConfig() itself, the held-out evaluation on (the grids leave it off): its row is reported
+        vs.append(Variant("tt-av", "TT with AV", "av", "tt-av", dataclasses.replace(
+            config("tt-av", "tt", pipeline_config=PipelineConfig()), view_cache=vc)))
     elif opts.name == "action-frame":
         root = opts.policy or os.path.join(out, POLICIES)
         for frame, suffix, label in (("camera", "", "action in camera frame (ours, eq. 6)"),

@@ -31,7 +31,7 @@ import numpy as np
 
 from obact_jax import robot
 from obact_jax.evaluate.bc_loop import BCPolicy, PolicyJob, PolicyStage, run_policy
-from obact_jax.evaluate.config import PROTOCOL, EvalConfig
+from obact_jax.evaluate.config import PROTOCOL, EvalConfig, grid_pipeline_config
 from obact_jax.evaluate.media import Media, video_path, viewer_path, write_video
 from obact_jax.evaluate.plan_cache import ViewCache
 from obact_jax.evaluate.tt import EpisodeScene, robot_context, scene_view
@@ -178,7 +178,6 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
              media: Media | None = None) -> tuple[dict, PolicyJob | None]:
     """The episode up to the closed loop: (the record's fields so far, the job or None when no view was
     reached)."""
-    from obact_jax.active.pipeline import PipelineConfig
     from obact_jax.imitation import collect
 
     cell = spec.cell
@@ -187,7 +186,7 @@ def _prepare(spec, ctx: TTContext, policy: BCPolicy, *, distractors: bool, pipel
         raise ValueError(f"camera must be 'static' or 'av', got {mode!r}")
     if (policy.task, policy.camera_mode) != (cell.task, mode):
         raise ValueError(f"the policy was trained for {policy.task}/{policy.camera_mode}, the cell is {cell.task}/{mode}")
-    pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
+    pipeline_config = grid_pipeline_config(pipeline_config)
     task = get_task(cell.task)
     base = scene_config(mode, bc_yaw)
     ts = task.build(dataclasses.replace(base, occluders=bool(cell.occlusion), distractors=bool(distractors)))

@@ -200,13 +200,10 @@ class EvalConfig:
     def run_settings(self, *, resolve: bool = True) -> dict:
         """What changes what an episode does (not which episodes run), as run.json stores it (JSON values;
         ``pipeline_config`` as its repr): a store's episodes are only resumed under the same values.
-        resolve: store the pipeline configuration the episodes run with (``PipelineConfig()`` for None), so a
+        resolve: store the pipeline configuration the episodes run with (``grid_pipeline_config``), so a
         changed default cannot resume into a store of the old one; False keeps None as "None" (the stores
         written before 2026-12-18, session 20, which did not say which default they ran with)."""
-        pipeline = self.pipeline_config
-        if pipeline is None and resolve:
-            from obact_jax.active.pipeline import PipelineConfig  # JAX: only when a run asks
-            pipeline = PipelineConfig()
+        pipeline = grid_pipeline_config(self.pipeline_config) if resolve else self.pipeline_config
         return {"protocol": PROTOCOL, "seed": self.seed, "paired": self.paired,
                 "perfect_calibration": self.perfect_calibration, "reassign_actor": self.reassign_actor,
                 "roles": self.roles, "sensor_noise": self.sensor_noise, "robots": self.robots,
@@ -217,10 +214,23 @@ class EvalConfig:
                 "physics": self.physics}
 
 
+def grid_pipeline_config(pipeline_config=None):
+    """The ``active.pipeline.PipelineConfig`` a grid's AV plans run with: ``pipeline_config``, or for None the
+    defaults without the held-out evaluation (``PipelineConfig.heldout``: the episode records do not keep
+    its PSNR, and it cost 5.7 s of a 29 s fresh plan on this CPU, ``benchmarks/measured/2026-12-18/
+    ablate_time_cpu``).  Its repr, and so every key, is the defaults' own."""
+    if pipeline_config is not None:
+        return pipeline_config
+    from obact_jax.active.pipeline import PipelineConfig  # JAX: only when a run asks
+
+    return PipelineConfig(heldout=False)
+
+
 # run.json's keys with the value a run.json from before the key existed ran with: the keys the fair protocol
 # added read as the protocol before it (one robot, no distractors; sensor noise was off by default then), so
 # such a store is never resumed under it
 RUN_SETTINGS: dict = {**EvalConfig().run_settings(resolve=False), "protocol": "pre-fair", "robots": 1,
                       "distractors": "off", "sensor_noise": "off", "policy": None}
 
-__all__ = ["BC_YAW_MODES", "DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PHYSICS", "PROTOCOL", "RUN_SETTINGS"]
+__all__ = ["BC_YAW_MODES", "DISTRACTOR_MODES", "EvalConfig", "OCCLUSION_NAMES", "PHYSICS", "PROTOCOL", "RUN_SETTINGS",
+           "grid_pipeline_config"]

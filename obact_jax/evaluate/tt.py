@@ -41,7 +41,7 @@ import numpy as np
 from obact_jax import robot
 from obact_jax.active.explore import Exploration, explore
 from obact_jax.active.roles import RoleAssignment, exploration_roles
-from obact_jax.evaluate.config import PROTOCOL, EvalConfig
+from obact_jax.evaluate.config import PROTOCOL, EvalConfig, grid_pipeline_config
 from obact_jax.evaluate.media import Media, video_path, viewer_path, write_video
 from obact_jax.evaluate.plan_cache import (
     CachedView, ViewCache, ViewKey, observation_digest, physics_state, restore_physics, robot_digest,
@@ -174,8 +174,8 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
     ``ViewPlan`` once it is computed (e.g. to save its viewer data)."""
     if camera_mode not in CAMERA_MODES:
         raise ValueError(f"camera_mode must be 'static' or 'av', got {camera_mode!r}")
-    from obact_jax.active.pipeline import PipelineConfig, plan_view
-    pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
+    from obact_jax.active.pipeline import plan_view
+    pipeline_config = grid_pipeline_config(pipeline_config)
     task, ts, data, tools, state = scene.task, scene.ts, scene.data, scene.tools, scene.state
     observer, actor = roles.observer, roles.actor
     test = None
@@ -324,8 +324,8 @@ def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mod
     records and test capture with it (the episode then continues exactly as the run that stored it did); a
     miss computes and stores them.  Episodes whose roles were not valid are not stored.  on_plan:
     ``view_stage``'s (called only where the AV plan is computed, not on a cache hit)."""
-    from obact_jax.active.pipeline import PipelineConfig, planner
-    pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
+    from obact_jax.active.pipeline import planner
+    pipeline_config = grid_pipeline_config(pipeline_config)
     times: dict[str, float] = {}
     key = None
     if cache is not None:
@@ -513,8 +513,7 @@ def _prepare(spec, ctx: TTContext, *, camera_mode: str | None = None, occlusion:
     if demo.task != task.name:
         raise ValueError(f"demo is of task {demo.task!r}, the episode's task is {task.name!r}")
     matcher = SiftMatcher() if matcher is None else matcher
-    from obact_jax.active.pipeline import PipelineConfig
-    pipeline_config = PipelineConfig() if pipeline_config is None else pipeline_config
+    pipeline_config = grid_pipeline_config(pipeline_config)
     ts = task.build(TaskConfig(occluders=occ, distractors=bool(distractors)))
     t0 = time.perf_counter()
     state = task.randomise(spec.seed, ts.config)
