@@ -264,7 +264,8 @@ class ViewPlan:
     exploration: Exploration  # stage 1
     roles: RoleAssignment  # stage 2 (after ``force_actor``)
     reconstruction: Reconstruction | None = None  # stage 3
-    heldout: HeldoutMetrics | None = None  # the fit's held-out PSNR (an evaluation; None: no held-out view)
+    # the fit's held-out PSNR (an evaluation; None: no held-out view, or PipelineConfig.heldout off)
+    heldout: HeldoutMetrics | None = None
     centre: np.ndarray | None = None  # stage 4: (3,) object centre
     candidates: Candidates | None = None  # stage 5
     initialisation: Initialisation | None = None  # stage 6
@@ -307,12 +308,12 @@ class ViewPlan:
 
     @property
     def heldout_psnr(self) -> float:
-        """dB after test-time pose alignment (nan: no held-out view)."""
+        """dB after test-time pose alignment (nan: no held-out view, or not evaluated)."""
         return float("nan") if self.heldout is None else self.heldout.psnr
 
     @property
     def heldout_psnr_reported(self) -> float:
-        """dB at the held-out view's reported pose (nan: no held-out view)."""
+        """dB at the held-out view's reported pose (nan: no held-out view, or not evaluated)."""
         return float("nan") if self.heldout is None else self.heldout.psnr_reported
 
     @property
