@@ -251,6 +251,8 @@ def main() -> None:
                     help="TaskConfig.actor_rule (travel: the records before 2026-12-17)")
     ap.add_argument("--fit-steps", type=int, default=None, help="FitConfig.steps (default: the config's)")
     ap.add_argument("--num-gaussians", type=int, default=None, help="FitConfig.num_gaussians (default: the config's)")
+    ap.add_argument("--tile-size", type=int, default=None, help="RenderConfig.tile_size (default: the config's)")
+    ap.add_argument("--tile-capacity", type=int, default=None, help="RenderConfig.tile_capacity (default: the config's)")
     ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="pipeline")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
@@ -263,6 +265,9 @@ def main() -> None:
     fit = {k: v for k, v in (("steps", args.fit_steps), ("num_gaussians", args.num_gaussians)) if v is not None}
     if fit:
         config = dataclasses.replace(config, fit=dataclasses.replace(config.fit, **fit))
+    render = {k: v for k, v in (("tile_size", args.tile_size), ("tile_capacity", args.tile_capacity)) if v is not None}
+    if render:  # PipelineConfig pushes its render setting down into the fit and eq. 7
+        config = dataclasses.replace(config, render=dataclasses.replace(config.render, **render))
     task = get_task(args.task)
     scenes, skipped = [], []
     meta = {"task": args.task, "fast": args.fast, "roles": args.roles, "sensor_noise": args.sensor_noise,
