@@ -50,6 +50,7 @@ case "$MODE" in
     [ -f "$base" ] || base=/dev/null
     cat "$base" "${stores[@]}" | awk '!seen[$0]++' > "$tmp"
     mv "$tmp" "$KEPT/episodes.jsonl"
+    [ -f "$KEPT/run.json" ] || cp "$(dirname "${stores[0]}")/run.json" "$KEPT/"
     chmod 644 "$KEPT/episodes.jsonl"
     "$OBACT" eval "${ARGS[@]}" --out "$KEPT" --report --no-progress | tail -n 1
     echo "$(wc -l < "$KEPT/episodes.jsonl") lines in $KEPT/episodes.jsonl: commit $KEPT"
