@@ -126,6 +126,13 @@ def run_scene(task, ts, seed: int, occluders: bool, config: PipelineConfig, rend
     return rec
 
 
+def with_tiles(config: PipelineConfig, tile_size: int | None, tile_capacity: int | None) -> PipelineConfig:
+    """``config`` with its ``RenderConfig.tile_size`` / ``tile_capacity`` replaced where given (None: kept);
+    PipelineConfig pushes its render setting down into the fit and eq. 7."""
+    render = {k: v for k, v in (("tile_size", tile_size), ("tile_capacity", tile_capacity)) if v is not None}
+    return dataclasses.replace(config, render=dataclasses.replace(config.render, **render)) if render else config
+
+
 def demo_reachable_seeds(task, config: TaskConfig, n: int, first: int, skipped: list):
     """The first n seeds from ``first`` on whose v*_demo the observer can reach (``TaskState.demo_reachable``);
     the others are appended to ``skipped`` as (occluders, seed): no capture at v*_demo exists there."""
@@ -252,7 +259,8 @@ def main() -> None:
     ap.add_argument("--fit-steps", type=int, default=None, help="FitConfig.steps (default: the config's)")
     ap.add_argument("--num-gaussians", type=int, default=None, help="FitConfig.num_gaussians (default: the config's)")
     ap.add_argument("--tile-size", type=int, default=None, help="RenderConfig.tile_size (default: the config's)")
-    ap.add_argument("--tile-capacity", type=int, default=None, help="RenderConfig.tile_capacity (default: the config's)")
+    ap.add_argument("--tile-capacity", type=int, default=None,
+                    help="RenderConfig.tile_capacity (default: the config's)")
     ap.add_argument("--out-dir", default=RESULTS_DIR)
     ap.add_argument("--name", default="pipeline")
     ap.add_argument("--merge", nargs="+", default=None, metavar="JSON",
@@ -265,9 +273,7 @@ def main() -> None:
     fit = {k: v for k, v in (("steps", args.fit_steps), ("num_gaussians", args.num_gaussians)) if v is not None}
     if fit:
         config = dataclasses.replace(config, fit=dataclasses.replace(config.fit, **fit))
-    render = {k: v for k, v in (("tile_size", args.tile_size), ("tile_capacity", args.tile_capacity)) if v is not None}
-    if render:  # PipelineConfig pushes its render setting down into the fit and eq. 7
-        config = dataclasses.replace(config, render=dataclasses.replace(config.render, **render))
+    config = with_tiles(config, args.tile_size, args.tile_capacity)
     task = get_task(args.task)
     scenes, skipped = [], []
     meta = {"task": args.task, "fast": args.fast, "roles": args.roles, "sensor_noise": args.sensor_noise,

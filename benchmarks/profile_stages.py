@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import functools
 import json
 import os
@@ -27,7 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import bench_pipeline as B  # noqa: E402
-from harness import provenance  # noqa: E402
+from harness import provenance, write_json_atomic  # noqa: E402
 
 from obact_jax.active import pipeline as P  # noqa: E402
 from obact_jax.sim import motion  # noqa: E402
@@ -35,7 +34,6 @@ from obact_jax.sim.render import SceneRenderer  # noqa: E402
 from obact_jax.sim.sensor import sensor_preset  # noqa: E402
 from obact_jax.sim.tasks import get_task  # noqa: E402
 from obact_jax.sim.tasks.base import TaskConfig  # noqa: E402
-from obact_jax.splat import RenderConfig  # noqa: E402
 
 # plan_view's callees, as the pipeline module names them (score_candidates holds the candidate rendering and
 # matching; bench_pipeline splits those two)
@@ -61,13 +59,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=3, help="steady scenes after the warm-up one")
     ap.add_argument("--tile-size", type=int, default=None, help="RenderConfig.tile_size (default: the config's)")
-    ap.add_argument("--tile-capacity", type=int, default=None, help="RenderConfig.tile_capacity (default: the config's)")
+    ap.add_argument("--tile-capacity", type=int, default=None,
+                    help="RenderConfig.tile_capacity (default: the config's)")
     ap.add_argument("--out", default=None, help="write the rows and medians as JSON here")
     args = ap.parse_args()
-    config = P.PipelineConfig()
-    render = {k: v for k, v in (("tile_size", args.tile_size), ("tile_capacity", args.tile_capacity)) if v is not None}
-    if render:
-        config = dataclasses.replace(config, render=dataclasses.replace(config.render, **render))
+    config = B.with_tiles(P.PipelineConfig(), args.tile_size, args.tile_capacity)
     times: dict = collections.defaultdict(list)
     for name in CALLEES:
         if hasattr(P, name):
@@ -88,15 +84,15 @@ def main() -> None:
         print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
         rows.append(row)
     steady = [r for r in rows if not r["warm_up"]]
-    keys = sorted({k for r in steady for k, v in r.items() if isinstance(v, (int, float)) and k != "seed"} - {"warm_up"})
+    # the timed and measured numbers (the seed and the warm-up flag are labels)
+    keys = sorted({k for r in steady for k, v in r.items() if isinstance(v, (int, float))} - {"seed", "warm_up"})
     medians = {k: float(np.median([r.get(k, 0.0) for r in steady])) for k in keys}
     print(f"medians over {len(steady)} steady scenes:")
     for k, v in medians.items():
         print(f"  {k:28s} {v:8.3f}")
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump({"benchmark": "profile_stages", "provenance": provenance(), "config": repr(config),
-                       "rows": rows, "medians": medians}, f, indent=1)
+        write_json_atomic(args.out, {"benchmark": "profile_stages", "provenance": provenance(), "config": repr(config),
+                                     "rows": rows, "medians": medians})
 
 
 if __name__ == "__main__":

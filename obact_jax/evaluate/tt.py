@@ -390,7 +390,8 @@ def tt_episode(spec, context: TTContext | None = None, *, calib: noise.Calibrati
     for a one-off call give ``calib`` (and optionally ``camera``, default ``sim.aloha.wrist_camera()``, and
     ``sensor``, default exact renders) instead.  camera_mode: 'static' or 'av' (default
     ``spec.cell.camera``); occlusion: default ``spec.cell.occlusion``; demo: default ``context.demo(task)``;
-    pipeline_config: ``active.pipeline.PipelineConfig`` for 'av' (default its defaults); reassign_actor:
+    pipeline_config: ``active.pipeline.PipelineConfig`` for 'av' (default ``evaluate.config.
+    grid_pipeline_config()``: the defaults without the held-out evaluation); reassign_actor:
     see ``transfer_stage`` (not in the paper, which always executes on the actor; off by default);
     roles_method: ``active.roles.exploration_roles``'s method ("location", the default, or the paper's
     "match"); matcher: the demo-test matcher of the roles and the relative object pose (default
