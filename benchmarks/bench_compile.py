@@ -6,8 +6,9 @@
 Programs (shapes of the active-vision loop, ``PipelineConfig()``):
 - ``ik``: the batched camera IK (``sim.ik._solve_rows``, 16 seeds x 60 Gauss-Newton steps) at 8 and 256
   targets (512 and 4096 rows), the feasibility checks of the exploration, candidates, registration and refinement;
-- ``fit``: the sparse-view fit (``splat.fit._fit``, 30 steps of forward + backward over 3 views of 112 x 84,
-  4000 Gaussians, tile capacity 1024) on a synthetic textured floor seen from three cameras.
+- ``fit``: the sparse-view fit (``splat.fit._fit`` under ``PipelineConfig().fit``: its steps of forward + backward
+  over 3 views of 112 x 84, 4000 Gaussians, its tiles) on a synthetic textured floor seen from three cameras
+  (30 steps in the records up to ``2026-12-18/compile_fusion_emitters``).
 Each program is lowered once and compiled at each level (``Lowered.compile(compiler_options=...)``), so the
 compile times compare the same HLO; the run time is the median of ``--repeats`` calls after one warm call.
 Writes ``results/compile.json`` (``--name``) with compile and run seconds per setting and the level-2 / level-1

@@ -28,9 +28,10 @@ case "$MODE" in
     for i in $(seq 0 $((n - 1))); do
       d=$WORK/s$i
       mkdir -p "$d"
-      # a shard's own store is the newest copy of its lines; the committed one adds the other shards' lines
-      [ -f "$d/episodes.jsonl" ] || cp "$KEPT/episodes.jsonl" "$d/"
-      cp "$KEPT/run.json" "$d/"
+      # a shard's own store is the newest copy of its lines; the committed one adds the other shards' lines (a
+      # grid just begun has neither: its shards start empty and write their own run.json)
+      if [ ! -f "$d/episodes.jsonl" ] && [ -f "$KEPT/episodes.jsonl" ]; then cp "$KEPT/episodes.jsonl" "$d/"; fi
+      if [ -f "$KEPT/run.json" ]; then cp "$KEPT/run.json" "$d/"; fi
       setsid nohup nice -n 19 "$OBACT" eval "${ARGS[@]}" --shard "$i/$n" --no-progress --out "$d" \
         >> "$d.log" 2>&1 < /dev/null &
       echo "shard $i/$n: pid $!, log $d.log"

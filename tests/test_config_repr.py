@@ -35,9 +35,13 @@ def test_default_pipeline_and_scene_configs_keep_the_reprs_stored_keys_hold():
     from obact_jax.sim.tasks import TaskConfig
 
     # the view cache and run.json of the fair grids (2026-12-17 on) hold these strings: a changed repr
-    # would miss every stored plan and refuse to resume every grid
+    # would miss every stored plan and refuse to resume every grid.  The one deliberate change since that
+    # record: the fit's 18 steps (30 before 2026-12-18, session 21), which a grid has to start again for
+    default = PipelineConfig()
+    assert default.fit.steps == 18
     with open(RECORD) as f:
-        assert repr(PipelineConfig()) == json.load(f)["config"]["config"]
+        assert repr(dataclasses.replace(default, fit=dataclasses.replace(default.fit, steps=30))) == (
+            json.load(f)["config"]["config"])
     scene = ("scene=SceneConfig(timestep=0.002, n_substeps=10, solver_iterations=100, ls_iterations=50, table=True, "
              "offscreen=(1280, 960), robot_self_collision=False, cone='elliptic', textured=True)")
     assert repr(TaskConfig(occluders=True, distractors=True)) == (

@@ -127,20 +127,18 @@ def robot_meshes(pose: RobotPose) -> list[LinkMesh]:
     return out
 
 
-RENDER_TILE_CAPACITY = 1024  # as the pipeline renders (``active.pipeline.PipelineConfig.render``)
-
-
 def render_camera(data, gaussians, cam: ViewerCamera) -> np.ndarray:
     """(H, W, 3) float32 in [0, 1]: ``gaussians`` (reconstruction frame, placed by ``data.T_world_recon``)
     rendered by ``splat.render`` at ``cam`` (its world pose and intrinsics): the 3DGS picture at any camera."""
     from obact_jax import splat
     from obact_jax.geometry import host
     from obact_jax.geometry.se3 import Sim3
+    from obact_jax.active.pipeline import PipelineConfig
 
     T_world_recon = Sim3(np.asarray(data.T_world_recon, np.float32))
     T_recon_cam = T_world_recon.inverse().transform_pose(host.to_se3(cam.T_world_cam))
     out = splat.render(gaussians, cam.intrinsics.camera(), T_recon_cam.inverse(),
-                       config=splat.RenderConfig(tile_capacity=RENDER_TILE_CAPACITY))
+                       config=PipelineConfig().render)  # as the pipeline renders
     return np.clip(np.asarray(out.rgb, np.float32), 0.0, 1.0)
 
 
