@@ -9,7 +9,7 @@
 # Comes back in $OUT: raster_gpu.json, raster.log, episodes.jsonl (+ episodes2.jsonl), shard_times.json (median episode seconds of
 # CPU-JAX and GPU-JAX shards on one host), pipeline_device.json if benched, logs.tar.gz.
 # Carry .whl (mujoco, mujoco-core, mujoco-mjx, trimesh, glfw, pyopengl cp312 wheels), .gl (EGL debs) and
-# results/device_in (an episodes.jsonl to resume from; may be empty).
+# results/device_in (an episodes.jsonl to resume from and its run.json; may be empty).
 # Environment: SKIP_INSTALL (1: .whl is in /tmp/site already), FIRST_CORE (the first CPU shard's core, default 2), RUN_S (seconds the jobs may run, default 500), EVAL_ARGS, CPU_SHARDS (default 8), GPU_SHARDS
 # (default 8), MEM_FRAC (each GPU shard's XLA memory cap, default 0.11), BENCH_SCENES (default 0), RASTER (1: run the raster benchmark first; default 1),
 # GPU_BENCH (N > 0: bench_pipeline.py on the GPU, cores 0-1, N occluded + N unoccluded scenes, into pipeline_gpu.json;
@@ -38,8 +38,10 @@ shard() {  # index, JAX platform, cores, seconds[, grid 2: its index, shard coun
   local dir=/tmp/ev/s$1 args=$EVAL_ARGS sh="$1/$NSH"
   if [ $# -gt 4 ]; then dir=/tmp/ev2/s$5; args=$EVAL2_ARGS; sh="$5/$6"; fi
   mkdir -p $dir
-  # grid 1 resumes from results/device_in; grid 2 is another grid (other options, same keys): it starts empty
+  # grid 1 resumes from results/device_in (its run.json too: without it a store of another pipeline default
+  # would be adopted with a warning only); grid 2 is another grid (other options, same keys): it starts empty
   [ $# -le 4 ] && [ -s results/device_in/episodes.jsonl ] && cp results/device_in/episodes.jsonl $dir/
+  [ $# -le 4 ] && [ -s results/device_in/run.json ] && cp results/device_in/run.json $dir/
   echo "$2" > $dir/platform
   JAX_PLATFORMS=$2 XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM_FRAC:-0.11} taskset -c "$3" \
     timeout "$4" python3 -c "import sys; from obact_jax.cli import main; sys.exit(main(sys.argv[1:]))" \
