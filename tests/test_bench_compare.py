@@ -48,3 +48,24 @@ def test_scenes_pair_by_seed_and_occlusion_and_the_first_scene_leaves_the_timing
 def test_records_without_a_shared_scene_are_refused():
     with pytest.raises(ValueError, match="share no scene"):
         C.compare(_record("a", [_scene(0, True, 1.0)]), _record("b", [_scene(0, False, 1.0)]))
+
+
+def test_two_stores_pair_by_episode_and_count_the_moved_failures():
+    import compare_stores as S
+
+    def ep(camera, occ, episode, success, failure=None):
+        return {"method": "tt", "camera": camera, "occlusion": occ, "task": "pick_mug", "episode": episode,
+                "seed": 100 + episode, "success": success, "failure": None if success else failure}
+
+    a = [ep("av", True, 0, True), ep("av", True, 1, False, "pose"), ep("av", True, 2, True),
+         ep("static", False, 0, False, "transfer"), ep("static", False, 5, True)]
+    b = [ep("av", True, 2, False, "transfer"), ep("av", True, 1, True), ep("av", True, 0, True),
+         ep("static", False, 0, False, "transfer"), ep("av", False, 9, True)]
+    c = S.compare(a, b)
+    assert (c["paired"], c["only_a"], c["only_b"]) == (4, 1, 1)
+    rows = {r["group"]: r for r in c["rows"]}
+    av = rows["av, occluded"]
+    assert (av["pairs"], av["a"], av["b"], av["b_only"], av["a_only"]) == (3, 2, 2, 1, 1)
+    assert av["discordant"] == {"pose -> success": 1, "success -> transfer": 1}
+    assert rows["all"]["pairs"] == 4 and rows["static, unoccluded"]["discordant"] == {}
+    assert "| av, occluded | 3 | 2 | 2 | 1 / 1 | 1 |" in S.markdown(c, "a", "b")
