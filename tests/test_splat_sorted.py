@@ -33,9 +33,10 @@ def test_window_slots_hold_every_pair_in_tile_then_depth_order():
     front to back, for several pair budgets (one window and many); empty slots come after every range."""
     g = _scene(300, seed=0)
     cam = Camera.from_fovy(55.0, 72, 56)  # partial edge tiles
-    proj = project_gaussians(g, cam, _pose(), sh_degree=1)
+    # the projection and the reference binning each under one jit (op by op they compiled ~150 small programs)
+    proj = jax.jit(lambda g, T: project_gaussians(g, cam, T, sh_degree=1))(g, _pose())
     for test in ("ellipse", "square"):
-        ref, ovf = bin_tiles(proj, 72, 56, 16, 300, 8, tile_test=test)
+        ref, ovf = jax.jit(lambda p: bin_tiles(p, 72, 56, 16, 300, 8, tile_test=test))(proj)
         assert int(ovf) == 0
         ref = [[int(i) for i in row if i < 300] for row in np.asarray(ref)]
         bins = jax.jit(sort_bins, static_argnums=(1, 2, 3))(proj, 72, 56, 16)
@@ -132,8 +133,11 @@ def test_fd_gradients_float64_sort_binning(x64):
 
     intr = jnp.array([30.0, 33.0, w / 2 + 0.7, h / 2 - 0.4], jnp.float64)
     d0 = jnp.zeros(6, jnp.float64)
-    bins = sort_bins(project_gaussians(g, Camera(*intr, w, h), T, sh_degree=1), w, h, 16)
-    assert int(num_windows(bins, 16)) >= 2
+    # the projection and binning under one jit, and the differences below in NumPy (float64, the same
+    # numbers): op by op they compiled ~150 small programs
+    windows = jax.jit(lambda g, intr: num_windows(sort_bins(project_gaussians(g, Camera(*intr, w, h), T, sh_degree=1),
+                                                            w, h, 16), 16))
+    assert int(windows(g, intr)) >= 2
     f = jax.jit(full)
     grads = jax.jit(jax.grad(full, argnums=(0, 1, 2)))(g, d0, intr)
     checks = [(lambda x, k=k: f(g.replace(**{k: x}), d0, intr), getattr(g, k), getattr(grads[0], k))
@@ -141,9 +145,10 @@ def test_fd_gradients_float64_sort_binning(x64):
     checks += [(lambda x: f(g, x, intr), d0, grads[1]), (lambda x: f(g, d0, x), intr, grads[2])]
     for fn, x, gx in checks:
         v = rng.normal(size=np.shape(x))
-        v = jnp.asarray(v / np.linalg.norm(v))
-        fd = (fn(x + 1e-6 * v) - fn(x - 1e-6 * v)) / 2e-6
-        an = float(jnp.sum(gx * v))
+        v = v / np.linalg.norm(v)
+        x = np.asarray(x)
+        fd = (float(fn(x + 1e-6 * v)) - float(fn(x - 1e-6 * v))) / 2e-6
+        an = float(np.sum(np.asarray(gx) * v))
         assert np.isfinite(an) and abs(an) > 1e-6
         np.testing.assert_allclose(an, float(fd), rtol=2e-5, atol=2e-6 * (1 + abs(float(fd))))
 
