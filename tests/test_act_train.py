@@ -155,10 +155,11 @@ def test_train_loop_validates_and_keeps_best(episodes, tmp_path):
     assert ev["l1_z0"] == pytest.approx(one["l1_z0"], rel=1e-5)
     # l1_z0 is the policy as it acts: the forward pass without the target chunk, by hand
     b = va.get_batch(np.arange(len(va)))
-    out = A.act_apply(res.params, CFG, jnp.asarray(b["images"]), jnp.asarray(b["proprio"]),
-                      camera_pose=b.get("camera_pose"), train=False)
+    # act_apply under one jit (op by op it compiles ~100 small programs: 7.6 vs 3.0 CPU s); the same forward pass
+    acting = jax.jit(lambda p, im, pr, cp: A.act_apply(p, CFG, im, pr, camera_pose=cp, train=False).actions)
+    out_actions = acting(res.params, jnp.asarray(b["images"]), jnp.asarray(b["proprio"]), b.get("camera_pose"))
     valid = ~np.asarray(b["is_pad"])
-    err = np.abs(np.asarray(out.actions) - np.asarray(b["actions"])).sum(-1)
+    err = np.abs(np.asarray(out_actions) - np.asarray(b["actions"])).sum(-1)
     assert ev["l1_z0"] == pytest.approx(float((err * valid).sum() / (valid.sum() * CFG.action_dim)), rel=1e-4)
     if CFG.use_cvae:  # the posterior sees the targets: another pass (close here, 30 steps in)
         assert ev["l1_z0"] != ev["l1"]
