@@ -26,6 +26,9 @@ def pytest_configure(config):
         _CACHE_CREATED = tempfile.mkdtemp(prefix="obact-jax-cache-")
         os.environ["OBACT_TEST_JAX_CACHE"] = _CACHE_CREATED
     compilation.enable_cache(os.environ["OBACT_TEST_JAX_CACHE"])
+    # ``obact`` commands called in-process (cli.main) and their subprocesses point JAX at $OBACT_JAX_CACHE,
+    # else at the user's ~/.cache: the same run cache, unless the caller named another
+    os.environ.setdefault(compilation.CACHE_ENV, os.environ["OBACT_TEST_JAX_CACHE"])
 
 
 def pytest_unconfigure(config):
