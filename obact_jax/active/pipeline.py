@@ -82,7 +82,8 @@ class PipelineConfig:
     window: tuple[int, int] = (112, 84)  # (width, height) of the image windows (see the module docstring)
     # stage 3, the sparse-view 3DGS: a short fit wants faster scale/colour/opacity rates than 3DGS's 30k-step
     # schedule.  18 steps (30 until 2026-12-18; ``benchmarks/measured/2026-12-18``, ``pipeline_steps*_12x2`` and
-    # ``pipeline_t16s*_20x2``): the fit 0.6x as long for about 0.15 dB of held-out PSNR
+    # ``pipeline_t16s*_20x2``, ``pipeline_idle_s*``): the fit 0.5-0.65x as long, the compute 0.7-0.85x, for about
+    # 0.15 dB of held-out PSNR and 1 cm more median reached-view error, the rates within their intervals
     fit: FitConfig = FitConfig(num_gaussians=4000, steps=18, lr_log_scales=0.03, lr_sh=0.03, lr_opacity=0.1,
                                scale_factor=0.7)
     candidates: CandidateConfig = CandidateConfig()  # stage 5: the hemisphere grid
@@ -104,8 +105,8 @@ class PipelineConfig:
     # the settings of every render of the plan; ``__post_init__`` writes it into ``fit.render`` and
     # ``refine.render``, so one value reaches the fit, scoring, registration, refinement and the held-out
     # metrics (whatever those two held before is replaced).  1024: the capacity every stage has rendered with.
-    # (8-pixel tiles of 512 were 0.83x the compute alone but overflowed on 13 of 40 Pick Mug plans and moved the
-    # reached view; ``benchmarks/measured/2026-12-18``, session 21)
+    # (8-pixel tiles of 512 were 0.83x the compute alone but overflowed on about a third of 40 Pick Mug plans,
+    # where 1024 at 16 px never did; ``benchmarks/measured/2026-12-18``, session 21)
     render: RenderConfig = RenderConfig(tile_capacity=1024)
     # how many of the best candidates are registered to the demonstration (``active.register``, beyond the
     # paper; 0 = off, the paper's initialisation)
