@@ -124,6 +124,44 @@ def test_cached_episode_equals_the_computed_one(tmp_path):
         ctx.close()
 
 
+def test_another_role_rule_that_assigns_the_same_arms_reuses_the_av_plan(tmp_path, monkeypatch):
+    """An AV scene planned under --roles location is not planned again under --roles match when match assigns
+    the same arms: its record equals a fresh match run's (clocks aside).  The plan itself is a stub here
+    (invalid, so the episode falls back to the static view): what is tested is which runs plan."""
+    import types
+
+    from obact_jax.active import pipeline
+
+    calls = []
+
+    def stub_plan(*args, roles, **kw):
+        calls.append(roles.observer)
+        return types.SimpleNamespace(valid=False, reason="stub plan", timings={"reconstruction": 1.0},
+                                     goal_source=None, render_overflow={}, reached=None)
+
+    monkeypatch.setattr(pipeline, "plan_view", stub_plan)
+    ctx = TTContext(tt.run_calibration(0, perfect=True))
+    try:
+        demo = ctx.demo(TASK)
+        cell = Cell("tt", "av", False, TASK)
+        spec = EpisodeSpec(cell, 1, episode_seed(0, cell, 1))
+        cache = ViewCache(tmp_path)
+        first = tt.tt_episode(spec, ctx, demo=demo, view_cache=cache, roles_method="location").to_json()
+        assert len(calls) == 1 and cache.misses == 2  # neither the rule's key nor the arms' key was stored
+        shared = tt.tt_episode(spec, ctx, demo=demo, view_cache=cache, roles_method="match").to_json()
+        fresh = tt.tt_episode(spec, ctx, demo=demo, roles_method="match").to_json()
+        assert (first["observer"], fresh["observer"]) == ("left", "left")  # this scene: the rules agree
+        assert len(calls) == 2 and cache.hits == 1  # the shared run did not plan; the fresh one did
+        assert shared.pop("view_cached") is True and shared["roles_method"] == "match"
+        for rec in (shared, fresh):
+            rec.pop("total_s"), rec.pop("times")
+        assert shared == fresh
+        again = tt.tt_episode(spec, ctx, demo=demo, view_cache=cache, roles_method="match").to_json()
+        assert len(calls) == 2 and cache.hits == 2 and again["roles_method"] == "match"  # now under its own key
+    finally:
+        ctx.close()
+
+
 def test_eval_config_puts_the_cache_beside_the_output():
     from obact_jax.evaluate import EvalConfig
 

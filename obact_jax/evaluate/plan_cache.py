@@ -10,7 +10,9 @@ arm poses, the same object.
 
 The key (``ViewKey``) is everything the stages read: task, the scene's TaskConfig, episode seed, camera mode,
 protocol, roles method, the robot (a digest of its calibration and sensor noise), the pipeline config and
-the demonstration (a digest of its image, depth, mask and reported pose).  A changed key is a miss and is
+the demonstration (a digest of its image, depth, mask and reported pose).  An AV entry is also stored under
+the roles' outcome in place of their rule (``tt.assigned_view_key``), which other role rules look up after
+stages 1-2.  A changed key is a miss and is
 recomputed; an entry that exists but cannot be read, or whose stored key differs from the asked one, is an
 error naming the file.  ``VIEW_FORMAT`` names the stages' numerics: bump it with any change that moves them
 (the code that wrote an entry is recorded beside it, ``CachedView.code``).

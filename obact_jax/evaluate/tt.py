@@ -44,7 +44,7 @@ from obact_jax.active.roles import RoleAssignment, exploration_roles
 from obact_jax.evaluate.config import PROTOCOL, EvalConfig, grid_pipeline_config
 from obact_jax.evaluate.media import Media, video_path, viewer_path, write_video
 from obact_jax.evaluate.plan_cache import (
-    CachedView, ViewCache, ViewKey, observation_digest, physics_state, restore_physics, robot_digest,
+    CachedView, ViewCache, ViewKey, digest, observation_digest, physics_state, restore_physics, robot_digest,
 )
 from obact_jax.evaluate.tt_context import TTContext, run_calibration
 from obact_jax.evaluate.tt_demo import DEFAULT_CAMERA, TTDemo
@@ -316,6 +316,30 @@ def view_key(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mode:
                    demo=observation_digest(demo.obs))
 
 
+def assigned_view_key(key: ViewKey, roles: RoleAssignment, pipeline_config) -> ViewKey:
+    """The key of an AV view by the roles' outcome instead of their rule: ``key`` with its ``roles_method``
+    replaced by a digest of what stage 3 reads of the roles (observer, actor, the observer's match scores,
+    and the located demo view where ``start_from_location`` reads it).  Stages 1-2 are deterministic and the
+    same under every rule, so grids with other role rules (``--roles match|reach``) share the plan of every
+    scene where they assign the same arms."""
+    parts = [roles.observer, roles.actor, np.asarray(roles.view_scores[roles.observer], np.float32)]
+    if pipeline_config.start_from_location and roles.location is not None:
+        parts += [bool(roles.location.valid), np.asarray(roles.location.T_world_cam, np.float64)]
+    return dataclasses.replace(key, roles_method="assigned:" + digest(*parts))
+
+
+def _from_cache(context: TTContext, scene: EpisodeScene, hit: CachedView, roles_rec: RolesStage,
+                times: dict) -> SceneView:
+    """A SceneView continuing from a cached entry (its physics restored into ``scene.data``)."""
+    restore_physics(scene.ts.scene.model, scene.data, hit.physics)
+    if hit.occupancy is not None:
+        checker = robot.PerceivedChecker(scene.ts.scene, context.calib, hit.occupancy, scene.tools.checker.config)
+    else:
+        checker = scene.tools.checker
+    return SceneView(roles_rec, ViewStage(**hit.view), hit.test, checker, np.asarray(hit.T_world_obj), times,
+                     True)
+
+
 def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mode: str, *,
                roles_method: str = "location", matcher=None, pipeline_config=None,
                cache: ViewCache | None = None, on_plan=None) -> SceneView:
@@ -323,7 +347,9 @@ def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mod
     (``data`` advanced).  With ``cache``: a hit restores the stored physics state into ``scene.data`` and the
     records and test capture with it (the episode then continues exactly as the run that stored it did); a
     miss computes and stores them.  Episodes whose roles were not valid are not stored.  on_plan:
-    ``view_stage``'s (called only where the AV plan is computed, not on a cache hit)."""
+    ``view_stage``'s (called only where the AV plan is computed, not on a cache hit).  An AV view is also
+    stored and looked up by ``assigned_view_key`` after stages 1-2, so another role rule that assigns the
+    same arms continues from the stored plan (stages 1-2 run again: they are cheap and decide the key)."""
     from obact_jax.active.pipeline import planner
     pipeline_config = grid_pipeline_config(pipeline_config)
     times: dict[str, float] = {}
@@ -332,21 +358,20 @@ def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mod
         key = view_key(context, scene, demo, camera_mode, roles_method, pipeline_config)
         hit = cache.get(key)
         if hit is not None:
-            restore_physics(scene.ts.scene.model, scene.data, hit.physics)
-            roles_rec = RolesStage(**hit.roles)
-            view_rec = ViewStage(**hit.view)
-            if hit.occupancy is not None:
-                checker = robot.PerceivedChecker(scene.ts.scene, context.calib, hit.occupancy,
-                                                 scene.tools.checker.config)
-            else:
-                checker = scene.tools.checker
-            return SceneView(roles_rec, view_rec, hit.test, checker, np.asarray(hit.T_world_obj),
-                             dict(hit.times), True)
+            return _from_cache(context, scene, hit, RolesStage(**hit.roles), dict(hit.times))
     roles_rec, expl, roles = roles_stage(context, scene, demo, roles_method=roles_method, matcher=matcher,
                                          times=times, planner_world=pipeline_config.planner_world,
                                          views_per_arm=pipeline_config.exploration_views)
     if not roles_rec.valid:
         return SceneView(roles_rec, None, None, None, None, times, False)
+    keys = [key]
+    if cache is not None and camera_mode == "av":
+        keys.append(assigned_view_key(key, roles, pipeline_config))
+        hit = cache.get(keys[1])
+        if hit is not None:  # another role rule's plan of these arms: this rule's roles, that plan's view
+            times["view"] = float(hit.times.get("view", 0.0))
+            cache.put(key, dataclasses.replace(hit, roles=dataclasses.asdict(roles_rec), times=dict(times)))
+            return _from_cache(context, scene, hit, roles_rec, times)
     # every move after the exploration plans in one world (the perceived one: the six views' map)
     checker = planner(scene.ts, context.calib, expl, pipeline_config.planner_world, scene.tools.checker)
     t0 = time.perf_counter()
@@ -357,9 +382,11 @@ def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mod
     if cache is not None:
         from obact_jax.evaluate.grid import code_version
         occ = expl.occupancy if pipeline_config.planner_world == "perceived" else None
-        cache.put(key, CachedView(dataclasses.asdict(roles_rec), dataclasses.asdict(view_rec), test, occ,
-                                  physics_state(scene.ts.scene.model, scene.data), dict(times), code_version(),
-                                  np.asarray(T_world_obj, np.float64)))
+        entry = CachedView(dataclasses.asdict(roles_rec), dataclasses.asdict(view_rec), test, occ,
+                           physics_state(scene.ts.scene.model, scene.data), dict(times), code_version(),
+                           np.asarray(T_world_obj, np.float64))
+        for k in keys:
+            cache.put(k, entry)
     return SceneView(roles_rec, view_rec, test, checker, T_world_obj, times, False)
 
 
@@ -675,4 +702,4 @@ def _same_calibration(a: noise.Calibration, b: noise.Calibration) -> bool:
 
 __all__ = ["CAMERA_MODES", "INLIER_THRESHOLD", "EpisodeScene", "SceneView", "execution_job", "execution_stage",
            "pose_stage", "robot_context", "roles_stage", "run_eval", "TTWorker", "view_stage", "transfer_stage", "transferred_in_world", "true_delta_cam",
-           "tt_episode", "tt_episodes", "scene_view", "view_key"]
+           "tt_episode", "tt_episodes", "scene_view", "view_key", "assigned_view_key"]
