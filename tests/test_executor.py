@@ -23,7 +23,9 @@ from obact_jax.executor import RayExecutor, SerialExecutor
 
 CELLS = expand_grid(["tt"], ["static", "av"], [False], ["pick_mug", "open_drawer"])
 EPISODES = 3  # 4 cells x 3 episodes, batches of 2: 8 batches
-CLOCKS = ("wall_s", "pid")
+# what differs between two runs of the same episodes by design: clocks, and the commit a record was stamped with
+# (it moves when HEAD moves between two runs of one test session)
+CLOCKS = ("wall_s", "pid", "code")
 
 
 class Boom(RuntimeError):
@@ -206,7 +208,7 @@ def test_executor_ray_without_ray_names_the_option(monkeypatch, capsys):
 TT_ARGS = ["eval", "--method", "tt", "--camera", "static", "--occlusion", "off", "--tasks", "pick_mug",
            "--episodes", "2", "--perfect-calibration", "--robots", "1", "--sensor-noise", "off", "--view-cache",
            "none", "--no-progress", "--no-paper"]
-TT_CLOCKS = ("times", "total_s", "wall_s")
+TT_CLOCKS = ("times", "total_s", "wall_s", "code")
 
 
 def _jsonl(path):
