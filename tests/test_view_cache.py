@@ -3,6 +3,7 @@
 A hit must continue exactly as the run that stored it (the physics restored bitwise, the same records), a
 changed key must miss, and an unreadable or mislabelled entry must be an error naming its file."""
 
+import contextlib
 import dataclasses
 import os
 
@@ -102,13 +103,21 @@ def test_restored_physics_continues_bitwise():
         restore_physics(model, d2, np.zeros(3))
 
 
-def test_cached_episode_equals_the_computed_one(tmp_path):
-    """A static TT episode stored by one run and replayed by the next gives the same record (clocks aside)."""
+@contextlib.contextmanager
+def _one_episode(camera: str):
+    """(context, demo, spec): a perfect-calibration TT context, its Pick Mug demo and episode 1 of the
+    unoccluded ``camera`` cell; the context is closed on exit."""
     ctx = TTContext(tt.run_calibration(0, perfect=True))
     try:
-        demo = ctx.demo(TASK)
-        cell = Cell("tt", "static", False, TASK)
-        spec = EpisodeSpec(cell, 1, episode_seed(0, cell, 1))
+        cell = Cell("tt", camera, False, TASK)
+        yield ctx, ctx.demo(TASK), EpisodeSpec(cell, 1, episode_seed(0, cell, 1))
+    finally:
+        ctx.close()
+
+
+def test_cached_episode_equals_the_computed_one(tmp_path):
+    """A static TT episode stored by one run and replayed by the next gives the same record (clocks aside)."""
+    with _one_episode("static") as (ctx, demo, spec):
         cache = ViewCache(tmp_path)
         first = tt.tt_episode(spec, ctx, demo=demo, view_cache=cache).to_json()
         assert cache.misses == 1 and cache.hits == 0 and "view_cached" not in first
@@ -120,8 +129,6 @@ def test_cached_episode_equals_the_computed_one(tmp_path):
         assert again == first
         # the cached stages' clocks are the first run's; the others ran again
         assert all(t2[k] == t1[k] for k in ("explore", "roles", "view"))
-    finally:
-        ctx.close()
 
 
 def test_another_role_rule_that_assigns_the_same_arms_reuses_the_av_plan(tmp_path, monkeypatch):
@@ -140,11 +147,7 @@ def test_another_role_rule_that_assigns_the_same_arms_reuses_the_av_plan(tmp_pat
                                      goal_source=None, render_overflow={}, reached=None)
 
     monkeypatch.setattr(pipeline, "plan_view", stub_plan)
-    ctx = TTContext(tt.run_calibration(0, perfect=True))
-    try:
-        demo = ctx.demo(TASK)
-        cell = Cell("tt", "av", False, TASK)
-        spec = EpisodeSpec(cell, 1, episode_seed(0, cell, 1))
+    with _one_episode("av") as (ctx, demo, spec):
         cache = ViewCache(tmp_path)
         first = tt.tt_episode(spec, ctx, demo=demo, view_cache=cache, roles_method="location").to_json()
         assert len(calls) == 1 and cache.misses == 2  # neither the rule's key nor the arms' key was stored
@@ -158,8 +161,6 @@ def test_another_role_rule_that_assigns_the_same_arms_reuses_the_av_plan(tmp_pat
         assert shared == fresh
         again = tt.tt_episode(spec, ctx, demo=demo, view_cache=cache, roles_method="match").to_json()
         assert len(calls) == 2 and cache.hits == 2 and again["roles_method"] == "match"  # now under its own key
-    finally:
-        ctx.close()
 
 
 def test_eval_config_puts_the_cache_beside_the_output():
