@@ -5,10 +5,14 @@
 # method, one line) and continued by the next session.
 #   bash benchmarks/in_progress.sh resume NAME [SHARDS]  copy the committed store into results/in_progress/NAME/s<i>
 #                                                        (one copy a shard; default 2, what fills this 2-core CPU)
+#                                                        and the committed slim plans into its view cache
+#                                                        (results/in_progress/NAME/views; no entry there is replaced),
 #                                                        and start the shards in the background (nice 19, their own
 #                                                        scheduler group at nice 19 too, so they yield to the shell)
 #   bash benchmarks/in_progress.sh save NAME             merge the shards' stores (each line once) into the committed
-#                                                        folder and rebuild its interim table (--report); commit it
+#                                                        folder, add the new AV plans to its views/ as slim entries
+#                                                        (plan_cache.export_slim, ~5 KB a scene) and rebuild its
+#                                                        interim table (--report); commit it
 #   bash benchmarks/in_progress.sh stop NAME             stop the shards (a batch in flight is rerun on resume)
 set -euo pipefail
 MODE=${1:?resume, save or stop}
@@ -17,6 +21,7 @@ cd "$(dirname "$0")/.."
 KEPT=benchmarks/measured/in_progress/$NAME
 WORK=results/in_progress/$NAME
 OBACT=${OBACT:-.venv/bin/obact}
+PY=${PY:-.venv/bin/python}
 [ -f "$KEPT/args" ] || { echo "$KEPT/args is missing (the obact eval options of the grid, one line)"; exit 2; }
 read -r -a ARGS < "$KEPT/args"
 pids() { pgrep -f -- "--out $WORK/s" || true; }
@@ -25,6 +30,8 @@ case "$MODE" in
   resume)
     n=${3:-2}
     [ -z "$(pids)" ] || { echo "shards of $NAME are running already: $(pids | tr '\n' ' ')"; exit 2; }
+    # the plans of earlier sessions (slim: each renders its test image again, checked by its digest)
+    if [ -d "$KEPT/views" ]; then mkdir -p "$WORK/views" && cp -rn "$KEPT/views/." "$WORK/views/"; fi
     for i in $(seq 0 $((n - 1))); do
       d=$WORK/s$i
       mkdir -p "$d"
@@ -53,6 +60,10 @@ case "$MODE" in
     mv "$tmp" "$KEPT/episodes.jsonl"
     [ -f "$KEPT/run.json" ] || cp "$(dirname "${stores[0]}")/run.json" "$KEPT/"
     chmod 644 "$KEPT/episodes.jsonl"
+    if [ -d "$WORK/views" ]; then
+      "$PY" -c "import sys; from obact_jax.evaluate.plan_cache import export_slim; print('views:', export_slim(*sys.argv[1:]))" \
+        "$WORK/views" "$KEPT/views"
+    fi
     "$OBACT" eval "${ARGS[@]}" --out "$KEPT" --report --no-progress | tail -n 1
     echo "$(wc -l < "$KEPT/episodes.jsonl") lines in $KEPT/episodes.jsonl: commit $KEPT"
     ;;

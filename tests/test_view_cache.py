@@ -13,6 +13,8 @@ import pytest
 
 from obact_jax.evaluate import TTContext, tt
 from obact_jax.evaluate.grid import Cell, EpisodeSpec, episode_seed
+from obact_jax._io import load_npz
+from obact_jax.evaluate import plan_cache
 from obact_jax.evaluate.plan_cache import (
     CachedView, ViewCache, ViewKey, physics_state, restore_physics,
 )
@@ -172,3 +174,84 @@ def test_eval_config_puts_the_cache_beside_the_output():
     assert EvalConfig(out="x", view_cache="/tmp/v").view_cache_dir == "/tmp/v"
     with pytest.raises(ValueError, match="view_cache"):
         EvalConfig(view_cache="")
+
+
+def test_slim_entry_keeps_what_replays_and_its_map_cannot_grow(tmp_path):
+    """export_slim copies AV entries stored under the roles' outcome that carry their capture state, without
+    the test pixels and map points; what it leaves out is counted, and a second export writes nothing."""
+    from obact_jax.evaluate.plan_cache import export_slim, observation_digest
+
+    rng = np.random.default_rng(1)
+    src, dst = ViewCache(tmp_path / "full"), ViewCache(tmp_path / "slim")
+    entry = dataclasses.replace(_entry(rng), capture_physics=rng.random(17))
+    src.put(_key(roles_method="assigned:abc"), entry)
+    src.put(_key(), entry)  # the rule's own key: a copy
+    src.put(_key(roles_method="assigned:abc", camera_mode="static", seed=8), entry)
+    src.put(_key(roles_method="assigned:def", seed=9), dataclasses.replace(entry, capture_physics=None))
+    assert export_slim(src.root, dst.root) == plan_cache.SlimExport(written=1, present=0, skipped=3)
+    assert export_slim(src.root, dst.root) == plan_cache.SlimExport(written=0, present=1, skipped=3)
+    got = dst.get(_key(roles_method="assigned:abc"))
+    assert got.slim and got.test is None and got.test_info["digest"] == observation_digest(entry.test)
+    assert got.test_info["arm"] == "left" and got.test_info["camera"] == [10.0, 11.0, 4.0, 3.0, 8, 6]
+    np.testing.assert_array_equal(got.capture_physics, entry.capture_physics)
+    np.testing.assert_array_equal(got.physics, entry.physics)
+    np.testing.assert_array_equal(got.occupancy.occupied, entry.occupancy.occupied)
+    assert got.occupancy.points.shape == (0, 3) and not got.occupancy.points_kept
+    with pytest.raises(ValueError, match="without its points"):
+        got.occupancy.add(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.float32))
+    with pytest.raises(ValueError, match="capture_physics"):
+        plan_cache._pack(_key(), dataclasses.replace(entry, capture_physics=None), slim=True)
+    with pytest.raises(ValueError, match="no test capture"):
+        plan_cache._pack(_key(), got)
+
+
+def _capturing_plan(calls):
+    """A stand-in for ``pipeline.plan_view`` that captures where the observer already is: a valid plan
+    with a real test image, without the fit (what is tested is the store, not the plan)."""
+    import types
+
+    from obact_jax import robot
+
+    def plan(task, ts, data, calib, demo_obs, *, roles, renderer, **kw):
+        calls.append(roles.observer)
+        obs = robot.capture(renderer, task, ts, data, calib, roles.observer, demo_obs.camera)
+        return types.SimpleNamespace(valid=True, reason="", timings={"reconstruction": 1.0}, goal_source="stub",
+                                     render_overflow={}, reached=obs, move=object())
+
+    return plan
+
+
+def test_a_slim_plan_replays_the_episode_of_the_full_one(tmp_path, monkeypatch):
+    """An AV episode continued from the slim copy of its plan (the test image rendered again at its capture
+    state) gives the record of the run that planned it, without planning; a capture state that does not
+    give the stored image is an error."""
+    from obact_jax.active import pipeline
+    from obact_jax.evaluate.plan_cache import export_slim
+
+    calls = []
+    monkeypatch.setattr(pipeline, "plan_view", _capturing_plan(calls))
+    with _one_episode("av") as (ctx, demo, spec):
+        full = ViewCache(tmp_path / "full")
+        first = tt.tt_episode(spec, ctx, demo=demo, view_cache=full).to_json()
+        assert first["test_view"] == "av" and len(calls) == 1
+        assert export_slim(full.root, tmp_path / "slim").written == 1
+        slim = ViewCache(tmp_path / "slim")
+        again = tt.tt_episode(spec, ctx, demo=demo, view_cache=slim).to_json()
+        assert len(calls) == 1 and slim.hits == 1 and again.pop("view_cached") is True
+        for rec in (first, again):
+            rec.pop("total_s"), rec.pop("times")
+        assert again == first
+        # the run stored the plan under its rule's key too, in full
+        entries = [plan_cache._unpack(str(p), load_npz(p, "x")) for p in sorted((tmp_path / "slim" / TASK).iterdir())]
+        assert sorted((k["roles_method"][:9], e.slim) for k, e in entries) == [("assigned:", True), ("location", False)]
+        # a capture state that does not render the stored image: the observer's first joint 0.05 rad off
+        ((key, entry),) = [(k, e) for k, e in (plan_cache._unpack(str(p), load_npz(p, "x"))
+                                                for p in (tmp_path / "full" / TASK).iterdir())
+                           if k["roles_method"].startswith("assigned:")]
+        wrong = np.array(entry.capture_physics)
+        wrong[1 + get_task(TASK).build(TaskConfig()).scene.arm_qpos_adr[entry.test.arm][0]] += 0.05
+        plan_cache.atomic_write_bytes(
+            str(ViewCache(tmp_path / "wrong").path(ViewKey(**key))),
+            plan_cache._pack(ViewKey(**key), dataclasses.replace(entry, capture_physics=wrong), slim=True))
+        with pytest.raises(ValueError, match="renders its test image differently"):
+            tt.tt_episode(spec, ctx, demo=demo, view_cache=ViewCache(tmp_path / "wrong"))

@@ -166,19 +166,21 @@ def _move_static(context: TTContext, scene: EpisodeScene, observer: str, actor: 
 
 def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Exploration, roles: RoleAssignment,
                     static_view: int, *, checker, camera_mode: str = "static", pipeline_config=None,
-                    on_plan=None) -> tuple[ViewStage, robot.Observation, np.ndarray]:
+                    on_plan=None) -> tuple[ViewStage, robot.Observation, np.ndarray, np.ndarray | None]:
     """Stage 3: the test image (``data`` advanced): the AV view (``plan_view``; the static view when its plan
     is invalid) or exploration view ``static_view``.  checker: the episode's planning world after the
     exploration (``active.pipeline.planner``), for the static and home moves.  Returns (record, the test
-    Observation, the true object pose (4, 4) at it: truth, for scoring only).  on_plan: called with the AV
-    ``ViewPlan`` once it is computed (e.g. to save its viewer data)."""
+    Observation, the true object pose (4, 4) at it: truth, for scoring only, the physics state (n,) at the
+    test capture, from which it renders again: ``plan_cache.physics_state``; None when the test image is an
+    exploration capture, which the cache does not re-render).  on_plan: called with the AV ``ViewPlan`` once
+    it is computed (e.g. to save its viewer data)."""
     if camera_mode not in CAMERA_MODES:
         raise ValueError(f"camera_mode must be 'static' or 'av', got {camera_mode!r}")
     from obact_jax.active.pipeline import plan_view
     pipeline_config = grid_pipeline_config(pipeline_config)
     task, ts, data, tools, state = scene.task, scene.ts, scene.data, scene.tools, scene.state
     observer, actor = roles.observer, roles.actor
-    test = None
+    test, capture_state = None, None
     av_valid, av_reason, av_fallback, av_timings, av_goal, av_overflow = None, "", False, None, None, None
     if camera_mode == "av":
         plan = plan_view(task, ts, data, context.calib, demo.obs, exploration=expl, roles=roles,
@@ -190,7 +192,8 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
         av_timings, av_goal = {k: float(v) for k, v in plan.timings.items()}, plan.goal_source
         av_overflow = {k: int(v) for k, v in plan.render_overflow.items()}
         if plan.valid and plan.reached is not None:
-            test = plan.reached
+            test = plan.reached  # captured as the plan's last step: the physics is still as it was then
+            capture_state = physics_state(ts.scene.model, data)
             moves = robot.plan_moves(checker, data, {actor: aloha.HOME_JOINTS.copy()})
             go = {a: p.path for a, p in moves.items() if p.valid}
             if go:
@@ -201,6 +204,8 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
     if test is None:
         test, moved, home = _move_static(context, scene, observer, actor, expl.views[static_view], checker)
         where = f"exploration{static_view}"
+        if moved:  # captured after the moves
+            capture_state = physics_state(ts.scene.model, data)
     T_world_obj_test = task.object_pose(ts, data)
     # how far the test camera is from the demo camera, both in their object frames (truth)
     view_err = pose_error(host.inv(T_world_obj_test) @ test.T_world_cam_true,
@@ -213,7 +218,7 @@ def view_stage(context: TTContext, scene: EpisodeScene, demo: TTDemo, expl: Expl
         object_pixels=int(test.obj_mask.sum()),
         object_moved_m=float(np.linalg.norm(T_world_obj_test[:3, 3] - state.T_world_obj[:3, 3])),
         test_view_ok=bool(test.obj_mask.any()))
-    return rec, test, T_world_obj_test
+    return rec, test, T_world_obj_test, capture_state
 
 
 def pose_stage(scene: EpisodeScene, demo: TTDemo, test: robot.Observation, T_world_obj_test: np.ndarray, *,
@@ -340,6 +345,25 @@ def _from_cache(context: TTContext, scene: EpisodeScene, hit: CachedView, roles_
                      True)
 
 
+def _full(context: TTContext, scene: EpisodeScene, hit: CachedView) -> CachedView:
+    """``hit`` with its test capture: a slim entry's is rendered again (``robot.capture`` at its
+    ``capture_physics``; the renders are deterministic in the physics state, sensor noise included) and must
+    be the stored one bit for bit (its digest)."""
+    if not hit.slim:
+        return hit
+    info = hit.test_info
+    fx, fy, cx, cy, w, h = info["camera"]
+    restore_physics(scene.ts.scene.model, scene.data, hit.capture_physics)
+    test = robot.capture(scene.tools.renderer, scene.task, scene.ts, scene.data, context.calib, info["arm"],
+                         Camera.create(fx, fy, cx, cy, int(w), int(h)))
+    got = observation_digest(test)
+    if got != info["digest"]:
+        raise ValueError(f"a slim view-cache entry of {scene.task.name} seed {scene.seed} renders its test image "
+                         f"differently here (digest {got}, stored {info['digest']}): this renderer is not the one "
+                         f"that stored it; use a full cache or --view-cache none")
+    return dataclasses.replace(hit, test=test)
+
+
 def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mode: str, *,
                roles_method: str = "location", matcher=None, pipeline_config=None,
                cache: ViewCache | None = None, on_plan=None) -> SceneView:
@@ -358,6 +382,7 @@ def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mod
         key = view_key(context, scene, demo, camera_mode, roles_method, pipeline_config)
         hit = cache.get(key)
         if hit is not None:
+            hit = _full(context, scene, hit)
             return _from_cache(context, scene, hit, RolesStage(**hit.roles), dict(hit.times))
     roles_rec, expl, roles = roles_stage(context, scene, demo, roles_method=roles_method, matcher=matcher,
                                          times=times, planner_world=pipeline_config.planner_world,
@@ -369,22 +394,23 @@ def scene_view(context: TTContext, scene: EpisodeScene, demo: TTDemo, camera_mod
         keys.append(assigned_view_key(key, roles, pipeline_config))
         hit = cache.get(keys[1])
         if hit is not None:  # another role rule's plan of these arms: this rule's roles, that plan's view
+            hit = _full(context, scene, hit)
             times["view"] = float(hit.times.get("view", 0.0))
             cache.put(key, dataclasses.replace(hit, roles=dataclasses.asdict(roles_rec), times=dict(times)))
             return _from_cache(context, scene, hit, roles_rec, times)
     # every move after the exploration plans in one world (the perceived one: the six views' map)
     checker = planner(scene.ts, context.calib, expl, pipeline_config.planner_world, scene.tools.checker)
     t0 = time.perf_counter()
-    view_rec, test, T_world_obj = view_stage(context, scene, demo, expl, roles, roles_rec.static_view,
-                                             checker=checker, camera_mode=camera_mode,
-                                             pipeline_config=pipeline_config, on_plan=on_plan)
+    view_rec, test, T_world_obj, capture_state = view_stage(
+        context, scene, demo, expl, roles, roles_rec.static_view, checker=checker, camera_mode=camera_mode,
+        pipeline_config=pipeline_config, on_plan=on_plan)
     times["view"] = time.perf_counter() - t0
     if cache is not None:
         from obact_jax.evaluate.grid import code_version
         occ = expl.occupancy if pipeline_config.planner_world == "perceived" else None
         entry = CachedView(dataclasses.asdict(roles_rec), dataclasses.asdict(view_rec), test, occ,
                            physics_state(scene.ts.scene.model, scene.data), dict(times), code_version(),
-                           np.asarray(T_world_obj, np.float64))
+                           np.asarray(T_world_obj, np.float64), capture_state)
         for k in keys:
             cache.put(k, entry)
     return SceneView(roles_rec, view_rec, test, checker, T_world_obj, times, False)

@@ -117,13 +117,16 @@ class MapConfig:
 class OccupancyMap:
     """The voxel map of the captures so far.  points: (N, 3) float32 world points kept after filtering
     (surface readings); origins: (N, 3) float32 the camera centre (reported) each was seen from;
-    occupied: (X, Y, Z) bool, ``config.shape``; num_views: captures integrated."""
+    occupied: (X, Y, Z) bool, ``config.shape``; num_views: captures integrated.  points_kept: False for a
+    map stored without its points (a slim view-cache entry): it plans as the full map did, but cannot grow,
+    since ``add`` voxelises from the points."""
 
     config: MapConfig
     points: np.ndarray
     origins: np.ndarray
     occupied: np.ndarray
     num_views: int
+    points_kept: bool = True
 
     @staticmethod
     def empty(config: MapConfig = MapConfig()) -> "OccupancyMap":
@@ -133,6 +136,9 @@ class OccupancyMap:
 
     def add(self, points: np.ndarray, origins: np.ndarray, views: int = 1) -> "OccupancyMap":
         """A new map with filtered points (N, 3) seen from origins (N, 3) added (``views`` captures)."""
+        if not self.points_kept:
+            raise ValueError("this occupancy map was stored without its points (a slim view-cache entry) and "
+                             "cannot take more captures")
         points, origins = np.asarray(points, np.float32), np.asarray(origins, np.float32)
         if points.ndim != 2 or points.shape[1] != 3 or origins.shape != points.shape:
             raise ValueError(f"points and origins must both be (N, 3), got {points.shape}, {origins.shape}")
