@@ -56,7 +56,8 @@ def _at_cached_views(policy, task, contexts, cache_dir: str, limit: int) -> list
     by_robot = {robot_digest(c.calib, c.sensor): c for c in contexts}
     rows, seen, scenes = [], set(), {}
     for path in sorted(glob.glob(os.path.join(cache_dir, task.name, "*.npz"))):
-        key, entry = _unpack(path, load_npz(path, "view cache entry"))
+        arrays = load_npz(path, "view cache entry")
+        key, entry = _unpack(path, arrays)
         if key["camera_mode"] != "av" or entry.view.get("test_view") != "av" or (key["scene"], key["seed"]) in seen:
             continue
         ctx = by_robot.get(key["robot"])
@@ -70,9 +71,7 @@ def _at_cached_views(policy, task, contexts, cache_dir: str, limit: int) -> list
         state = task.randomise(key["seed"], ts.config)
         observer = entry.roles["observer"]
         actor = "left" if observer == "right" else "right"
-        T_cam = (np.asarray(entry.test.T_world_cam_reported) if entry.test is not None else None)
-        if T_cam is None:
-            continue
+        T_cam = np.asarray(arrays["test_T_world_cam_reported"], np.float64)  # kept in slim entries too
         q_cmd, ok, _, _ = robot.camera_ik(ctx.calib, observer, T_cam[None], seed=0)
         row = {"seed": int(key["seed"]), "occlusion": occ, "distractors": dis, "observer": observer, "actor": actor,
                "ik_view_ok": bool(ok[0])}
@@ -127,7 +126,8 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         (res,) = run_policy([PolicyJob(task, ts, data, tl.renderer, ctx.calib, state.actor, state.observer)], policy)
         rows.append({"episode": i, "seed": int(seed), "robot": i % cfg.robots, "actor": state.actor,
-                     "success": bool(res.success), "progress": float(res.progress), "max_progress": float(res.max_progress),
+                     "success": bool(res.success), "progress": float(res.progress),
+                     "max_progress": float(res.max_progress),
                      "ik_ok": float(res.ik_ok),
                      "timeout": bool(res.timeout), "wall_s": time.perf_counter() - t0})
         print(rows[-1], flush=True)
@@ -138,7 +138,8 @@ def main(argv=None) -> int:
     lo, hi = wilson_interval(k, len(ran))
     name = args.name or f"bc_{'cached' if args.views_from else 'dataset'}_views_{task.name}_{mode}"
     out = {"provenance": provenance(), "policy": os.path.abspath(args.policy), "task": task.name, "camera": mode,
-           "seed": args.seed, "views_from": args.views_from, "episodes": rows, "success": k, "ran": len(ran), "wilson95": [lo, hi]}
+           "seed": args.seed, "views_from": args.views_from, "episodes": rows, "success": k, "ran": len(ran),
+           "wilson95": [lo, hi]}
     path = os.path.join(RESULTS_DIR, f"{name}.json")
     write_json_atomic(path, out)
     print(f"{task.name}/{mode} at its dataset's views: {k}/{len(ran)} [{100 * lo:.0f}-{100 * hi:.0f} %]; wrote {path}")

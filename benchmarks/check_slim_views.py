@@ -72,7 +72,8 @@ def main(argv=None) -> int:
         except ValueError as e:
             failures.append({"path": path, "reason": str(e)})
             print(path, e, flush=True)
-    out = {"provenance": provenance(), "dir": args.dir, "exported": None if exported is None else dataclasses.asdict(exported),
+    out = {"provenance": provenance(), "dir": args.dir,
+           "exported": None if exported is None else dataclasses.asdict(exported),
            "slim_entries": len(sizes), "replayed": checked, "failures": failures,
            "size_kb": {"median": float(np.median(sizes)) / 1e3, "max": float(max(sizes)) / 1e3} if sizes else None}
     path = os.path.join(RESULTS_DIR, f"{args.name}.json")

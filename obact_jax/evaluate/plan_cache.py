@@ -285,5 +285,5 @@ def export_slim(src: str | os.PathLike, dst: str | os.PathLike, camera_mode: str
     return SlimExport(written, present, skipped)
 
 
-__all__ = ["CachedView", "SlimExport", "export_slim", "STATE_SPEC", "VIEW_FORMAT", "ViewCache", "ViewKey", "digest", "observation_digest",
-           "physics_state", "restore_physics", "robot_digest"]
+__all__ = ["CachedView", "STATE_SPEC", "SlimExport", "VIEW_FORMAT", "ViewCache", "ViewKey", "digest", "export_slim",
+           "observation_digest", "physics_state", "restore_physics", "robot_digest"]

@@ -5,7 +5,8 @@ v*_demo's target point and the view's optical ray), the roll about the axis and 
     .venv/bin/python benchmarks/measured/2026-12-18/bc_fair_v2/view_spread.py > view_spread.txt
 
 Reads results/bc_data/pick_mug_av (the dataset's sidecars) and the TT grid's view cache
-(results/in_progress/eval_tt_fair_v2/views: one AV entry per scene that reached an AV view).
+(results/in_progress/eval_tt_fair_v2/views, or its slim copy beside the grid's committed store: one AV entry
+per scene that reached an AV view).
 """
 import json, glob, numpy as np, statistics as st
 from obact_jax.sim.tasks import get_task
@@ -36,11 +37,12 @@ for f in sorted(glob.glob('results/bc_data/pick_mug_av/episode_*.json')):
 summary('dataset views', ds)
 te = []; seen = set()
 for p in sorted(glob.glob('results/in_progress/eval_tt_fair_v2/views/pick_mug/*.npz')):
-    k, e = _unpack(p, load_npz(p, 'x'))
+    arrays = load_npz(p, 'x')
+    k, e = _unpack(p, arrays)
     if k['camera_mode'] != 'av' or e.view.get('test_view') != 'av' or (k['scene'], k['seed']) in seen: continue
     seen.add((k['scene'], k['seed']))
     state = None
-    V = np.linalg.inv(e.T_world_obj) @ np.asarray(e.test.T_world_cam_true)
+    V = np.linalg.inv(e.T_world_obj) @ np.asarray(arrays['test_T_world_cam_true'])  # in slim entries too
     # which mirror: the nearer of the two demo views
     cands = [np.asarray(task.demo_view(m)) for m in (False, True)]
     D = min(cands, key=lambda D: np.linalg.norm(D[:3, 3] - V[:3, 3]))
