@@ -36,49 +36,45 @@ import numpy as np  # noqa: E402
 from harness import RESULTS_DIR, provenance, write_json_atomic  # noqa: E402
 
 from obact_jax import robot  # noqa: E402
-from obact_jax.evaluate import tt  # noqa: E402
 from obact_jax.evaluate.bc import load_policy  # noqa: E402
 from obact_jax.evaluate.bc_loop import PolicyJob, run_policy  # noqa: E402
-from obact_jax.evaluate.config import EvalConfig  # noqa: E402
 from obact_jax.evaluate.stats import wilson_interval  # noqa: E402
 from obact_jax.imitation import collect  # noqa: E402
 from obact_jax.sim.tasks import get_task  # noqa: E402
+from stored_scenes import StoredScenes  # noqa: E402
 
 
-def _at_cached_views(policy, task, contexts, cache_dir: str, limit: int) -> list[dict]:
+def _at_cached_views(policy, task, scenes: StoredScenes, cache_dir: str, limit: int) -> list[dict]:
     """The closed loop at the test views of the AV entries in ``cache_dir`` (one per scene), at most ``limit``."""
     import glob
 
     from obact_jax._io import load_npz
-    from obact_jax.evaluate.plan_cache import _unpack, robot_digest
-    from obact_jax.sim.tasks import TaskConfig
+    from obact_jax.evaluate.plan_cache import _unpack
 
-    by_robot = {robot_digest(c.calib, c.sensor): c for c in contexts}
-    rows, seen, scenes = [], set(), {}
+    rows, seen = [], set()
     for path in sorted(glob.glob(os.path.join(cache_dir, task.name, "*.npz"))):
         arrays = load_npz(path, "view cache entry")
         key, entry = _unpack(path, arrays)
         if key["camera_mode"] != "av" or entry.view.get("test_view") != "av" or (key["scene"], key["seed"]) in seen:
             continue
-        ctx = by_robot.get(key["robot"])
-        if ctx is None:
+        try:
+            ctx, scene = scenes.scene(key)
+        except ValueError:
             continue
         seen.add((key["scene"], key["seed"]))
-        occ, dis = "occluders=True" in key["scene"], "distractors=True" in key["scene"]
-        if (occ, dis) not in scenes:
-            scenes[(occ, dis)] = task.build(TaskConfig(occluders=occ, distractors=dis))
-        ts = scenes[(occ, dis)]
-        state = task.randomise(key["seed"], ts.config)
+        ts = scene.ts
         observer = entry.roles["observer"]
         actor = "left" if observer == "right" else "right"
-        T_cam = np.asarray(arrays["test_T_world_cam_reported"], np.float64)  # kept in slim entries too
+        # the pose the robot reported for its test camera (kept in slim entries too), reached by its believed IK
+        T_cam = np.asarray(arrays["test_T_world_cam_reported"], np.float64)
         q_cmd, ok, _, _ = robot.camera_ik(ctx.calib, observer, T_cam[None], seed=0)
+        occ, dis = bool(ts.config.occluders), bool(ts.config.distractors)
         row = {"seed": int(key["seed"]), "occlusion": occ, "distractors": dis, "observer": observer, "actor": actor,
                "ik_view_ok": bool(ok[0])}
         if ok[0]:
-            data = task.reset(ts, state)
-            task.place_arm(ts, data, observer, robot.true_joints(ctx.calib, observer, q_cmd[0]))
-            (res,) = run_policy([PolicyJob(task, ts, data, ctx.tools(ts).renderer, ctx.calib, actor, observer)], policy)
+            task.place_arm(ts, scene.data, observer, robot.true_joints(ctx.calib, observer, q_cmd[0]))
+            (res,) = run_policy([PolicyJob(task, ts, scene.data, scene.tools.renderer, ctx.calib, actor, observer)],
+                                policy)
             row.update(success=bool(res.success), progress=float(res.progress), max_progress=float(res.max_progress),
                        ik_ok=float(res.ik_ok), timeout=bool(res.timeout))
         rows.append(row)
@@ -101,16 +97,16 @@ def main(argv=None) -> int:
     policy = load_policy(args.policy)
     task, mode = get_task(policy.task), policy.camera_mode
     ts = task.build(collect.task_config(mode))
-    cfg = EvalConfig()
-    contexts = [tt.robot_context(cfg, r) for r in range(cfg.robots)]
+    scenes = StoredScenes()
+    contexts = scenes.contexts
     tools = [c.tools(ts) for c in contexts]
     rows = []
     if args.views_from:
         if mode != "av":
             raise SystemExit("--views-from needs an AV policy")
-        rows = _at_cached_views(policy, task, contexts, args.views_from, args.episodes)
+        rows = _at_cached_views(policy, task, scenes, args.views_from, args.episodes)
     for i in range(0 if args.views_from else args.episodes):
-        ctx, tl = contexts[i % cfg.robots], tools[i % cfg.robots]
+        ctx, tl = contexts[i % len(contexts)], tools[i % len(contexts)]
         for attempt in range(collect.MAX_TRIES):
             seed = collect.demo_seed(args.seed, task.name, mode, i, attempt)
             state = task.randomise(seed, ts.config)
@@ -125,14 +121,13 @@ def main(argv=None) -> int:
         task.place_arm(ts, data, state.observer, robot.true_joints(ctx.calib, state.observer, q_cmd[0]))
         t0 = time.perf_counter()
         (res,) = run_policy([PolicyJob(task, ts, data, tl.renderer, ctx.calib, state.actor, state.observer)], policy)
-        rows.append({"episode": i, "seed": int(seed), "robot": i % cfg.robots, "actor": state.actor,
+        rows.append({"episode": i, "seed": int(seed), "robot": i % len(contexts), "actor": state.actor,
                      "success": bool(res.success), "progress": float(res.progress),
                      "max_progress": float(res.max_progress),
                      "ik_ok": float(res.ik_ok),
                      "timeout": bool(res.timeout), "wall_s": time.perf_counter() - t0})
         print(rows[-1], flush=True)
-    for c in contexts:
-        c.close()
+    scenes.close()
     ran = [r for r in rows if "success" in r]
     k = sum(r["success"] for r in ran)
     lo, hi = wilson_interval(k, len(ran))
@@ -142,7 +137,8 @@ def main(argv=None) -> int:
            "wilson95": [lo, hi]}
     path = os.path.join(RESULTS_DIR, f"{name}.json")
     write_json_atomic(path, out)
-    print(f"{task.name}/{mode} at its dataset's views: {k}/{len(ran)} [{100 * lo:.0f}-{100 * hi:.0f} %]; wrote {path}")
+    where = "the cache's test views" if args.views_from else "its dataset's views"
+    print(f"{task.name}/{mode} at {where}: {k}/{len(ran)} [{100 * lo:.0f}-{100 * hi:.0f} %]; wrote {path}")
     return 0
 
 

@@ -28,8 +28,8 @@ from harness import RESULTS_DIR, provenance, write_json_atomic  # noqa: E402
 from obact_jax._io import load_npz  # noqa: E402
 from obact_jax.evaluate import tt  # noqa: E402
 from obact_jax.evaluate.config import EvalConfig  # noqa: E402
-from obact_jax.evaluate.plan_cache import _unpack, export_slim, robot_digest  # noqa: E402
-from obact_jax.sim.tasks import TaskConfig, get_task  # noqa: E402
+from obact_jax.evaluate.plan_cache import _unpack, export_slim  # noqa: E402
+from stored_scenes import StoredScenes  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -43,35 +43,21 @@ def main(argv=None) -> int:
     if args.export_from:
         exported = export_slim(args.export_from, args.dir)
         print(exported)
-    cfg = EvalConfig(robots=args.robots)
-    contexts = {}
-    for r in range(cfg.robots):
-        c = tt.robot_context(cfg, r)
-        contexts[robot_digest(c.calib, c.sensor)] = c
+    scenes = StoredScenes(args.robots)
     sizes, failures, checked = [], [], 0
     for path in sorted(glob.glob(os.path.join(args.dir, "*", "*.npz"))):
         key, entry = _unpack(path, load_npz(path, "view cache entry"))
         if not entry.slim:
             continue
         sizes.append(os.path.getsize(path))
-        ctx = contexts.get(key["robot"])
-        if ctx is None:
-            failures.append({"path": path, "reason": "its robot is not one of the population's"})
-            continue
-        task = get_task(key["task"])
-        occ, dis = "occluders=True" in key["scene"], "distractors=True" in key["scene"]
-        ts = task.build(TaskConfig(occluders=occ, distractors=dis))
-        if repr(ts.config) != key["scene"]:
-            failures.append({"path": path, "reason": f"its scene is not a default TaskConfig: {key['scene']}"})
-            continue
-        state = task.randomise(key["seed"], ts.config)
-        scene = tt.EpisodeScene(task, ts, ctx.tools(ts), state, task.reset(ts, state), int(key["seed"]))
         try:
+            ctx, scene = scenes.scene(key)
             tt._full(ctx, scene, entry)
             checked += 1
         except ValueError as e:
             failures.append({"path": path, "reason": str(e)})
             print(path, e, flush=True)
+    scenes.close()
     out = {"provenance": provenance(), "dir": args.dir,
            "exported": None if exported is None else dataclasses.asdict(exported),
            "slim_entries": len(sizes), "replayed": checked, "failures": failures,

@@ -246,8 +246,9 @@ class ViewCache:
 
 @dataclasses.dataclass(frozen=True)
 class SlimExport:
-    """What ``export_slim`` did: written (new slim entries), present (already in the destination),
-    skipped (entries of the source it leaves out: another camera mode, a rule's key, no capture state)."""
+    """What ``export_slim`` did: written (new slim entries), present (a file of that name already in the
+    destination: not read again), skipped (entries of the source it leaves out: another camera mode, a rule's
+    key, no capture state, a slim entry)."""
 
     written: int
     present: int
@@ -270,15 +271,14 @@ def export_slim(src: str | os.PathLike, dst: str | os.PathLike, camera_mode: str
         for name in sorted(os.listdir(folder)):
             if not name.endswith(".npz"):
                 continue
-            path = os.path.join(folder, name)
+            path, out = os.path.join(folder, name), os.path.join(dst, task, name)
+            if os.path.exists(out):  # same name, same key: exported before (read nothing: ~0.5 MB an entry)
+                present += 1
+                continue
             stored, entry = _unpack(path, load_npz(path, "view cache entry"))
             if (stored["camera_mode"] != camera_mode or entry.capture_physics is None or entry.slim
                     or (assigned_only and not str(stored["roles_method"]).startswith("assigned:"))):
                 skipped += 1
-                continue
-            out = os.path.join(dst, task, name)
-            if os.path.exists(out):
-                present += 1
                 continue
             atomic_write_bytes(out, _pack(ViewKey(**stored), entry, slim=True))
             written += 1
